@@ -1,0 +1,512 @@
+"""The environment framework every ltbench task is built on.
+
+:class:`LtbenchEnv` implements gymnasium's contract once: the 16-dimensional
+bimanual action, the ``Dict`` observation with its visibility model and
+``obs_mode`` variants, headless rendering from the four cameras, grasp welds,
+perturbation hooks with their ``fired``/``recovered`` record, the
+expert-prefix option, saving and restoring simulator states, and the scale
+knobs (``control_hz``, ``tolerance_scale``, ``image_size``). A task subclass
+supplies its scene, its layout, its event logic, its rubric, its hidden state
+and its scripted expert.
+
+Action (``Box(-1, 1, (16,), float32)``): per arm, left then right,
+``[dx, dy, dz, droll, dpitch, dyaw, grip, trigger]``. Translations are scaled
+by ``MAX_SPEED / control_hz`` metres, rotations by ``MAX_ANG_SPEED /
+control_hz`` radians (world frame) and move the arm's mocap target, which
+the gripper follows through a stiff weld. ``grip`` sets the finger opening
+from fully open (-1) to closed (+1); ``trigger > 0`` presses a held drill's
+trigger. Values outside [-1, 1] are clipped; NaN or inf raise ``ValueError``
+naming the bad indices; a wrong shape raises ``ValueError``.
+
+Observation (``Dict``), in ``obs_mode="state"``:
+
+- ``proprio`` (2, 9): per arm (left, right) the palm position (x, y, z in
+  metres), orientation (quaternion w, x, y, z), finger opening (metres) and
+  holding flag (1 while a grasp weld is active);
+- ``objects`` (n, 8): per object, in the task's documented order, the
+  observed position and quaternion and a ``visible`` flag; an object no
+  camera sees reports zeros and ``visible = 0``;
+- ``instruction``: the task's instruction text;
+- ``phase``: 0 while the robot acts, 1 during a demonstration.
+
+``obs_mode="rgb"`` replaces ``objects`` with ``rgb_<camera>`` images
+(``image_size`` square, uint8) for the cameras ``top``, ``bottom``,
+``left_wrist`` and ``right_wrist``; ``"state+rgb"`` has both;
+``"privileged"`` adds ``hidden`` (the task's hidden state) and ``stage``
+(the stage index) to the state observation.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from envs.mechanics import Welds
+from envs.perturbation import Hook, PerturbationRunner, resolve_schedules
+from envs.rubric import RubricResult
+from envs.scene import (
+    MAX_OPENING,
+    TABLE_HALF,
+    TABLE_Z,
+    TIP_BELOW_PALM,
+    GripperModel,
+    euler_delta_quat,
+    quat_mul,
+)
+from envs.visibility import Visibility
+from ltbench.errors import ActionError, ConfigError, UnknownNameError
+from ltbench.types import ACTION_DIM, ARM_NAMES, CAMERAS, OBS_MODES
+
+MAX_SPEED = 0.15
+"""Largest mocap speed in m/s (an action of 1 on one axis)."""
+MAX_ANG_SPEED = 1.5
+"""Largest mocap angular speed in rad/s."""
+GRASP_RADIUS = 0.025
+"""A part is grasped when its centre is this close to the grasp site as the fingers close."""
+WORKSPACE_LOW = np.array([-TABLE_HALF[0], -TABLE_HALF[1] - 0.05, TABLE_Z + TIP_BELOW_PALM - 0.004])
+WORKSPACE_HIGH = np.array([TABLE_HALF[0], TABLE_HALF[1], TABLE_Z + 0.55])
+CAMERA_NAMES = {"top": "top", "bottom": "bottom", "left_wrist": "left/wrist",
+                "right_wrist": "right/wrist"}
+PROPRIO_DIM = 9
+OBJECT_DIM = 8
+
+
+@dataclass
+class ArmCommand:
+    """What the last action asked of one arm."""
+
+    grip: float = 1.0
+    trigger: bool = False
+
+
+class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
+    """Base class of the ltbench tasks (see the module docstring for the spec)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    task_id: ClassVar[str]
+    object_names: ClassVar[tuple[str, ...]]
+    stage_names: ClassVar[tuple[str, ...]]
+    """Stage names in order; the last one is the finished state."""
+    hidden_names: ClassVar[tuple[str, ...]]
+    modes: ClassVar[tuple[str, ...]] = ("language",)
+    graspable: ClassVar[tuple[str, ...]] = ()
+    """Bodies the grippers can grasp (a weld per arm and part is declared)."""
+    timestep: ClassVar[float] = 0.002
+    hooks: ClassVar[dict[str, Hook]] = {}
+    instruction_max_length: ClassVar[int] = 128
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        *,
+        obs_mode: str = "state",
+        mode: str = "language",
+        control_hz: float = 30,
+        tolerance_scale: float = 1.0,
+        image_size: int = 64,
+        render_size: tuple[int, int] = (240, 320),
+        perturbations: Sequence[Any] | None = None,
+    ) -> None:
+        if obs_mode not in OBS_MODES:
+            raise UnknownNameError("obs_mode", obs_mode, OBS_MODES)
+        if mode not in self.modes:
+            raise UnknownNameError(f"mode of {self.task_id}", mode, self.modes)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise UnknownNameError("render_mode", render_mode, self.metadata["render_modes"])
+        substeps = round(1.0 / (control_hz * self.timestep)) if control_hz > 0 else 0
+        if substeps < 1:
+            raise ConfigError(
+                f"control_hz must be in (0, {1 / self.timestep:g}] for timestep "
+                f"{self.timestep}; got {control_hz}"
+            )
+        if not 0.5 <= tolerance_scale <= 4.0:
+            raise ConfigError(f"tolerance_scale must be in [0.5, 4], got {tolerance_scale}")
+        if not 16 <= image_size <= 512:
+            raise ConfigError(f"image_size must be in [16, 512], got {image_size}")
+        self.render_mode = render_mode
+        self.obs_mode, self.mode = obs_mode, mode
+        self.control_hz = float(control_hz)
+        self.n_substeps = substeps
+        self.tolerance_scale = float(tolerance_scale)
+        self.image_size = int(image_size)
+        self.render_size = render_size
+        self.metadata = {**self.metadata, "render_fps": int(round(self.control_hz))}
+        self._default_perturbations = resolve_schedules(perturbations, self.hooks)
+
+        self.model, self.grippers = self._build_model()
+        self.data = mujoco.MjData(self.model)
+        self.welds = Welds(self.model, self.data)
+        self._eq_data0 = self.welds.state()
+        self._body_pos0 = self.model.body_pos.copy()
+        self._ids = _Ids(self.model, self.grippers, self.object_names, self.graspable)
+        self.visibility = Visibility(self.model, [CAMERA_NAMES[c] for c in CAMERAS])
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+
+        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self.observation_space = self._make_observation_space()
+
+        self.commands = {side: ArmCommand() for side in ARM_NAMES}
+        self.step_count = 0
+        self.stages_reached: list[str] = []
+        self.prefix_trajectory: dict[str, list[Any]] = {"observations": [], "actions": []}
+        self._perturb = PerturbationRunner([], self.control_hz)
+        self._result: RubricResult | None = None
+
+    # ----------------------------------------------------------------- task API
+    def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
+        raise NotImplementedError
+
+    def _initialize_episode(self, options: dict[str, Any]) -> None:
+        """Lay out the scene from ``self.np_random`` and reset the task state."""
+        raise NotImplementedError
+
+    def _after_control_step(self) -> None:
+        """Task logic after physics: events, attachments, rules."""
+        raise NotImplementedError
+
+    def _rubric(self) -> RubricResult:
+        raise NotImplementedError
+
+    def _hidden(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _object_poses(self) -> np.ndarray:
+        """(n, 7) true poses of the objects, symmetric bodies reduced."""
+        raise NotImplementedError
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's action for the current state (privileged)."""
+        raise NotImplementedError
+
+    @property
+    def instruction(self) -> str:
+        raise NotImplementedError
+
+    task_state: Any = None
+    """All of a task's per-episode Python state (saved with the simulator state)."""
+
+    # -------------------------------------------------------------- gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        super().reset(seed=seed)
+        options = dict(options or {})
+        mujoco.mj_resetData(self.model, self.data)
+        self.welds.restore(self._eq_data0)
+        self.model.body_pos[:] = self._body_pos0
+        self.commands = {side: ArmCommand() for side in ARM_NAMES}
+        self.step_count = 0
+        self.stages_reached = []
+        self._initialize_episode(options)
+        mujoco.mj_forward(self.model, self.data)
+        schedules = options.get("perturbations")
+        self._perturb = PerturbationRunner(
+            resolve_schedules(schedules, self.hooks) if schedules is not None
+            else self._default_perturbations,
+            self.control_hz,
+        )
+        self._result = self._rubric()
+        self._note_stage(self._result)
+        self.prefix_trajectory = {"observations": [], "actions": []}
+        obs = self._observation()
+        if options.get("prefix") is not None:
+            obs = self._run_expert_prefix(options, obs)
+        return obs, self._info(self._result)
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        a = self._check_action(action)
+        self._apply_action(a)
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        self._update_grasps()
+        self._after_control_step()
+        self.step_count += 1
+        self._fire_perturbations()
+        result = self._rubric()
+        self._perturb.update(result.score, self.step_count)
+        previous = self._result.score if self._result is not None else 0.0
+        self._result = result
+        self._note_stage(result)
+        terminated = result.success or result.broken is not None
+        return self._observation(), result.score - previous, terminated, False, self._info(result)
+
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
+        if self.render_mode != "rgb_array":
+            return None
+        h, w = self.render_size
+        return self.render_camera("top", h, w)
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ------------------------------------------------------------ state helpers
+    def get_state(self) -> dict[str, Any]:
+        """A snapshot of the whole episode (simulator, attachments, task state)."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        size = mujoco.mj_stateSize(self.model, spec)
+        state = np.empty(size)
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return {
+            "physics": state,
+            "eq_data": self.welds.state(),
+            "body_pos": self.model.body_pos.copy(),
+            "task": copy.deepcopy(self.task_state),
+            "commands": copy.deepcopy(self.commands),
+            "step_count": self.step_count,
+            "stages_reached": list(self.stages_reached),
+            "perturb": copy.deepcopy(self._perturb),
+            "result": self._result,
+        }
+
+    def set_state(self, snapshot: dict[str, Any]) -> dict[str, Any]:
+        """Restore :meth:`get_state`'s snapshot; returns the observation there."""
+        self.welds.restore(snapshot["eq_data"])
+        self.model.body_pos[:] = snapshot["body_pos"]
+        mujoco.mj_setState(
+            self.model, self.data, snapshot["physics"], mujoco.mjtState.mjSTATE_INTEGRATION
+        )
+        mujoco.mj_forward(self.model, self.data)
+        self.task_state = copy.deepcopy(snapshot["task"])
+        self.commands = copy.deepcopy(snapshot["commands"])
+        self.step_count = snapshot["step_count"]
+        self.stages_reached = list(snapshot["stages_reached"])
+        self._perturb = copy.deepcopy(snapshot["perturb"])
+        self._result = snapshot["result"]
+        return self._observation()
+
+    @property
+    def result(self) -> RubricResult:
+        assert self._result is not None, "reset() first"
+        return self._result
+
+    def render_camera(self, camera: str, height: int, width: int) -> np.ndarray:
+        """An RGB frame (new array) from one of the scene's cameras."""
+        renderer = self._renderers.get((height, width))
+        if renderer is None:
+            renderer = mujoco.Renderer(self.model, height, width)
+            self._renderers[(height, width)] = renderer
+        renderer.update_scene(self.data, camera=CAMERA_NAMES.get(camera, camera))
+        return renderer.render().copy()
+
+    def mocap_pos(self, side: str) -> np.ndarray:
+        return self.data.mocap_pos[self._ids.mocap[side]].copy()
+
+    def palm_pos(self, side: str) -> np.ndarray:
+        return self.data.xpos[self._ids.palm[side]].copy()
+
+    def place_gripper(self, side: str, pos: Sequence[float], quat: Sequence[float] = (
+            1, 0, 0, 0)) -> None:
+        """Put a gripper and its mocap target at a pose (at reset). The default
+        orientation (identity) points the fingers down."""
+        m = self._ids.mocap[side]
+        self.data.mocap_pos[m] = pos
+        self.data.mocap_quat[m] = quat
+        qadr = self._ids.free_qpos[side]
+        self.data.qpos[qadr:qadr + 3] = pos
+        self.data.qpos[qadr + 3:qadr + 7] = quat
+
+    def holding(self, side: str) -> str | None:
+        """The part a gripper holds, or ``None``."""
+        for part in self.graspable:
+            if self.welds.is_active(grasp_weld(side, part)):
+                return part
+        return None
+
+    def opening(self, side: str) -> float:
+        a, b = self._ids.finger_qpos[side]
+        return float(self.data.qpos[a] + self.data.qpos[b])
+
+    # -------------------------------------------------------------- internals
+    def _check_action(self, action: np.ndarray) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (ACTION_DIM,):
+            raise ActionError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+        bad = np.flatnonzero(~np.isfinite(a))
+        if bad.size:
+            raise ActionError(f"action has non-finite values at indices {bad.tolist()}")
+        return np.clip(a, -1.0, 1.0)
+
+    def _apply_action(self, a: np.ndarray) -> None:
+        dpos = MAX_SPEED / self.control_hz
+        drot = MAX_ANG_SPEED / self.control_hz
+        for k, side in enumerate(ARM_NAMES):
+            arm = a[8 * k: 8 * k + 8]
+            m = self._ids.mocap[side]
+            self.data.mocap_pos[m] = np.clip(
+                self.data.mocap_pos[m] + arm[:3] * dpos, WORKSPACE_LOW, WORKSPACE_HIGH
+            )
+            if np.any(arm[3:6]):
+                q = quat_mul(euler_delta_quat(arm[3:6] * drot), self.data.mocap_quat[m])
+                self.data.mocap_quat[m] = q / np.linalg.norm(q)
+            target = (1.0 - arm[6]) / 2.0 * MAX_OPENING / 2.0
+            for act in self._ids.finger_act[side]:
+                self.data.ctrl[act] = target
+            self.commands[side] = ArmCommand(grip=float(arm[6]), trigger=bool(arm[7] > 0))
+
+    def _update_grasps(self) -> None:
+        """Grasp on closing (part centre near the grasp site), release on opening."""
+        for side in ARM_NAMES:
+            held = self.holding(side)
+            cmd = self.commands[side]
+            if held is not None:
+                if cmd.grip < 0:
+                    self.welds.deactivate(grasp_weld(side, held))
+                continue
+            if cmd.grip <= 0.5 or self.opening(side) > 0.9 * MAX_OPENING:
+                continue
+            site = self.data.site_xpos[self._ids.grasp_site[side]]
+            for part in self.graspable:
+                if self._grasp_allowed(side, part) and np.linalg.norm(
+                    self.data.xpos[self._ids.part[part]] - site
+                ) <= GRASP_RADIUS * self.tolerance_scale:
+                    self.welds.activate(grasp_weld(side, part))
+                    break
+
+    def _grasp_allowed(self, side: str, part: str) -> bool:
+        """Whether ``part`` may be grasped now (tasks forbid grasping installed parts)."""
+        return all(self.holding(s) != part for s in ARM_NAMES)
+
+    def _fire_perturbations(self) -> None:
+        due = self._perturb.due(
+            self.step_count, self.stages_reached, lambda: float(self.np_random.random())
+        )
+        for schedule in due:
+            before = self._rubric()
+            undid = bool(self.hooks[schedule.hook].apply(self))
+            self._perturb.fired(schedule, self.step_count, before.stage_name, before.score, undid)
+            if undid:
+                after = self._rubric()
+                self.stages_reached = [
+                    s for s in self.stages_reached
+                    if self.stage_names.index(s) <= after.stage
+                ]
+                for s in self.stage_names[after.stage + 1:]:
+                    self._perturb.with_stage_forgotten(s)
+
+    def _note_stage(self, result: RubricResult) -> None:
+        for name in self.stage_names[1: result.stage + 1]:
+            if name not in self.stages_reached:
+                self.stages_reached.append(name)
+
+    def _run_expert_prefix(self, options: dict[str, Any], obs: dict[str, Any]) -> dict[str, Any]:
+        if options["prefix"] != "expert":
+            raise ConfigError(f"options['prefix'] must be 'expert', got {options['prefix']!r}")
+        until = options.get("until_stage")
+        if isinstance(until, str):
+            if until not in self.stage_names:
+                raise UnknownNameError("stage", until, self.stage_names)
+            until = self.stage_names.index(until)
+        if not isinstance(until, int) or not 0 <= until < len(self.stage_names):
+            raise ConfigError(
+                f"options['until_stage'] must be a stage name or index in "
+                f"[0, {len(self.stage_names) - 1}], got {options.get('until_stage')!r}"
+            )
+        limit = int(options.get("prefix_max_steps", 100_000))
+        while self.result.stage < until:
+            if self.step_count >= limit or self.result.broken is not None:
+                raise RuntimeError(
+                    f"the expert did not reach stage {self.stage_names[until]!r} "
+                    f"(stopped at {self.result.stage_name!r} after {self.step_count} steps)"
+                )
+            action = self.expert_action()
+            self.prefix_trajectory["observations"].append(obs)
+            self.prefix_trajectory["actions"].append(action)
+            obs, *_ = self.step(action)
+        return obs
+
+    def _make_observation_space(self) -> spaces.Dict:
+        inf = np.inf
+        d: dict[str, spaces.Space[Any]] = {
+            "proprio": spaces.Box(-inf, inf, (len(ARM_NAMES), PROPRIO_DIM), np.float64),
+            "instruction": spaces.Text(self.instruction_max_length),
+            "phase": spaces.Discrete(2),
+        }
+        if self.obs_mode in ("state", "state+rgb", "privileged"):
+            d["objects"] = spaces.Box(-inf, inf, (len(self.object_names), OBJECT_DIM), np.float64)
+        if self.obs_mode == "privileged":
+            d["hidden"] = spaces.Box(-inf, inf, (len(self.hidden_names),), np.float64)
+            d["stage"] = spaces.Discrete(len(self.stage_names))
+        if "rgb" in self.obs_mode:
+            for cam in CAMERAS:
+                d[f"rgb_{cam}"] = spaces.Box(
+                    0, 255, (self.image_size, self.image_size, 3), np.uint8
+                )
+        return spaces.Dict(d)
+
+    def _observation(self) -> dict[str, Any]:
+        proprio = np.zeros((len(ARM_NAMES), PROPRIO_DIM))
+        for k, side in enumerate(ARM_NAMES):
+            palm = self._ids.palm[side]
+            proprio[k, :3] = self.data.xpos[palm]
+            proprio[k, 3:7] = self.data.xquat[palm]
+            proprio[k, 7] = self.opening(side)
+            proprio[k, 8] = float(self.holding(side) is not None)
+        obs: dict[str, Any] = {
+            "proprio": proprio,
+            "instruction": self.instruction,
+            "phase": int(self._phase()),
+        }
+        if "objects" in self.observation_space.spaces:
+            poses = self._object_poses()
+            objects = np.zeros((len(self.object_names), OBJECT_DIM))
+            for i, name in enumerate(self.object_names):
+                body = self._ids.object[name]
+                if self.visibility.visible(self.data, body, self.data.xpos[body]):
+                    objects[i, :7] = poses[i]
+                    objects[i, 7] = 1.0
+            obs["objects"] = objects
+        if self.obs_mode == "privileged":
+            obs["hidden"] = np.asarray(self._hidden(), dtype=np.float64).copy()
+            obs["stage"] = int(self.result.stage)
+        if "rgb" in self.obs_mode:
+            for cam in CAMERAS:
+                obs[f"rgb_{cam}"] = self.render_camera(cam, self.image_size, self.image_size)
+        return obs
+
+    def _phase(self) -> int:
+        return 0
+
+    def _info(self, result: RubricResult) -> dict[str, Any]:
+        return {
+            **result.info(),
+            "stages": list(self.stages_reached),
+            "fired": [r.as_dict() for r in self._perturb.records],
+            "step": self.step_count,
+        }
+
+
+def grasp_weld(side: str, part: str) -> str:
+    return f"grasp_{side}_{part}"
+
+
+class _Ids:
+    """Integer ids of the named elements the framework touches every step."""
+
+    def __init__(self, model: mujoco.MjModel, grippers: dict[str, GripperModel],
+                 objects: Sequence[str], graspable: Sequence[str]) -> None:
+        self.mocap = {s: int(model.body(g.mocap).mocapid[0]) for s, g in grippers.items()}
+        self.palm = {s: model.body(g.palm).id for s, g in grippers.items()}
+        self.grasp_site = {s: model.site(g.grasp_site).id for s, g in grippers.items()}
+        self.free_qpos = {
+            s: int(model.jnt_qposadr[model.joint(f"{s}/free/").id]) for s in grippers
+        }
+        self.finger_qpos = {
+            s: tuple(int(model.jnt_qposadr[model.joint(j).id]) for j in g.finger_joints)
+            for s, g in grippers.items()
+        }
+        self.finger_act = {
+            s: tuple(model.actuator(a).id for a in g.finger_actuators) for s, g in grippers.items()
+        }
+        self.object = {name: model.body(name).id for name in objects}
+        self.part = {name: model.body(name).id for name in graspable}
