@@ -39,6 +39,7 @@ Observation (``Dict``), in ``obs_mode="state"``:
 from __future__ import annotations
 
 import copy
+import string
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -74,6 +75,7 @@ WORKSPACE_LOW = np.array([-TABLE_HALF[0], -TABLE_HALF[1] - 0.05, TABLE_Z + TIP_B
 WORKSPACE_HIGH = np.array([TABLE_HALF[0], TABLE_HALF[1], TABLE_Z + 0.55])
 CAMERA_NAMES = {"top": "top", "bottom": "bottom", "left_wrist": "left/wrist",
                 "right_wrist": "right/wrist"}
+INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " ,.;:'-()"
 PROPRIO_DIM = 9
 OBJECT_DIM = 8
 
@@ -429,7 +431,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         inf = np.inf
         d: dict[str, spaces.Space[Any]] = {
             "proprio": spaces.Box(-inf, inf, (len(ARM_NAMES), PROPRIO_DIM), np.float64),
-            "instruction": spaces.Text(self.instruction_max_length),
+            "instruction": spaces.Text(self.instruction_max_length, charset=INSTRUCTION_CHARSET),
             "phase": spaces.Discrete(2),
         }
         if self.obs_mode in ("state", "state+rgb", "privileged"):

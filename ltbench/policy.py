@@ -1,0 +1,140 @@
+"""The policy interface every ltbench policy implements (DESIGN 5).
+
+Batch-first, so that a vectorised environment and a batched model forward go
+together:
+
+- ``reset(mask, seeds)`` clears the memory of the environments in ``mask``
+  (and reseeds their random streams when ``seeds`` is given);
+- ``act(obs_batch)`` returns one action per environment for this step;
+- ``context_length`` is how many timesteps of history the policy may use;
+- ``metadata`` names the policy, its parameter count and its training data.
+
+A policy that keeps state keeps all of it in arrays whose size does not
+depend on elapsed time, or says so (``metadata.constant_memory``). The
+scripted expert is the one policy bound to the environment it drives: it is
+built with that (vector) environment and reads its simulator state; no other
+policy may.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ltbench.errors import ConfigError
+from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+
+
+class Policy(abc.ABC):
+    """Base class of every policy. Subclasses implement ``_reset`` and ``act``."""
+
+    metadata: PolicyMetadata
+    context_length: int = 1
+
+    def __init__(self, num_envs: int) -> None:
+        if num_envs < 1:
+            raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = num_envs
+
+    def reset(self, mask: BoolMask | None = None, seeds: Sequence[int | None] | None = None) -> None:
+        """Clear the memory of the environments in ``mask`` (all when ``None``).
+
+        ``seeds``, one per environment, reseeds the random streams of the
+        masked environments (``None`` entries keep theirs).
+        """
+        m = np.ones(self.num_envs, bool) if mask is None else np.asarray(mask, bool)
+        if m.shape != (self.num_envs,):
+            raise ConfigError(f"mask must have shape ({self.num_envs},), got {m.shape}")
+        if seeds is not None and len(seeds) != self.num_envs:
+            raise ConfigError(f"seeds must have {self.num_envs} entries, got {len(seeds)}")
+        self._reset(m, seeds)
+
+    @abc.abstractmethod
+    def _reset(self, mask: BoolMask, seeds: Sequence[int | None] | None) -> None: ...
+
+    @abc.abstractmethod
+    def act(self, obs: ObsBatch) -> ActionBatch:
+        """One action per environment, shape ``(num_envs, 16)``, float32 in [-1, 1]."""
+
+
+class _PerEnvRandom(Policy):
+    """A policy whose only state is one random stream per environment."""
+
+    def __init__(self, num_envs: int, seed: int | None) -> None:
+        super().__init__(num_envs)
+        root = np.random.SeedSequence(seed)
+        self.rngs = [np.random.default_rng(s) for s in root.spawn(num_envs)]
+
+    def _reset(self, mask: BoolMask, seeds: Sequence[int | None] | None) -> None:
+        for i in np.flatnonzero(mask):
+            if seeds is not None and seeds[i] is not None:
+                self.rngs[i] = np.random.default_rng(seeds[i])
+
+
+class RandomPolicy(_PerEnvRandom):
+    """Uniform random actions in [-1, 1]; seeded per environment."""
+
+    metadata = PolicyMetadata(name="random")
+
+    def __init__(self, env: Any = None, *, num_envs: int | None = None, seed: int | None = None,
+                 **_: Any) -> None:
+        super().__init__(num_envs or _num_envs(env), seed)
+
+    def act(self, obs: ObsBatch) -> ActionBatch:
+        return np.stack(
+            [rng.uniform(-1, 1, ACTION_DIM).astype(np.float32) for rng in self.rngs]
+        )
+
+
+class ExpertPolicy(_PerEnvRandom):
+    """The task's scripted expert, bound to the (vector) environment it drives.
+
+    Each action comes from the environment's ``expert_action()`` (privileged
+    simulator state), plus Gaussian noise of scale ``noise`` from the
+    policy's per-environment streams, clipped to [-1, 1].
+    """
+
+    metadata = PolicyMetadata(name="expert")
+
+    def __init__(self, env: Any, *, seed: int | None = None, noise: float = 0.0,
+                 **_: Any) -> None:
+        if env is None:
+            raise ConfigError("the expert policy needs the environment it drives")
+        if noise < 0:
+            raise ConfigError(f"noise must be >= 0, got {noise}")
+        super().__init__(_num_envs(env), seed)
+        self.env, self.noise = env, float(noise)
+
+    def act(self, obs: ObsBatch) -> ActionBatch:
+        if hasattr(self.env, "call") and hasattr(self.env, "num_envs"):
+            actions = np.stack(self.env.call("expert_action")).astype(np.float32)
+        else:
+            actions = self.env.unwrapped.expert_action()[None].astype(np.float32)
+        if self.noise:
+            for i, rng in enumerate(self.rngs):
+                actions[i] += rng.normal(0, self.noise, ACTION_DIM).astype(np.float32)
+        return np.clip(actions, -1, 1)
+
+
+def _num_envs(env: Any) -> int:
+    if env is None:
+        return 1
+    return int(getattr(env, "num_envs", 1))
+
+
+def make_policy(name: str, env: Any = None, **kwargs: Any) -> Policy:
+    """Build a registered policy by name (``ltbench.policies`` entry points)."""
+    from ltbench.registry import policy_factory
+
+    policy = policy_factory(name)(env, **kwargs)
+    if not isinstance(policy, Policy):
+        raise ConfigError(f"policy {name!r} factory returned {type(policy).__name__}, not a Policy")
+    return policy
+
+
+def batch_obs(obs: dict[str, Any]) -> ObsBatch:
+    """One environment's observation as a batch of one."""
+    return {k: (v,) if isinstance(v, str) else np.asarray(v)[None] for k, v in obs.items()}

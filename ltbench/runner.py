@@ -1,0 +1,140 @@
+"""Run a policy on a task for a number of episodes and report each one.
+
+Episode ``i`` of a run with seed ``S`` uses seed ``S + i`` for the
+environment and the policy alike. Each episode's ``sha256`` hashes its whole
+observation and action stream, so two runs can be compared bit for bit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ltbench.policy import batch_obs, make_policy
+from ltbench.types import EpisodeResult
+
+
+class StreamHash:
+    """SHA-256 over observations (keys in sorted order) and actions."""
+
+    def __init__(self) -> None:
+        self._h = hashlib.sha256()
+
+    def obs(self, obs: dict[str, Any]) -> None:
+        for key in sorted(obs):
+            self._h.update(key.encode())
+            value = obs[key]
+            if isinstance(value, str):
+                self._h.update(value.encode())
+            else:
+                arr = np.ascontiguousarray(value)
+                self._h.update(str(arr.dtype).encode())
+                self._h.update(arr.tobytes())
+
+    def action(self, action: np.ndarray) -> None:
+        self._h.update(np.ascontiguousarray(action, dtype=np.float32).tobytes())
+
+    def hexdigest(self) -> str:
+        return self._h.hexdigest()
+
+
+def make_env(task: str, *, mode: str = "language", obs_mode: str = "state",
+             render: bool = False, **env_kwargs: Any) -> Any:
+    import ltbench
+
+    return ltbench.make(task, mode=mode, obs_mode=obs_mode,
+                        render_mode="rgb_array" if render else None, **env_kwargs)
+
+
+def run_episodes(
+    task: str,
+    policy: str,
+    *,
+    seed: int,
+    episodes: int = 1,
+    mode: str = "language",
+    obs_mode: str = "state",
+    perturb: str | None = None,
+    video: str | Path | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    policy_kwargs: dict[str, Any] | None = None,
+    options: dict[str, Any] | None = None,
+) -> Iterator[EpisodeResult]:
+    """Yield one :class:`EpisodeResult` per episode, as each finishes."""
+    env = make_env(task, mode=mode, obs_mode=obs_mode, render=video is not None,
+                   **(env_kwargs or {}))
+    if video is not None:
+        from gymnasium.wrappers import RecordVideo
+
+        env = RecordVideo(env, str(video), episode_trigger=lambda _: True,
+                          name_prefix=policy, disable_logger=True)
+    try:
+        pol = make_policy(policy, env, seed=seed, **(policy_kwargs or {}))
+        reset_options = dict(options or {})
+        if perturb is not None:
+            reset_options["perturbations"] = [perturb]
+        for i in range(episodes):
+            yield _episode(env, pol, task, policy, seed + i, mode, reset_options)
+    finally:
+        env.close()
+
+
+def _episode(env: Any, pol: Any, task: str, policy: str, seed: int, mode: str,
+             options: dict[str, Any]) -> EpisodeResult:
+    start = time.perf_counter()
+    obs, info = env.reset(seed=seed, options=options)
+    pol.reset(seeds=[seed])
+    h = StreamHash()
+    h.obs(obs)
+    latencies, steps = [], 0
+    while True:
+        t0 = time.perf_counter()
+        action = pol.act(batch_obs(obs))[0]
+        latencies.append(time.perf_counter() - t0)
+        h.action(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        h.obs(obs)
+        steps += 1
+        if terminated or truncated:
+            break
+    fired = info.get("fired", [])
+    lat = np.array(latencies) * 1e3
+    return EpisodeResult(
+        task=env.unwrapped.task_id, config=int(getattr(env.unwrapped, "config", 0) or 0),
+        seed=seed, score=float(info["score"]), success=bool(info["success"]),
+        stages=list(info.get("stages", [])), fired=fired,
+        recovered=[bool(f["recovered"]) for f in fired], steps=steps, sha256=h.hexdigest(),
+        mode=mode, policy=policy, wall_s=time.perf_counter() - start,
+        latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
+        extra={"broken": info.get("broken")},
+    )
+
+
+def episode_json(r: EpisodeResult) -> dict[str, Any]:
+    """The JSON-lines record of DESIGN 5."""
+    return {
+        "task": r.task, "config": r.config, "seed": r.seed, "policy": r.policy, "mode": r.mode,
+        "score": r.score, "success": r.success, "stages": r.stages, "fired": r.fired,
+        "recovered": r.recovered, "steps": r.steps, "sha256": r.sha256,
+        "broken": r.extra.get("broken"), "wall_s": round(r.wall_s, 4),
+    }
+
+
+def episode_row(r: EpisodeResult, perturbation: str | None = None,
+                context_length: int = 1, train_seed: int | None = None) -> dict[str, Any]:
+    """The results-CSV row of an episode."""
+    return {
+        "task": r.task, "config": r.config, "split": r.split, "mode": r.mode,
+        "perturbation": perturbation or "", "policy": r.policy,
+        "context_length": context_length, "train_seed": "" if train_seed is None else train_seed,
+        "eval_seed": r.seed, "score": r.score, "success": r.success, "stages": r.stages,
+        "steps": r.steps, "wall_s": round(r.wall_s, 4),
+        "latency_ms_mean": round(r.latency_ms_mean, 4),
+        "latency_ms_p95": round(r.latency_ms_p95, 4),
+        "fired": [f["hook"] for f in r.fired], "recovered": r.recovered, "sha256": r.sha256,
+    }
