@@ -78,6 +78,14 @@ CAMERA_NAMES = {"top": "top", "bottom": "bottom", "left_wrist": "left/wrist",
 INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " ,.;:'-()"
 PROPRIO_DIM = 9
 OBJECT_DIM = 8
+POSITION_BOUND = 5.0
+"""Observed positions are clipped to this many metres from the origin (the
+table is 1.2 m wide; only a part thrown off the table gets near it)."""
+_POSE_HIGH = [POSITION_BOUND] * 3 + [1.0] * 4
+PROPRIO_LOW = np.array([-POSITION_BOUND] * 3 + [-1.0] * 4 + [0.0, 0.0])
+PROPRIO_HIGH = np.array([*_POSE_HIGH, MAX_OPENING, 1.0])
+OBJECT_LOW = np.array([-POSITION_BOUND] * 3 + [-1.0] * 4 + [0.0])
+OBJECT_HIGH = np.array([*_POSE_HIGH, 1.0])
 
 
 @dataclass
@@ -428,16 +436,18 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return obs
 
     def _make_observation_space(self) -> spaces.Dict:
-        inf = np.inf
+        n_arms, n_obj = len(ARM_NAMES), len(self.object_names)
         d: dict[str, spaces.Space[Any]] = {
-            "proprio": spaces.Box(-inf, inf, (len(ARM_NAMES), PROPRIO_DIM), np.float64),
+            "proprio": spaces.Box(np.tile(PROPRIO_LOW, (n_arms, 1)),
+                                  np.tile(PROPRIO_HIGH, (n_arms, 1)), dtype=np.float64),
             "instruction": spaces.Text(self.instruction_max_length, charset=INSTRUCTION_CHARSET),
             "phase": spaces.Discrete(2),
         }
         if self.obs_mode in ("state", "state+rgb", "privileged"):
-            d["objects"] = spaces.Box(-inf, inf, (len(self.object_names), OBJECT_DIM), np.float64)
+            d["objects"] = spaces.Box(np.tile(OBJECT_LOW, (n_obj, 1)),
+                                      np.tile(OBJECT_HIGH, (n_obj, 1)), dtype=np.float64)
         if self.obs_mode == "privileged":
-            d["hidden"] = spaces.Box(-inf, inf, (len(self.hidden_names),), np.float64)
+            d["hidden"] = spaces.Box(0.0, 1.0, (len(self.hidden_names),), np.float64)
             d["stage"] = spaces.Discrete(len(self.stage_names))
         if "rgb" in self.obs_mode:
             for cam in CAMERAS:
@@ -450,9 +460,9 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         proprio = np.zeros((len(ARM_NAMES), PROPRIO_DIM))
         for k, side in enumerate(ARM_NAMES):
             palm = self._ids.palm[side]
-            proprio[k, :3] = self.data.xpos[palm]
+            proprio[k, :3] = np.clip(self.data.xpos[palm], -POSITION_BOUND, POSITION_BOUND)
             proprio[k, 3:7] = self.data.xquat[palm]
-            proprio[k, 7] = self.opening(side)
+            proprio[k, 7] = float(np.clip(self.opening(side), 0.0, MAX_OPENING))
             proprio[k, 8] = float(self.holding(side) is not None)
         obs: dict[str, Any] = {
             "proprio": proprio,
@@ -467,6 +477,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
                 if self.visibility.visible(self.data, body, self.data.xpos[body]):
                     objects[i, :7] = poses[i]
                     objects[i, 7] = 1.0
+            objects[:, :3] = np.clip(objects[:, :3], -POSITION_BOUND, POSITION_BOUND)
             obs["objects"] = objects
         if self.obs_mode == "privileged":
             obs["hidden"] = np.asarray(self._hidden(), dtype=np.float64).copy()

@@ -108,8 +108,8 @@ def build_arena(name: str, timestep: float) -> mjcf.RootElement:
             )
     wb.add("camera", name="top", pos=(0, 0, TABLE_Z + 1.1), xyaxes=(1, 0, 0, 0, 1, 0), fovy=50)
     wb.add(
-        "camera", name="bottom", pos=(0, -0.75, TABLE_Z + 0.06),
-        xyaxes=(1, 0, 0, 0, 0.12, 1), fovy=60,
+        "camera", name="bottom", pos=(0, -0.85, TABLE_Z + 0.2),
+        xyaxes=(1, 0, 0, 0, 0.25, 0.85), fovy=60,
     )
     return root
 
