@@ -99,7 +99,7 @@ class ArmCommand:
 class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
     """Base class of the ltbench tasks (see the module docstring for the spec)."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 30}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012
 
     task_id: ClassVar[str]
     object_names: ClassVar[tuple[str, ...]]
@@ -128,7 +128,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         if obs_mode not in OBS_MODES:
             raise UnknownNameError("obs_mode", obs_mode, OBS_MODES)
         if mode not in self.modes:
-            raise UnknownNameError(f"mode of {self.task_id}", mode, self.modes)
+            raise UnknownNameError("mode", mode, self.modes, where=self.task_id)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise UnknownNameError("render_mode", render_mode, self.metadata["render_modes"])
         substeps = round(1.0 / (control_hz * self.timestep)) if control_hz > 0 else 0
@@ -148,7 +148,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.tolerance_scale = float(tolerance_scale)
         self.image_size = int(image_size)
         self.render_size = render_size
-        self.metadata = {**self.metadata, "render_fps": int(round(self.control_hz))}
+        self.metadata = {**self.metadata, "render_fps": round(self.control_hz)}
         self._default_perturbations = resolve_schedules(perturbations, self.hooks)
 
         self.model, self.grippers = self._build_model()
@@ -162,6 +162,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.observation_space = self._make_observation_space()
+        self._obs_keys = frozenset(self.observation_space.spaces)
 
         self.commands = {side: ArmCommand() for side in ARM_NAMES}
         self.step_count = 0
@@ -249,7 +250,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         terminated = result.success or result.broken is not None
         return self._observation(), result.score - previous, terminated, False, self._info(result)
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         h, w = self.render_size
@@ -469,7 +470,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
             "instruction": self.instruction,
             "phase": int(self._phase()),
         }
-        if "objects" in self.observation_space.spaces:
+        if "objects" in self._obs_keys:
             poses = self._object_poses()
             objects = np.zeros((len(self.object_names), OBJECT_DIM))
             for i, name in enumerate(self.object_names):

@@ -156,12 +156,12 @@ class RelayEnv(LtbenchEnv):
     def _initialize_episode(self, options: dict[str, Any]) -> None:
         rng = self.np_random
         a = np.array([rng.uniform(-0.08, 0.08), rng.uniform(0.0, 0.1)])
-        b = a + [-0.30 + rng.uniform(-0.03, 0.03), rng.uniform(-0.06, 0.06)]
-        button = a + [0.28 + rng.uniform(-0.03, 0.03), rng.uniform(-0.06, 0.06)]
+        b = a + np.array([-0.30 + rng.uniform(-0.03, 0.03), rng.uniform(-0.06, 0.06)])
+        button = a + np.array([0.28 + rng.uniform(-0.03, 0.03), rng.uniform(-0.06, 0.06)])
         layout = {"pad_a": a, "pad_b": b, "button": button}
         for name, xy in layout.items():
             self.model.body(name).pos[:2] = xy
-        start = a + [rng.uniform(-0.1, 0.1), -0.2 + rng.uniform(-0.03, 0.03)]
+        start = a + np.array([rng.uniform(-0.1, 0.1), -0.2 + rng.uniform(-0.03, 0.03)])
         z = PAD_TOP + HOVER + TIP_BELOW_PALM
         self.place_gripper("right", (*start, z))
         self.place_gripper("left", (*PARKED_LEFT, z))

@@ -18,11 +18,12 @@ class LtbenchError(Exception):
 class UnknownNameError(LtbenchError, ValueError):
     """A task, policy, mode, hook or preset name that is not registered."""
 
-    def __init__(self, kind: str, name: str, valid: Iterable[str]) -> None:
+    def __init__(self, kind: str, name: str, valid: Iterable[str], where: str = "") -> None:
         valid = sorted(valid)
         close = difflib.get_close_matches(name, valid, n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        super().__init__(f"unknown {kind} {name!r}.{hint} Valid: {', '.join(valid)}")
+        place = f" for {where}" if where else ""
+        super().__init__(f"unknown {kind} {name!r}{place}.{hint} Valid: {', '.join(valid)}")
         self.kind, self.name, self.valid = kind, name, valid
 
 

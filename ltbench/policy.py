@@ -39,7 +39,9 @@ class Policy(abc.ABC):
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = num_envs
 
-    def reset(self, mask: BoolMask | None = None, seeds: Sequence[int | None] | None = None) -> None:
+    def reset(
+        self, mask: BoolMask | None = None, seeds: Sequence[int | None] | None = None
+    ) -> None:
         """Clear the memory of the environments in ``mask`` (all when ``None``).
 
         ``seeds``, one per environment, reseeds the random streams of the
@@ -69,9 +71,10 @@ class _PerEnvRandom(Policy):
         self.rngs = [np.random.default_rng(s) for s in root.spawn(num_envs)]
 
     def _reset(self, mask: BoolMask, seeds: Sequence[int | None] | None) -> None:
-        for i in np.flatnonzero(mask):
-            if seeds is not None and seeds[i] is not None:
-                self.rngs[i] = np.random.default_rng(seeds[i])
+        for i in map(int, np.flatnonzero(mask)):
+            seed = None if seeds is None else seeds[i]
+            if seed is not None:
+                self.rngs[i] = np.random.default_rng(seed)
 
 
 class RandomPolicy(_PerEnvRandom):

@@ -47,7 +47,7 @@ class TaskSpec:
     def max_episode_steps(self, control_hz: float | None = None) -> int:
         """The time limit in control steps at ``control_hz``."""
         hz = self.default_control_hz if control_hz is None else control_hz
-        return int(round(self.episode_seconds * hz))
+        return round(self.episode_seconds * hz)
 
 
 @dataclass(frozen=True)
@@ -85,7 +85,7 @@ class EpisodeResult:
     steps: int
     sha256: str
     mode: str = "language"
-    split: str = "train"
+    split: str = "test"
     policy: str = ""
     wall_s: float = 0.0
     latency_ms_mean: float = 0.0

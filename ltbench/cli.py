@@ -1,0 +1,278 @@
+"""The ``ltbench`` command line.
+
+Conventions (DESIGN 3.5): every command takes ``--task`` (with or without the
+``ltbench/`` prefix), ``--mode``, ``--obs-mode`` and ``--seed`` where they
+apply, and ``--json`` where it prints results: commands that produce
+episodes print JSON lines, one object per episode and nothing else on
+stdout; commands that produce one result print one JSON document. A wrong
+argument prints one line on stderr and exits with code 2. Other packages add
+subcommands through the ``ltbench.commands`` entry-point group: each entry
+is a function ``register(subparsers)`` that adds a parser whose
+``func(args) -> int`` runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from ltbench.errors import LtbenchError
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit code 2, no usage dump)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _emit(args: argparse.Namespace, doc: Any, human: str) -> None:
+    print(json.dumps(doc) if args.json else human)
+
+
+def _progress(total: int, desc: str, enabled: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, disable=not enabled, leave=False)
+
+
+# --------------------------------------------------------------------- list
+def cmd_list(args: argparse.Namespace) -> int:
+    from ltbench.presets import PRESETS
+    from ltbench.registry import policy_entry_points, task_specs
+
+    tasks: list[dict[str, Any]] = [
+        {"id": s.id, "modes": list(s.modes), "hooks": list(s.hooks), "configs": s.n_configs,
+         "splits": s.split_sizes, "episode_seconds": s.episode_seconds,
+         "description": s.description}
+        for s in task_specs().values()
+    ]
+    doc: dict[str, Any] = {"tasks": tasks, "policies": sorted(policy_entry_points()),
+           "presets": {k: p.note for k, p in PRESETS.items()}}
+    lines = ["tasks:"]
+    for t in tasks:
+        lines.append(f"  {t['id']:<22} modes={','.join(t['modes'])} hooks={','.join(t['hooks'])}"
+                     f" configs={t['configs']} splits={t['splits']}")
+    lines.append("policies: " + ", ".join(doc["policies"]))
+    lines.append("presets:")
+    lines += [f"  {k:<6} {note}" for k, note in doc["presets"].items()]
+    _emit(args, doc, "\n".join(lines))
+    return 0
+
+
+# ------------------------------------------------------------ rollout, verify
+def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
+                    policy_kwargs: dict[str, Any] | None = None) -> list[Any]:
+    from ltbench.registry import task_id
+    from ltbench.results import append_rows
+    from ltbench.runner import episode_json, episode_row, run_episodes
+
+    task = task_id(args.task)
+    results = []
+    bar = _progress(episodes, f"{policy} on {task}", enabled=not args.json and episodes > 1)
+    for r in run_episodes(
+        task, policy, seed=args.seed, episodes=episodes, mode=args.mode, obs_mode=args.obs_mode,
+        perturb=args.perturb, video=getattr(args, "video", None),
+        env_kwargs={"control_hz": args.control_hz} if args.control_hz else None,
+        policy_kwargs=policy_kwargs,
+    ):
+        results.append(r)
+        if args.json:
+            print(json.dumps(episode_json(r)), flush=True)
+        else:
+            bar.write(
+                f"seed {r.seed:>5}  score {r.score:.3f}  success {int(r.success)}  "
+                f"steps {r.steps:>5}  stages {'>'.join(r.stages) or '-'}"
+                + (f"  recovered {r.recovered}" if r.fired else "")
+            )
+        if getattr(args, "csv", None):
+            append_rows(args.csv, [episode_row(r, args.perturb)])
+        bar.update(1)
+    bar.close()
+    return results
+
+
+def _summary(results: Sequence[Any], label: str) -> str:
+    n = len(results)
+    ok = sum(r.success for r in results)
+    mean = sum(r.score for r in results) / max(n, 1)
+    text = f"{label}: {ok}/{n} succeeded, mean score {mean:.3f}"
+    fired = [r for r in results if r.fired]
+    if fired:
+        rec = sum(all(r.recovered) for r in fired)
+        text += f"; perturbation fired in {len(fired)}/{n}, recovered in {rec}/{len(fired)}"
+    return text
+
+
+def cmd_rollout(args: argparse.Namespace) -> int:
+    results = _run_and_report(args, args.policy, args.episodes)
+    print(_summary(results, f"{args.policy} on {args.task}"),
+          file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    results = _run_and_report(args, "expert", args.seeds, {"noise": args.noise})
+    print(_summary(results, f"expert on {args.task}"),
+          file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+# --------------------------------------------------------- audit, probe-stage
+def cmd_audit(args: argparse.Namespace) -> int:
+    from ltbench import aliasing
+    from ltbench.registry import task_id
+
+    task = task_id(args.task)
+    trajectories = aliasing.collect_expert_trajectories(
+        task, range(args.seed, args.seed + args.seeds), control_hz=args.control_hz or 30,
+        mode=args.mode,
+    )
+    doc = aliasing.audit(trajectories, with_hidden=args.with_hidden)
+    pairs = ", ".join(f"{k}: {v}" for k, v in doc["stage_pairs"].items()) or "none"
+    human = (f"{task}: {doc['aliased_decision_points']} aliased decision points over "
+             f"{doc['episodes']} expert episodes ({doc['timesteps']} timesteps"
+             f"{', with hidden' if args.with_hidden else ''}); by stage pair: {pairs}")
+    _emit(args, doc, human)
+    return 0
+
+
+def cmd_probe_stage(args: argparse.Namespace) -> int:
+    from ltbench import aliasing
+    from ltbench.registry import task_id
+
+    task = task_id(args.task)
+    n = args.seeds
+    doc = aliasing.probe_stage(
+        task, train_seeds=range(args.seed, args.seed + n),
+        test_seeds=range(args.seed + 10_000, args.seed + 10_000 + max(2, n // 2)),
+        control_hz=args.control_hz or 30,
+    )
+    lines = [f"{task} stage probe (accuracy between aliased stages at the aliased points):"]
+    for p in doc["pairs"]:
+        lines.append(
+            f"  {' vs '.join(p['stages']):<28} plain {p['accuracy']:.3f}  with hidden "
+            f"{p['accuracy_with_hidden']:.3f}  planted leak {p['accuracy_planted_leak']:.3f}"
+            f"  (n={p['n_test']})"
+        )
+    _emit(args, doc, "\n".join(lines))
+    return 0
+
+
+# ------------------------------------------------------------- demo, soak
+def cmd_demo(args: argparse.Namespace) -> int:
+    from ltbench.demo import run_demo
+
+    paths = run_demo(Path(args.out), seeds=args.seeds)
+    for label, path in paths.items():
+        print(f"{label}: {path}")
+    return 0
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    from ltbench.demo import soak
+    from ltbench.registry import task_id, task_specs
+
+    tasks = [task_id(args.task)] if args.task else sorted(task_specs())
+    ok = True
+    for task in tasks:
+        report = soak(task, steps=args.steps, seed=args.seed, obs_mode=args.obs_mode)
+        ok &= report["finite"] and not report["warnings"]
+        print(json.dumps(report) if args.json else
+              f"{task}: {report['steps']} random steps, {report['episodes']} episodes, finite="
+              f"{report['finite']}, mujoco warnings={report['warnings'] or 'none'}, "
+              f"{report['steps_per_second']:.0f} steps/s")
+    return 0 if ok else 1
+
+
+# ------------------------------------------------------------------ parser
+def _common(p: argparse.ArgumentParser, *, task_required: bool = True, json_: bool = True) -> None:
+    p.add_argument("--task", required=task_required, help="task id, e.g. Relay-v0")
+    p.add_argument("--mode", default="language", help="language (default) or one_shot")
+    p.add_argument("--obs-mode", default="state", help="state, rgb, state+rgb or privileged")
+    p.add_argument("--seed", type=int, default=0, help="first seed (episode i uses seed+i)")
+    p.add_argument("--control-hz", type=float, default=None, help="control rate (default 30)")
+    if json_:
+        p.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="ltbench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
+
+    p = sub.add_parser("list", help="tasks, policies and presets")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser("rollout", help="run a policy on a task")
+    _common(p)
+    p.add_argument("--policy", required=True)
+    p.add_argument("--episodes", type=_positive, default=1)
+    p.add_argument("--perturb", default=None, metavar="HOOK")
+    p.add_argument("--video", default=None, metavar="DIR", help="write one video per episode")
+    p.add_argument("--csv", default=None, metavar="PATH", help="append one row per episode")
+    p.set_defaults(func=cmd_rollout)
+
+    p = sub.add_parser("verify", help="the scripted expert's success and recovery")
+    _common(p)
+    p.add_argument("--seeds", type=_positive, default=20)
+    p.add_argument("--perturb", default=None, metavar="HOOK")
+    p.add_argument("--noise", type=float, default=0.0, help="expert action noise")
+    p.add_argument("--csv", default=None, metavar="PATH")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("audit", help="find the aliased decision points of expert episodes")
+    _common(p)
+    p.add_argument("--seeds", type=_positive, default=10)
+    p.add_argument("--with-hidden", action="store_true", help="add the hidden state (never stage)")
+    p.set_defaults(func=cmd_audit)
+
+    p = sub.add_parser("probe-stage", help="can one observation tell the aliased stages apart?")
+    _common(p)
+    p.add_argument("--seeds", type=_positive, default=12, help="training seeds")
+    p.set_defaults(func=cmd_probe_stage)
+
+    p = sub.add_parser("demo", help="the main job: expert episodes, a results CSV and a picture")
+    p.add_argument("--out", default="demo_out")
+    p.add_argument("--seeds", type=_positive, default=3)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("soak", help="random-action soak: finite state, no MuJoCo warnings")
+    _common(p, task_required=False)
+    p.add_argument("--steps", type=_positive, default=10_000)
+    p.set_defaults(func=cmd_soak)
+
+    from ltbench.registry import command_entry_points, load_attr
+
+    for path in command_entry_points().values():
+        load_attr(path)(sub)
+    return parser
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except LtbenchError as err:
+        print(f"ltbench {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
