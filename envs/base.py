@@ -82,8 +82,9 @@ POSITION_BOUND = 5.0
 """Observed positions are clipped to this many metres from the origin (the
 table is 1.2 m wide; only a part thrown off the table gets near it)."""
 _POSE_HIGH = [POSITION_BOUND] * 3 + [1.0] * 4
-PROPRIO_LOW = np.array([-POSITION_BOUND] * 3 + [-1.0] * 4 + [0.0, 0.0])
-PROPRIO_HIGH = np.array([*_POSE_HIGH, MAX_OPENING, 1.0])
+PROPRIO_LOW = np.array([-POSITION_BOUND] * 3 + [-1.0] * 4 + [-0.005, 0.0])
+PROPRIO_HIGH = np.array([*_POSE_HIGH, MAX_OPENING + 0.005, 1.0])
+"""The finger opening's bounds leave 5 mm for soft joint limits."""
 OBJECT_LOW = np.array([-POSITION_BOUND] * 3 + [-1.0] * 4 + [0.0])
 OBJECT_HIGH = np.array([*_POSE_HIGH, 1.0])
 
@@ -157,7 +158,10 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._eq_data0 = self.welds.state()
         self._body_pos0 = self.model.body_pos.copy()
         self._ids = _Ids(self.model, self.grippers, self.object_names, self.graspable)
-        self.visibility = Visibility(self.model, [CAMERA_NAMES[c] for c in CAMERAS])
+        self.visibility = Visibility(
+            self.model, [CAMERA_NAMES[c] for c in CAMERAS],
+            [self._ids.object[name] for name in self.object_names],
+        )
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
 
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -190,8 +194,12 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         raise NotImplementedError
 
     def _object_poses(self) -> np.ndarray:
-        """(n, 7) true poses of the objects, symmetric bodies reduced."""
-        raise NotImplementedError
+        """(n, 7) true poses (position, quaternion) of the objects' bodies.
+
+        Tasks with symmetric bodies override this to report orientation
+        modulo the symmetry."""
+        bodies = self.visibility.bodies
+        return np.concatenate([self.data.xpos[bodies], self.data.xquat[bodies]], axis=1)
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action for the current state (privileged)."""
@@ -343,27 +351,25 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (ACTION_DIM,):
             raise ActionError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
-        bad = np.flatnonzero(~np.isfinite(a))
-        if bad.size:
-            raise ActionError(f"action has non-finite values at indices {bad.tolist()}")
-        return np.clip(a, -1.0, 1.0)
+        if not np.isfinite(a).all():
+            bad = np.flatnonzero(~np.isfinite(a)).tolist()
+            raise ActionError(f"action has non-finite values (NaN or inf) at indices {bad}")
+        return np.minimum(np.maximum(a, -1.0), 1.0)
 
     def _apply_action(self, a: np.ndarray) -> None:
-        dpos = MAX_SPEED / self.control_hz
+        arms = a.reshape(len(ARM_NAMES), 8)
+        ids, data = self._ids, self.data
+        moved = data.mocap_pos[ids.mocaps] + arms[:, :3] * (MAX_SPEED / self.control_hz)
+        data.mocap_pos[ids.mocaps] = np.minimum(np.maximum(moved, WORKSPACE_LOW), WORKSPACE_HIGH)
         drot = MAX_ANG_SPEED / self.control_hz
         for k, side in enumerate(ARM_NAMES):
-            arm = a[8 * k: 8 * k + 8]
-            m = self._ids.mocap[side]
-            self.data.mocap_pos[m] = np.clip(
-                self.data.mocap_pos[m] + arm[:3] * dpos, WORKSPACE_LOW, WORKSPACE_HIGH
-            )
-            if np.any(arm[3:6]):
-                q = quat_mul(euler_delta_quat(arm[3:6] * drot), self.data.mocap_quat[m])
-                self.data.mocap_quat[m] = q / np.linalg.norm(q)
-            target = (1.0 - arm[6]) / 2.0 * MAX_OPENING / 2.0
-            for act in self._ids.finger_act[side]:
-                self.data.ctrl[act] = target
+            arm = arms[k]
+            if arm[3] or arm[4] or arm[5]:
+                m = ids.mocap[side]
+                q = quat_mul(euler_delta_quat(arm[3:6] * drot), data.mocap_quat[m])
+                data.mocap_quat[m] = q / np.linalg.norm(q)
             self.commands[side] = ArmCommand(grip=float(arm[6]), trigger=bool(arm[7] > 0))
+        data.ctrl[ids.finger_acts] = ((1.0 - arms[:, 6:7]) * (MAX_OPENING / 4.0)).repeat(2, 1)
 
     def _update_grasps(self) -> None:
         """Grasp on closing (part centre near the grasp site), release on opening."""
@@ -458,27 +464,25 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return spaces.Dict(d)
 
     def _observation(self) -> dict[str, Any]:
-        proprio = np.zeros((len(ARM_NAMES), PROPRIO_DIM))
-        for k, side in enumerate(ARM_NAMES):
-            palm = self._ids.palm[side]
-            proprio[k, :3] = np.clip(self.data.xpos[palm], -POSITION_BOUND, POSITION_BOUND)
-            proprio[k, 3:7] = self.data.xquat[palm]
-            proprio[k, 7] = float(np.clip(self.opening(side), 0.0, MAX_OPENING))
-            proprio[k, 8] = float(self.holding(side) is not None)
+        ids = self._ids
+        proprio = np.empty((len(ARM_NAMES), PROPRIO_DIM))
+        proprio[:, :3] = self.data.xpos[ids.palms]
+        proprio[:, 3:7] = self.data.xquat[ids.palms]
+        proprio[:, 7] = self.data.qpos[ids.fingers].sum(axis=1)
+        proprio[:, 8] = [self.holding(side) is not None for side in ARM_NAMES]
+        if np.abs(proprio[:, :3]).max() > POSITION_BOUND:  # only a blown-up simulation
+            np.clip(proprio, PROPRIO_LOW, PROPRIO_HIGH, out=proprio)
         obs: dict[str, Any] = {
             "proprio": proprio,
             "instruction": self.instruction,
             "phase": int(self._phase()),
         }
         if "objects" in self._obs_keys:
-            poses = self._object_poses()
+            seen = self.visibility.visible(self.data, self.data.xpos[self.visibility.bodies])
             objects = np.zeros((len(self.object_names), OBJECT_DIM))
-            for i, name in enumerate(self.object_names):
-                body = self._ids.object[name]
-                if self.visibility.visible(self.data, body, self.data.xpos[body]):
-                    objects[i, :7] = poses[i]
-                    objects[i, 7] = 1.0
-            objects[:, :3] = np.clip(objects[:, :3], -POSITION_BOUND, POSITION_BOUND)
+            objects[seen, :7] = self._object_poses()[seen]
+            objects[seen, 7] = 1.0
+            np.clip(objects[:, :3], -POSITION_BOUND, POSITION_BOUND, out=objects[:, :3])
             obs["objects"] = objects
         if self.obs_mode == "privileged":
             obs["hidden"] = np.asarray(self._hidden(), dtype=np.float64).copy()
@@ -523,4 +527,9 @@ class _Ids:
             s: tuple(model.actuator(a).id for a in g.finger_actuators) for s, g in grippers.items()
         }
         self.object = {name: model.body(name).id for name in objects}
+        sides = list(grippers)
+        self.mocaps = np.array([self.mocap[s] for s in sides])
+        self.palms = np.array([self.palm[s] for s in sides])
+        self.fingers = np.array([self.finger_qpos[s] for s in sides])
+        self.finger_acts = np.array([self.finger_act[s] for s in sides])
         self.part = {name: model.body(name).id for name in graspable}

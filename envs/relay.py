@@ -42,6 +42,7 @@ ARRIVAL_TOLERANCE = 0.001
 """The expert lands exactly on a waypoint once within one step plus this, and
 counts itself arrived within this (room for its action noise)."""
 EVENTS = ("pad_a", "pad_b", "pad_a", "button")
+MILESTONE_VALUES = (0.25, 0.5, 0.75, 1.0)
 PARKED_LEFT = (-0.45, -0.3)
 
 
@@ -133,6 +134,9 @@ class RelayEnv(LtbenchEnv):
     leak_object: ClassVar[tuple[str, int]] = ("pad_b", 2)
     """The coordinate the stage probe's planted-leak control offsets (pad B's z)."""
     task_state: RelayState
+    _rubric_cache: ClassVar[dict[tuple[int, str | None], RubricResult]] = {}
+    """Rubric results by (events done, broken rule): the rubric is a pure
+    function of the two, so it is computed once per distinct value."""
 
     # ------------------------------------------------------------------ build
     def _build_model(self) -> tuple[mujoco.MjModel, dict[str, Any]]:
@@ -187,21 +191,18 @@ class RelayEnv(LtbenchEnv):
                 state.broken = f"{name} pressed when {expected} was next"
 
     def _rubric(self) -> RubricResult:
-        rubric = PrefixRubric(list(zip(self.hidden_names, (0.25, 0.5, 0.75, 1.0), strict=True)))
-        for milestone in self.hidden_names[: len(self.task_state.done)]:
-            rubric.reach(milestone)
-        return rubric.result(self.stage_names, self.task_state.broken)
+        key = (len(self.task_state.done), self.task_state.broken)
+        cached = self._rubric_cache.get(key)
+        if cached is None:
+            rubric = PrefixRubric(list(zip(self.hidden_names, MILESTONE_VALUES, strict=True)))
+            for milestone in self.hidden_names[: key[0]]:
+                rubric.reach(milestone)
+            cached = self._rubric_cache[key] = rubric.result(self.stage_names, key[1])
+        return cached
 
     def _hidden(self) -> np.ndarray:
         n = len(self.task_state.done)
         return np.array([float(i < n) for i in range(len(EVENTS))])
-
-    def _object_poses(self) -> np.ndarray:
-        poses = np.zeros((len(self.object_names), 7))
-        for i, name in enumerate(self.object_names):
-            poses[i, :3] = self.data.body(name).xpos
-            poses[i, 3:] = self.data.body(name).xquat
-        return poses
 
     @property
     def instruction(self) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 
 @dataclass(frozen=True)
@@ -22,7 +23,8 @@ class RubricResult:
     broken: str | None = None
     """The rule that was broken (the episode then ends), or ``None``."""
 
-    def info(self) -> dict[str, object]:
+    @cached_property
+    def _info(self) -> dict[str, object]:
         return {
             "score": self.score,
             "stage": self.stage,
@@ -31,6 +33,10 @@ class RubricResult:
             "broken": self.broken,
             **{f"rubric/{k}": v for k, v in self.parts.items()},
         }
+
+    def info(self) -> dict[str, object]:
+        """The result as ``info`` entries (a new dict each call)."""
+        return dict(self._info)
 
 
 @dataclass

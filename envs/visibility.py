@@ -1,51 +1,76 @@
 """The visibility model: a part is observed only while a camera can see it.
 
 A part counts as visible when, for at least one of the scene's cameras, its
-reference point lies inside the camera's field of view and a ray cast from
-the camera (``mujoco.mj_ray``) reaches the part before any other geometry.
-Parts under a flipped chassis or inside a gripper's footprint disappear; the
-observation then reports zeros with ``visible = 0``.
+reference point lies inside the camera's field of view (a cone 1.2 times the
+camera's vertical field of view) and a ray cast from the camera
+(``mujoco.mj_ray``) reaches the part, or passes the point, before any
+other geometry. Parts under a flipped chassis or inside a gripper's
+footprint disappear; the observation then reports zeros with
+``visible = 0``.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+
+import math
 
 import mujoco
 import numpy as np
 
 
 class Visibility:
-    """Ray-cast visibility from a fixed set of cameras."""
+    """Ray-cast visibility of a fixed list of bodies from a fixed set of cameras."""
 
-    def __init__(self, model: mujoco.MjModel, cameras: list[str]) -> None:
+    def __init__(self, model: mujoco.MjModel, cameras: Sequence[str],
+                 bodies: Sequence[int]) -> None:
         self.model = model
         self.cam_ids = [model.camera(c).id for c in cameras]
         self.cos_half_fov = [
             float(np.cos(np.radians(model.cam_fovy[i]) / 2 * 1.2)) for i in self.cam_ids
         ]
-        self._geom = np.zeros(1, dtype=np.int32)
+        self.bodies = np.asarray(bodies, dtype=int)
+        # member[i, b]: body b is object i's body or one of its descendants.
+        self.member = np.zeros((len(bodies), model.nbody), dtype=bool)
+        for b in range(model.nbody):
+            a = b
+            while a > 0:
+                self.member[self.bodies == a, b] = True
+                a = int(model.body_parentid[a])
+        n = max(1, len(bodies))
+        self._geom = np.zeros(n, dtype=np.int32)
+        self._unit = np.zeros(3)
+        self._geom_body = model.geom_bodyid.tolist()
 
-    def visible(self, data: mujoco.MjData, body: int, point: np.ndarray) -> bool:
-        """Whether ``point`` on ``body`` is seen by any camera."""
+    def visible(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
+        """Per object, whether its point (row of ``points``, (n, 3)) is seen.
+
+        Written with Python floats: for a handful of objects this is several
+        times faster than numpy's per-call overhead.
+        """
+        pts = points.tolist()
+        seen = [False] * len(pts)
+        geom = self._geom[:1]
         for cam, cos_half in zip(self.cam_ids, self.cos_half_fov, strict=True):
-            origin = data.cam_xpos[cam]
-            vec = point - origin
-            dist = float(np.linalg.norm(vec))
-            if dist < 1e-6:
-                continue
-            forward = -data.cam_xmat[cam].reshape(3, 3)[:, 2]
-            if float(np.dot(forward, vec)) / dist < cos_half:
-                continue
-            depth = mujoco.mj_ray(self.model, data, origin, vec / dist, None, 1, -1, self._geom)
-            hit = int(self._geom[0])
-            if hit < 0 or depth >= dist - 1e-4 or self._is_part_of(
-                int(self.model.geom_bodyid[hit]), body
-            ):
-                return True
-        return False
+            ox, oy, oz = data.cam_xpos[cam].tolist()
+            mat = data.cam_xmat[cam].tolist()
+            fx, fy, fz = -mat[2], -mat[5], -mat[8]
+            for i, (px, py, pz) in enumerate(pts):
+                if seen[i]:
+                    continue
+                vx, vy, vz = px - ox, py - oy, pz - oz
+                dist = math.sqrt(vx * vx + vy * vy + vz * vz)
+                if dist < 1e-9 or vx * fx + vy * fy + vz * fz < cos_half * dist:
+                    continue
+                self._unit[:] = (vx / dist, vy / dist, vz / dist)
+                depth = mujoco.mj_ray(self.model, data, self._origin_of(cam, data), self._unit,
+                                      None, 1, -1, geom)
+                hit = int(geom[0])
+                if hit < 0 or depth >= dist - 1e-4 or self.member[i, self._geom_body[hit]]:
+                    seen[i] = True
+            if all(seen):
+                break
+        return np.array(seen, dtype=bool)
 
-    def _is_part_of(self, hit_body: int, body: int) -> bool:
-        while hit_body > 0:
-            if hit_body == body:
-                return True
-            hit_body = int(self.model.body_parentid[hit_body])
-        return False
+    def _origin_of(self, cam: int, data: mujoco.MjData) -> np.ndarray:
+        return data.cam_xpos[cam]
