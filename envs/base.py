@@ -361,15 +361,18 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         ids, data = self._ids, self.data
         moved = data.mocap_pos[ids.mocaps] + arms[:, :3] * (MAX_SPEED / self.control_hz)
         data.mocap_pos[ids.mocaps] = np.minimum(np.maximum(moved, WORKSPACE_LOW), WORKSPACE_HIGH)
-        drot = MAX_ANG_SPEED / self.control_hz
         for k, side in enumerate(ARM_NAMES):
-            arm = arms[k]
+            arm = arms[k].tolist()
             if arm[3] or arm[4] or arm[5]:
                 m = ids.mocap[side]
-                q = quat_mul(euler_delta_quat(arm[3:6] * drot), data.mocap_quat[m])
+                rpy = np.array(arm[3:6]) * (MAX_ANG_SPEED / self.control_hz)
+                q = quat_mul(euler_delta_quat(rpy), data.mocap_quat[m])
                 data.mocap_quat[m] = q / np.linalg.norm(q)
-            self.commands[side] = ArmCommand(grip=float(arm[6]), trigger=bool(arm[7] > 0))
-        data.ctrl[ids.finger_acts] = ((1.0 - arms[:, 6:7]) * (MAX_OPENING / 4.0)).repeat(2, 1)
+            command = self.commands[side]
+            command.grip, command.trigger = arm[6], arm[7] > 0
+            target = (1.0 - arm[6]) * (MAX_OPENING / 4.0)
+            for act in ids.finger_act[side]:
+                data.ctrl[act] = target
 
     def _update_grasps(self) -> None:
         """Grasp on closing (part centre near the grasp site), release on opening."""

@@ -191,6 +191,26 @@ def cmd_soak(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from ltbench import bench
+    from ltbench.registry import task_id, task_specs
+
+    tasks = [task_id(args.task)] if args.task else sorted(task_specs())
+    modes = args.obs_modes.split(",")
+    doc = {"machine": bench.machine(),
+           "env": bench.bench_env(tasks, modes, steps=args.steps, repeats=args.repeats)}
+    lines = [f"{'task':<22} {'obs_mode':<11} {'env ms':>7} {'bare ms':>8} {'ratio':>6}  target"]
+    for task, per_mode in doc["env"].items():
+        for mode, r in per_mode.items():
+            target = ("<= 1.3 " + ("met" if r["overhead_ratio"] <= 1.3 else "MISSED")
+                      if mode in ("state", "privileged") else "-")
+            lines.append(f"{task:<22} {mode:<11} {r['env_step_ms']:>7.3f} "
+                         f"{r['bare_step_ms']:>8.3f} {r['overhead_ratio']:>6.2f}  {target}")
+    lines.append(" ".join(f"{k}={v}" for k, v in doc["machine"].items()))
+    _emit(args, doc, "\n".join(lines))
+    return 0
+
+
 # ------------------------------------------------------------------ parser
 def _common(p: argparse.ArgumentParser, *, task_required: bool = True, json_: bool = True) -> None:
     p.add_argument("--task", required=task_required, help="task id, e.g. Relay-v0")
@@ -247,6 +267,15 @@ def build_parser() -> ArgumentParser:
     _common(p, task_required=False)
     p.add_argument("--steps", type=_positive, default=10_000)
     p.set_defaults(func=cmd_soak)
+
+    p = sub.add_parser("bench", help="performance figures, each a ratio measured in one run")
+    p.add_argument("what", nargs="?", default="env", choices=["env"])
+    p.add_argument("--task", default=None, help="one task (default: all)")
+    p.add_argument("--obs-modes", default="state,privileged,state+rgb")
+    p.add_argument("--steps", type=_positive, default=600)
+    p.add_argument("--repeats", type=_positive, default=7)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench)
 
     from ltbench.registry import command_entry_points, load_attr
 

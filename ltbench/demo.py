@@ -96,9 +96,8 @@ def soak(task: str, steps: int, seed: int = 0, obs_mode: str = "state") -> dict[
 
 
 def _collect_warnings(data: Any, into: dict[str, int], mujoco: Any) -> None:
-    for kind in mujoco.mjtWarning:
-        if kind.name == "mjNWARNING":
-            continue
-        n = int(data.warning[int(kind)].number)
+    for i in range(int(mujoco.mjtWarning.mjNWARNING)):
+        n = int(data.warning[i].number)
         if n:
-            into[kind.name] = into.get(kind.name, 0) + n
+            name = mujoco.mjtWarning(i).name
+            into[name] = into.get(name, 0) + n

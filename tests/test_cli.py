@@ -1,0 +1,95 @@
+"""The command line, run as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ltbench.cli import main
+
+
+def ltbench(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "ltbench.cli", *args], capture_output=True,
+                          text=True, check=check, timeout=300)
+
+
+def test_list_json_names_tasks_policies_and_presets() -> None:
+    doc = json.loads(ltbench("list", "--json").stdout)
+    relay = next(t for t in doc["tasks"] if t["id"] == "ltbench/Relay-v0")
+    assert relay["hooks"] == ["push_gripper"] and relay["modes"] == ["language"]
+    assert relay["configs"] == 1 and relay["splits"] == {"train": 1, "test": 1}
+    assert {"expert", "random"} <= set(doc["policies"])
+    assert set(doc["presets"]) == {"tiny", "small", "paper"}
+
+
+def test_rollout_json_prints_one_object_per_episode_and_nothing_else(tmp_path: Path) -> None:
+    csv_path = tmp_path / "out.csv"
+    out = ltbench("rollout", "--task", "Relay-v0", "--policy", "random", "--seed", "7",
+                  "--episodes", "2", "--control-hz", "5", "--json", "--csv", str(csv_path)).stdout
+    records = [json.loads(line) for line in out.splitlines()]
+    assert [r["seed"] for r in records] == [7, 8]
+    for r in records:
+        assert {"task", "config", "seed", "score", "success", "stages", "fired", "recovered",
+                "steps", "sha256"} <= set(r)
+        assert len(r["sha256"]) == 64
+    assert csv_path.read_text().count("\n") == 3  # header and two rows
+
+
+def test_verify_reports_the_expert_and_its_recovery() -> None:
+    proc = ltbench("verify", "--task", "ltbench/Relay-v0", "--seeds", "2", "--perturb",
+                   "push_gripper", "--json")
+    records = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert all(r["success"] and r["score"] == 1.0 for r in records)
+    assert all(r["fired"][0]["hook"] == "push_gripper" and r["recovered"] == [True]
+               for r in records)
+    assert "2/2 succeeded" in proc.stderr and "recovered in 2/2" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["rollout", "--task", "Nope-v0", "--policy", "random"], "unknown task 'Nope-v0'"),
+        (["rollout", "--task", "Relay-v0", "--policy", "rnd"], "Did you mean 'random'"),
+        (["rollout", "--task", "Relay-v0", "--policy", "random", "--obs-mode", "depth"],
+         "unknown obs_mode 'depth'"),
+        (["rollout", "--task", "Relay-v0", "--policy", "random", "--mode", "one_shot"],
+         "unknown mode 'one_shot' for ltbench/Relay-v0"),
+        (["verify", "--task", "Relay-v0", "--perturb", "remove_roof"],
+         "unknown perturbation hook 'remove_roof'.*push_gripper"),
+        (["verify", "--task", "Relay-v0", "--seeds", "0"], "must be >= 1"),
+        (["rollout", "--task", "Relay-v0"], "required: --policy"),
+        (["frobnicate"], "invalid choice"),
+    ],
+)
+def test_a_wrong_argument_prints_one_line_and_exits_2(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        code = main(args)
+    except SystemExit as exit_:
+        code = int(exit_.code or 0)
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+    import re
+
+    assert re.search(message, err), err
+
+
+def test_demo_writes_results_and_a_picture(tmp_path: Path) -> None:
+    out = ltbench("demo", "--out", str(tmp_path), "--seeds", "1").stdout
+    assert (tmp_path / "results.csv").read_text().count("\n") == 3
+    png = tmp_path / "relay_expert.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert str(png) in out
+
+
+def test_soak_cli_reports_finite_state_without_warnings() -> None:
+    out = ltbench("soak", "--task", "Relay-v0", "--steps", "300", "--json").stdout
+    report = json.loads(out)
+    assert report["finite"] and report["warnings"] == {} and report["steps"] == 300
