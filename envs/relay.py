@@ -34,8 +34,12 @@ COMMAND_DEPTH = 0.009
 HOVER = 0.06
 """Height of the fingertips above the pads while the expert travels."""
 APPROACH_BACK = 0.03
-"""The expert descends on a slant from this far in front of a pad and rises
-straight up, so the way down and the way up never look alike."""
+"""The expert descends on a slant from this far beside a target and rises
+straight up, so the way down and the way up are apart except at the bottom."""
+APPROACH_SIDE = {"pad_a": -1.0, "pad_b": 1.0, "button": -1.0}
+"""Pad A and the button are approached from the front (-y), pad B from
+behind (+y): the legs A to B and B to A then run 3 cm apart instead of
+crossing halfway."""
 EXPERT_SPEED = 0.08
 """The expert's speed in m/s."""
 ARRIVAL_TOLERANCE = 0.001
@@ -93,14 +97,22 @@ class RelayEnv(LtbenchEnv):
     ``tap_b``), after the second to the button (stage ``press_button``), and
     the two observations match to within micrometres. The stage probe's
     aliased stage pairs are (``tap_b``, ``press_button``) and, on the way down
-    onto A, (``tap_a``, ``tap_a_again``). A memoryless policy completes at
+    onto A, (``tap_a``, ``tap_a_again``). One smaller aliasing is inherent
+    to any tap: at its bottom, the last steps down and the first steps up
+    come within the audit's 5 mm (at 30 Hz a step is 2.7 mm), and the
+    expert's next half-second chunks differ by about 0.28 in action units
+    (the audit counts them; they vanish with ``hidden``, which flips at the
+    tap). A memoryless policy completes at
     most about a quarter of its episodes (it must guess B, then the button,
     from the same observation); a policy with memory, all of them.
 
     ## Starting State
     From ``np_random``: pad A in a 16 x 10 cm area, pad B about 30 cm to its
     left, the button about 28 cm to its right (each with a few cm of
-    jitter), and the right gripper 20 cm in front of A at travel height.
+    jitter), and the right gripper 20 cm in front of A and 4 to 12 cm to its
+    left, at travel height. The layout keeps the expert's paths from
+    crossing: it approaches pad A and the button from the front and pad B
+    from behind, descending on a slant and rising straight up.
 
     ## Episode End
     Success after the button press, or a broken rule. The time limit (32 s,
@@ -165,7 +177,7 @@ class RelayEnv(LtbenchEnv):
         layout = {"pad_a": a, "pad_b": b, "button": button}
         for name, xy in layout.items():
             self.model.body(name).pos[:2] = xy
-        start = a + np.array([rng.uniform(-0.1, 0.1), -0.2 + rng.uniform(-0.03, 0.03)])
+        start = a + np.array([rng.uniform(-0.12, -0.04), -0.2 + rng.uniform(-0.03, 0.03)])
         z = PAD_TOP + HOVER + TIP_BELOW_PALM
         self.place_gripper("right", (*start, z))
         self.place_gripper("left", (*PARKED_LEFT, z))
@@ -222,7 +234,8 @@ class RelayEnv(LtbenchEnv):
         xy = self.task_state.layout[EVENTS[done]]
         hover_z = PAD_TOP + HOVER + TIP_BELOW_PALM
         press = np.array([xy[0], xy[1], PAD_TOP - COMMAND_DEPTH + TIP_BELOW_PALM])
-        approach = np.array([xy[0], xy[1] - APPROACH_BACK, hover_z])
+        side = APPROACH_SIDE[EVENTS[done]]
+        approach = np.array([xy[0], xy[1] + side * APPROACH_BACK, hover_z])
         arrived = float(np.linalg.norm(p - approach)) < ARRIVAL_TOLERANCE
         descending = p[2] < hover_z - 1e-4 and _distance_to_segment(p, approach, press) < 0.004
         if arrived or descending:
