@@ -11,9 +11,8 @@ footprint disappear; the observation then reports zeros with
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import math
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np

@@ -7,10 +7,10 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-import pytest  # noqa: E402
+import pytest
 
-import ltbench  # noqa: E402,F401  (registers the tasks)
-from ltbench.registry import task_specs  # noqa: E402
+import ltbench  # noqa: F401  (registers the tasks)
+from ltbench.registry import task_specs
 
 TASK_IDS = sorted(task_specs())
 

@@ -23,7 +23,7 @@ def test_task_registry_accepts_names_with_and_without_prefix() -> None:
 def test_unknown_names_list_the_valid_ones_and_suggest_the_closest() -> None:
     with pytest.raises(UnknownNameError, match=r"Did you mean 'ltbench/Relay-v0'.*Valid:"):
         task_id("Rlay-v0")
-    with pytest.raises(ValueError, match="unknown preset 'huge'.*paper, small, tiny"):
+    with pytest.raises(ValueError, match=r"unknown preset .huge.*paper, small, tiny"):
         preset("huge")
 
 
