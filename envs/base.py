@@ -153,6 +153,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._default_perturbations = resolve_schedules(perturbations, self.hooks)
 
         self.model, self.grippers = self._build_model()
+        # The substeps fill one control period exactly (17 x 1.96 ms at 30 Hz).
+        self.model.opt.timestep = 1.0 / (self.control_hz * substeps)
         self.data = mujoco.MjData(self.model)
         self.welds = Welds(self.model, self.data)
         self._eq_data0 = self.welds.state()
@@ -246,6 +248,10 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         a = self._check_action(action)
         self._apply_action(a)
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        # mj_step leaves poses from before its last substep: refresh them (and
+        # the cameras) so an observation describes the state it comes with.
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
         self._update_grasps()
         self._after_control_step()
         self.step_count += 1
@@ -286,6 +292,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
             "stages_reached": list(self.stages_reached),
             "perturb": copy.deepcopy(self._perturb),
             "result": self._result,
+            "np_random": copy.deepcopy(self.np_random.bit_generator.state),
         }
 
     def set_state(self, snapshot: dict[str, Any]) -> dict[str, Any]:
@@ -302,6 +309,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.stages_reached = list(snapshot["stages_reached"])
         self._perturb = copy.deepcopy(snapshot["perturb"])
         self._result = snapshot["result"]
+        self.np_random.bit_generator.state = copy.deepcopy(snapshot["np_random"])
         return self._observation()
 
     @property
@@ -472,6 +480,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         proprio[:, :3] = self.data.xpos[ids.palms]
         proprio[:, 3:7] = self.data.xquat[ids.palms]
         proprio[:, 7] = self.data.qpos[ids.fingers].sum(axis=1)
+        np.clip(proprio[:, 7], PROPRIO_LOW[7], PROPRIO_HIGH[7], out=proprio[:, 7])
         proprio[:, 8] = [self.holding(side) is not None for side in ARM_NAMES]
         if np.abs(proprio[:, :3]).max() > POSITION_BOUND:  # only a blown-up simulation
             np.clip(proprio, PROPRIO_LOW, PROPRIO_HIGH, out=proprio)

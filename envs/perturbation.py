@@ -110,8 +110,8 @@ class PerturbationRunner:
     def due(self, step: int, stages_reached: Sequence[str], uniform: Callable[[], float]) -> list[
         PerturbationSchedule
     ]:
-        for name in stages_reached:
-            self._stage_step.setdefault(name, step)
+        for name in stages_reached:  # reached as the previous step ended
+            self._stage_step.setdefault(name, step - 1)
         due = []
         for i, s in enumerate(self.schedules):
             if s.once and i in self._fired:

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from envs.base import MAX_SPEED, LtbenchEnv
+from envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv
 from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import PrefixRubric, RubricResult
 from envs.scene import TABLE_Z, TIP_BELOW_PALM, add_grippers, build_arena, compile_model
@@ -250,6 +250,11 @@ class RelayEnv(LtbenchEnv):
         if dist > step + ARRIVAL_TOLERANCE:  # else land exactly on the goal
             delta *= step / dist
         action[8:11] = delta / (MAX_SPEED / self.control_hz)
+        # Turn a tilted gripper back upright (a pushed or random start).
+        q = self.data.mocap_quat[self.model.body("right_mocap").mocapid[0]]
+        upright = np.empty(3)
+        mujoco.mju_quat2Vel(upright, np.array([q[0], -q[1], -q[2], -q[3]]), 1.0)
+        action[11:14] = np.clip(upright / (MAX_ANG_SPEED / self.control_hz), -1.0, 1.0)
         return action
 
 

@@ -58,14 +58,15 @@ def build_gripper(side: str) -> mjcf.RootElement:
     palm.add("site", name="grasp", pos=(0, 0, -PALM_HALF[2] - 0.03), size=(0.004,))
     palm.add("site", name="tip", pos=(0, 0, -TIP_BELOW_PALM), size=(0.004,))
     palm.add(
-        "camera", name="wrist", pos=(0, 0.03, -PALM_HALF[2] - 0.005),
+        # Off the fingers' seam: a ray along it would hit or miss on rounding noise.
+        "camera", name="wrist", pos=(0.01, 0.03, -PALM_HALF[2] - 0.005),
         xyaxes=(1, 0, 0, 0, 1, 0), fovy=75,
     )
     for name, sign in (("finger_a", -1.0), ("finger_b", 1.0)):
         finger = palm.add("body", name=name, pos=(0, 0, -PALM_HALF[2]), gravcomp=1)
         joint = finger.add(
             "joint", name=name, type="slide", axis=(sign, 0, 0),
-            range=(0, MAX_OPENING / 2), damping=2.0, armature=0.01,
+            range=(0, MAX_OPENING / 2), damping=2.0, armature=0.01, solreflimit=(0.004, 1),
         )
         finger.add(
             "geom", name=name, type="box", size=FINGER_HALF, mass=0.05,
@@ -75,6 +76,7 @@ def build_gripper(side: str) -> mjcf.RootElement:
             "position", name=name, joint=joint, kp=300, ctrlrange=(0, MAX_OPENING / 2),
             forcerange=(-40, 40),
         )
+    model.contact.add("exclude", body1="finger_a", body2="finger_b")
     return model
 
 

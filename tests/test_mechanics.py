@@ -312,7 +312,7 @@ def test_free_drill_on_the_screw_does_not_turn_it(env: MechanicsEnv) -> None:
     mujoco.mj_forward(env.model, env.data)
     assert not env.drill.engaged(env, env.screw)
     run(env, action(grip=0.0, trigger=1.0), 10)
-    assert env.screw_tightness() == 0.0
+    assert env.screw_tightness() < 1e-6  # the drill's weight may nudge the hinge, not turn it
 
 
 def test_drill_tilted_off_the_screw_axis_does_not_turn(drill_on_screw: MechanicsEnv) -> None:
