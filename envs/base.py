@@ -73,6 +73,7 @@ GRASP_RADIUS = 0.025
 """A part is grasped when its centre is this close to the grasp site as the fingers close."""
 WORKSPACE_LOW = np.array([-TABLE_HALF[0], -TABLE_HALF[1] - 0.05, TABLE_Z + TIP_BELOW_PALM - 0.004])
 WORKSPACE_HIGH = np.array([TABLE_HALF[0], TABLE_HALF[1], TABLE_Z + 0.55])
+_WORK_LOW, _WORK_HIGH = WORKSPACE_LOW.tolist(), WORKSPACE_HIGH.tolist()
 CAMERA_NAMES = {"top": "top", "bottom": "bottom", "left_wrist": "left/wrist",
                 "right_wrist": "right/wrist"}
 INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " ,.;:'-()"
@@ -345,6 +346,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def holding(self, side: str) -> str | None:
         """The part a gripper holds, or ``None``."""
+        if not self.graspable:
+            return None
         for part in self.graspable:
             if self.welds.is_active(grasp_weld(side, part)):
                 return part
@@ -365,12 +368,15 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return np.minimum(np.maximum(a, -1.0), 1.0)
 
     def _apply_action(self, a: np.ndarray) -> None:
-        arms = a.reshape(len(ARM_NAMES), 8)
         ids, data = self._ids, self.data
-        moved = data.mocap_pos[ids.mocaps] + arms[:, :3] * (MAX_SPEED / self.control_hz)
-        data.mocap_pos[ids.mocaps] = np.minimum(np.maximum(moved, WORKSPACE_LOW), WORKSPACE_HIGH)
+        flat = a.tolist()
+        dpos = MAX_SPEED / self.control_hz
         for k, side in enumerate(ARM_NAMES):
-            arm = arms[k].tolist()
+            arm = flat[8 * k: 8 * k + 8]
+            pos = data.mocap_pos[ids.mocap[side]]
+            for axis in range(3):
+                moved = pos[axis] + arm[axis] * dpos
+                pos[axis] = min(max(moved, _WORK_LOW[axis]), _WORK_HIGH[axis])
             if arm[3] or arm[4] or arm[5]:
                 m = ids.mocap[side]
                 rpy = np.array(arm[3:6]) * (MAX_ANG_SPEED / self.control_hz)
@@ -384,6 +390,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def _update_grasps(self) -> None:
         """Grasp on closing (part centre near the grasp site), release on opening."""
+        if not self.graspable:
+            return
         for side in ARM_NAMES:
             held = self.holding(side)
             cmd = self.commands[side]
@@ -475,27 +483,25 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return spaces.Dict(d)
 
     def _observation(self) -> dict[str, Any]:
-        ids = self._ids
-        proprio = np.empty((len(ARM_NAMES), PROPRIO_DIM))
-        proprio[:, :3] = self.data.xpos[ids.palms]
-        proprio[:, 3:7] = self.data.xquat[ids.palms]
-        proprio[:, 7] = self.data.qpos[ids.fingers].sum(axis=1)
-        np.clip(proprio[:, 7], PROPRIO_LOW[7], PROPRIO_HIGH[7], out=proprio[:, 7])
-        proprio[:, 8] = [self.holding(side) is not None for side in ARM_NAMES]
-        if np.abs(proprio[:, :3]).max() > POSITION_BOUND:  # only a blown-up simulation
-            np.clip(proprio, PROPRIO_LOW, PROPRIO_HIGH, out=proprio)
+        # Palm positions stay inside the mocap workspace, so only the opening
+        # (soft finger limits) needs clipping to the space's bounds.
+        ids, data = self._ids, self.data
+        opening = data.qpos[ids.fingers].sum(axis=1).clip(PROPRIO_LOW[7], PROPRIO_HIGH[7])
+        holding = [float(self.holding(side) is not None) for side in ARM_NAMES]
+        proprio = np.column_stack(
+            (data.xpos[ids.palms], data.xquat[ids.palms], opening, holding)
+        )
         obs: dict[str, Any] = {
             "proprio": proprio,
             "instruction": self.instruction,
             "phase": int(self._phase()),
         }
         if "objects" in self._obs_keys:
-            seen = self.visibility.visible(self.data, self.data.xpos[self.visibility.bodies])
-            objects = np.zeros((len(self.object_names), OBJECT_DIM))
-            objects[seen, :7] = self._object_poses()[seen]
-            objects[seen, 7] = 1.0
-            np.clip(objects[:, :3], -POSITION_BOUND, POSITION_BOUND, out=objects[:, :3])
-            obs["objects"] = objects
+            seen = self.visibility.visible(data, data.xpos[self.visibility.bodies])
+            poses = self._object_poses()
+            np.clip(poses[:, :3], -POSITION_BOUND, POSITION_BOUND, out=poses[:, :3])
+            rows = np.column_stack((poses, np.ones(len(poses))))
+            obs["objects"] = np.where(seen[:, None], rows, 0.0)
         if self.obs_mode == "privileged":
             obs["hidden"] = np.asarray(self._hidden(), dtype=np.float64).copy()
             obs["stage"] = int(self.result.stage)

@@ -150,6 +150,11 @@ class RelayEnv(LtbenchEnv):
     """Rubric results by (events done, broken rule): the rubric is a pure
     function of the two, so it is computed once per distinct value."""
 
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        super().__init__(render_mode, **kwargs)
+        self._press_qpos = {name: int(self.model.joint(f"{name}_press").qposadr[0])
+                            for name in self.object_names}
+
     # ------------------------------------------------------------------ build
     def _build_model(self) -> tuple[mujoco.MjModel, dict[str, Any]]:
         root = build_arena("relay", self.timestep)
@@ -163,7 +168,7 @@ class RelayEnv(LtbenchEnv):
     # ------------------------------------------------------------- accessors
     def press_depth(self, name: str) -> float:
         """How far a pad (or the button) is pushed down, in metres."""
-        return float(-self.data.joint(f"{name}_press").qpos[0])
+        return -float(self.data.qpos[self._press_qpos[name]])
 
     def target_xy(self, name: str) -> np.ndarray:
         return self.task_state.layout[name].copy()
