@@ -172,6 +172,10 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._obs_keys = frozenset(self.observation_space.spaces)
 
         self.commands = {side: ArmCommand() for side in ARM_NAMES}
+        self._hold_reach = dict.fromkeys(ARM_NAMES, 0.0)
+        """Per arm, how far a held part reaches below the fingertips: the
+        arm's lowest target rises by as much, so a held part (a drill) is not
+        pushed through the table."""
         self.step_count = 0
         self.stages_reached: list[str] = []
         self.prefix_trajectory: dict[str, list[Any]] = {"observations": [], "actions": []}
@@ -189,6 +193,10 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
     def _after_control_step(self) -> None:
         """Task logic after physics: events, attachments, rules."""
         raise NotImplementedError
+
+    def _after_reset(self) -> None:
+        """Task logic once the episode's layout is simulated (``mj_forward``
+        has run): e.g. snap parts that start installed."""
 
     def _rubric(self) -> RubricResult:
         raise NotImplementedError
@@ -225,10 +233,12 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.welds.restore(self._eq_data0)
         self.model.body_pos[:] = self._body_pos0
         self.commands = {side: ArmCommand() for side in ARM_NAMES}
+        self._hold_reach = dict.fromkeys(ARM_NAMES, 0.0)
         self.step_count = 0
         self.stages_reached = []
         self._initialize_episode(options)
         mujoco.mj_forward(self.model, self.data)
+        self._after_reset()
         schedules = options.get("perturbations")
         self._perturb = PerturbationRunner(
             resolve_schedules(schedules, self.hooks) if schedules is not None
@@ -289,6 +299,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
             "body_pos": self.model.body_pos.copy(),
             "task": copy.deepcopy(self.task_state),
             "commands": copy.deepcopy(self.commands),
+            "hold_reach": dict(self._hold_reach),
             "step_count": self.step_count,
             "stages_reached": list(self.stages_reached),
             "perturb": copy.deepcopy(self._perturb),
@@ -306,6 +317,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         mujoco.mj_forward(self.model, self.data)
         self.task_state = copy.deepcopy(snapshot["task"])
         self.commands = copy.deepcopy(snapshot["commands"])
+        self._hold_reach = dict(snapshot["hold_reach"])
         self.step_count = snapshot["step_count"]
         self.stages_reached = list(snapshot["stages_reached"])
         self._perturb = copy.deepcopy(snapshot["perturb"])
@@ -375,8 +387,9 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
             arm = flat[8 * k: 8 * k + 8]
             pos = data.mocap_pos[ids.mocap[side]]
             for axis in range(3):
+                low = _WORK_LOW[axis] + (self._hold_reach[side] if axis == 2 else 0.0)
                 moved = pos[axis] + arm[axis] * dpos
-                pos[axis] = min(max(moved, _WORK_LOW[axis]), _WORK_HIGH[axis])
+                pos[axis] = min(max(moved, low), _WORK_HIGH[axis])
             if arm[3] or arm[4] or arm[5]:
                 m = ids.mocap[side]
                 rpy = np.array(arm[3:6]) * (MAX_ANG_SPEED / self.control_hz)
@@ -389,7 +402,12 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
                 data.ctrl[act] = target
 
     def _update_grasps(self) -> None:
-        """Grasp on closing (part centre near the grasp site), release on opening."""
+        """Grasp on closing, release on opening.
+
+        A part is grasped when the grip command closes (> 0.5), the part's
+        centre is within ``GRASP_RADIUS`` of the grasp site and both fingers
+        touch it: the fingers are closed around the part.
+        """
         if not self.graspable:
             return
         for side in ARM_NAMES:
@@ -398,16 +416,43 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
             if held is not None:
                 if cmd.grip < 0:
                     self.welds.deactivate(grasp_weld(side, held))
+                    self._hold_reach[side] = 0.0
                 continue
-            if cmd.grip <= 0.5 or self.opening(side) > 0.9 * MAX_OPENING:
+            if cmd.grip <= 0.5:
                 continue
             site = self.data.site_xpos[self._ids.grasp_site[side]]
             for part in self.graspable:
-                if self._grasp_allowed(side, part) and np.linalg.norm(
-                    self.data.xpos[self._ids.part[part]] - site
-                ) <= GRASP_RADIUS * self.tolerance_scale:
+                near = np.linalg.norm(self.data.xpos[self._ids.part[part]] - site)
+                if (near <= GRASP_RADIUS * self.tolerance_scale
+                        and self._grasp_allowed(side, part)
+                        and self._fingers_touch(side, part)):
                     self.welds.activate(grasp_weld(side, part))
+                    self._hold_reach[side] = self._reach_below_tips(side, part)
                     break
+
+    def _fingers_touch(self, side: str, part: str) -> bool:
+        """Whether both of a gripper's fingers are in contact with a part's body."""
+        fingers = self._ids.finger_bodies[side]
+        part_body = self._ids.part[part]
+        touching = set()
+        m, d = self.model, self.data
+        for c in d.contact[: d.ncon]:
+            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+            if b1 == part_body and b2 in fingers:
+                touching.add(b2)
+            elif b2 == part_body and b1 in fingers:
+                touching.add(b1)
+        return len(touching) == 2
+
+    def _reach_below_tips(self, side: str, part: str) -> float:
+        """How far a grasped part reaches below the fingertips (bounding spheres)."""
+        tips_z = self.data.xpos[self._ids.palm[side]][2] - TIP_BELOW_PALM
+        body = self._ids.part[part]
+        geoms = np.flatnonzero(self.model.geom_bodyid == body)
+        if geoms.size == 0:
+            return 0.0
+        lowest = float(np.min(self.data.geom_xpos[geoms, 2] - self.model.geom_rbound[geoms]))
+        return max(0.0, tips_z - lowest)
 
     def _grasp_allowed(self, side: str, part: str) -> bool:
         """Whether ``part`` may be grasped now (tasks forbid grasping installed parts)."""
@@ -551,3 +596,6 @@ class _Ids:
         self.fingers = np.array([self.finger_qpos[s] for s in sides])
         self.finger_acts = np.array([self.finger_act[s] for s in sides])
         self.part = {name: model.body(name).id for name in graspable}
+        self.finger_bodies = {
+            s: {int(model.joint(j).bodyid[0]) for j in g.finger_joints} for s, g in grippers.items()
+        }
