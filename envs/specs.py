@@ -20,4 +20,31 @@ RELAY = TaskSpec(
     "look the same before and after a tap.",
 )
 
+PUP_GO_CAR = TaskSpec(
+    id="ltbench/PupGoCar-v0",
+    entry_point="envs.pup_go_car:PupGoCarEnv",
+    modes=("language",),
+    hooks=("remove_roof", "remove_tire"),
+    n_configs=1,
+    split_sizes={"train": 1, "test": 1},
+    episode_seconds=180.0,
+    default_control_hz=30,
+    description="Assemble the roof and first wheel of a model car: 14 rubric milestones.",
+)
+
+CIRCUIT = TaskSpec(
+    id="ltbench/Circuit-v0",
+    entry_point="envs.circuit:CircuitEnv",
+    modes=("language", "one_shot"),
+    hooks=("remove_component",),
+    n_configs=80,
+    split_sizes={"train": 20, "test": 60},
+    episode_seconds=90.0,
+    default_control_hz=30,
+    description="Assemble 2 or 3 circuit components in a given order; one-shot mode shows "
+    "the target only in a demonstration.",
+)
+
 ALL = [RELAY]
+"""The registered tasks. A task joins this list once its expert, rubric and
+aliasing checks pass (``ltbench verify`` / ``audit`` / ``probe-stage``)."""
