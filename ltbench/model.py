@@ -131,7 +131,7 @@ class ObservationEncoder(nn.Module):
         proprio = self.proprio(obs["proprio"].flatten(1).float())  # (N, D)
         phase = self.phase(obs["phase"].long())[:, None]  # (N, 1, D)
         tokens = [proprio[:, None], self.instruction(obs["instruction"])[:, None]]
-        if "objects" in obs:
+        if self.cfg.n_objects:
             tokens.append(self.object(obs["objects"].float()) + self.object_id)  # (N, n, D)
         for cam, cnn in self.cnns.items():
             tokens.append(cnn(obs[f"rgb_{cam}"])[:, None])
@@ -225,8 +225,7 @@ class PolicyModel(nn.Module):
     # ---- temporal state
     def initial_state(self, batch: int) -> list[Any]:
         device = self.action_pos.device
-        return [b.temporal.initial_state(batch, device) if b.temporal is not None else None
-                for b in self.blocks]
+        return [_initial(block, batch, device) for block in self.blocks]
 
     @property
     def has_temporal(self) -> bool:
@@ -291,7 +290,7 @@ class PolicyModel(nn.Module):
     @torch.inference_mode()
     def sample(self, obs: dict[str, Tensor], states: list[Any], episode_start: Tensor,
                generator: torch.Generator | None = None, commit: str = "clean",
-               ) -> tuple[Tensor, list[Any]]:
+               noise: Tensor | None = None) -> tuple[Tensor, list[Any]]:
         """The last timestep of obs (B, T, ...) -> chunk (B, H, 16), new state.
 
         T is 1, or 2 for the history model (the earlier frame, then the
@@ -299,15 +298,16 @@ class PolicyModel(nn.Module):
         keeping its update;
         the state carried forward comes from one more pass over the final
         chunk at tau = 0.999 (``commit="clean"``) or from the last denoising
-        pass (``commit="last"``).
+        pass (``commit="last"``). ``noise`` (B, H, 16) is the starting point
+        (else drawn from ``generator``), so each environment can bring its own.
         """
         b, t = obs["proprio"].shape[:2]
         vl, q = self.encode(obs, episode_start)
         vl = vl.reshape(b, t, *vl.shape[1:])[:, -1]
         q = q.reshape(b, t, -1)[:, -1]
         episode_start = episode_start[:, -1:]
-        x = torch.randn(b, self.cfg.chunk, ACTION_DIM, generator=generator,
-                        device=q.device)
+        x = noise.to(q.device) if noise is not None else torch.randn(
+            b, self.cfg.chunk, ACTION_DIM, generator=generator, device=q.device)
         k = self.cfg.denoise_steps
         new = states
         for i in range(k):
@@ -318,6 +318,11 @@ class PolicyModel(nn.Module):
             tau = torch.full((b,), TAU_SCALE, device=q.device)
             _, new = self.velocity(vl, q, x, tau, (b, 1), states, episode_start)
         return x, new
+
+
+def _initial(block: nn.Module, batch: int, device: torch.device) -> Any:
+    temporal: Any = getattr(block, "temporal", None)
+    return None if temporal is None else temporal.initial_state(batch, device)
 
 
 def sample_tau(shape: tuple[int, ...], generator: torch.Generator | None,

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import ltbench
+from ltbench.learned import LearnedPolicy
 from ltbench.policy import Policy, batch_obs, make_policy
 from ltbench.registry import policy_entry_points
 from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
@@ -67,8 +68,15 @@ def _build(case: str, env: Any, seed: int) -> Policy:
     return make_policy(name, env, seed=seed, **kwargs)
 
 
-def _vector_env() -> gym.vector.SyncVectorEnv:
-    return gym.vector.SyncVectorEnv([lambda: ltbench.make(TASK) for _ in range(N_ENVS)])
+OBS_MODE = {"oracle_stage": "privileged"}
+"""Policies that read more than the state observation."""
+
+
+def _vector_env(case: str = "") -> gym.vector.SyncVectorEnv:
+    mode = OBS_MODE.get(case, "state")
+    return gym.vector.SyncVectorEnv(
+        [lambda: ltbench.make(TASK, obs_mode=mode) for _ in range(N_ENVS)]
+    )
 
 
 def _assert_deep_equal(a: Any, b: Any, path: str = "obs") -> None:
@@ -104,7 +112,7 @@ def test_registry_lists_the_builtin_policies() -> None:
 
 
 def test_act_shape_dtype_and_range(case: str) -> None:
-    envs = _vector_env()
+    envs = _vector_env(case)
     try:
         obs, _ = envs.reset(seed=[0, 1, 2])
         policy = _build(case, envs, seed=0)
@@ -123,7 +131,7 @@ def test_act_shape_dtype_and_range(case: str) -> None:
 
 
 def test_act_does_not_mutate_its_input(case: str) -> None:
-    envs = _vector_env()
+    envs = _vector_env(case)
     try:
         obs, _ = envs.reset(seed=[3, 4, 5])
         policy = _build(case, envs, seed=0)
@@ -139,7 +147,7 @@ def test_act_does_not_mutate_its_input(case: str) -> None:
 
 # ------------------------------------------------------------------ reset
 def test_reset_clears_exactly_the_masked_environments(case: str) -> None:
-    envs = _vector_env()
+    envs = _vector_env(case)
     try:
         obs, _ = envs.reset(seed=[0, 1, 2])
         policy, twin = _build(case, envs, seed=5), _build(case, envs, seed=5)
@@ -183,7 +191,7 @@ def test_counter_policy_reset_semantics() -> None:
 
 @pytest.mark.parametrize("name", sorted(POLICIES))
 def test_reset_rejects_a_bad_mask_or_seeds(name: str) -> None:
-    envs = _vector_env()
+    envs = _vector_env(name)
     try:
         policy = _build(name, envs, seed=0)
         with pytest.raises(ValueError, match=r"mask must have shape \(3,\), got \(2,\)"):
@@ -198,7 +206,7 @@ def test_reset_rejects_a_bad_mask_or_seeds(name: str) -> None:
 def _drive_vector(case: str, seeds: list[int], policy_seeds: list[int]) -> list[list[Any]]:
     """One policy instance drives the vector env with autoreset (gymnasium's
     default, next-step mode); per environment, one record per step."""
-    envs = _vector_env()
+    envs = _vector_env(case)
     records: list[list[Any]] = [[] for _ in range(N_ENVS)]
     try:
         obs, _ = envs.reset(seed=seeds)
@@ -227,7 +235,7 @@ def _drive_vector(case: str, seeds: list[int], policy_seeds: list[int]) -> list[
 def _drive_alone(case: str, seed: int, policy_seed: int) -> list[Any]:
     """The same, for one environment on its own (reset by hand where the
     vector env autoresets: on the step after an episode ends)."""
-    env = ltbench.make(TASK)
+    env = ltbench.make(TASK, obs_mode=OBS_MODE.get(case, "state"))
     out: list[Any] = []
     try:
         obs, _ = env.reset(seed=seed)
@@ -249,6 +257,22 @@ def _drive_alone(case: str, seed: int, policy_seed: int) -> list[Any]:
     return out
 
 
+def _is_batched(case: str) -> bool:
+    """A network policy's rows are compared among themselves: its arithmetic
+    may differ in the last bit between a batch of 3 and a batch of 1."""
+    envs = _vector_env(case)
+    try:
+        return isinstance(_build(case, envs, seed=0), LearnedPolicy)
+    finally:
+        envs.close()
+
+
+BATCHED = sorted(c for c in POLICIES if _is_batched(c))
+"""Policies that run one network forward for all environments."""
+SINGLE = sorted(set(POLICIES) - set(BATCHED))
+
+
+@pytest.mark.parametrize("case", SINGLE)
 def test_one_instance_drives_a_vector_env_without_mixing(case: str) -> None:
     seeds, policy_seeds = [0, 1, 2], [10, 11, 12]
     vector = _drive_vector(case, seeds, policy_seeds)
@@ -264,3 +288,28 @@ def test_one_instance_drives_a_vector_env_without_mixing(case: str) -> None:
             assert v[2:] == a[2:], (i, t)
             episodes_ended += v[3] or v[4]
         assert episodes_ended >= 1, "the drive should cross an autoreset"
+
+
+@pytest.mark.parametrize("case", BATCHED)
+def test_a_batched_policy_keeps_environments_apart(case: str) -> None:
+    """Changing one environment's observations, over many steps, leaves the
+    other environments' actions bit for bit the same (same batch size, so the
+    arithmetic is the same): no state, noise or computation crosses rows."""
+    envs = _vector_env(case)
+    try:
+        obs, _ = envs.reset(seed=[0, 1, 2])
+        policy, twin = _build(case, envs, seed=9), _build(case, envs, seed=9)
+        policy.reset(seeds=[1, 2, 3])
+        twin.reset(seeds=[1, 2, 3])
+        rng = np.random.default_rng(0)
+        for step in range(40):
+            other = copy.deepcopy(obs)
+            other["proprio"][1] += rng.normal(0, 0.05, other["proprio"][1].shape)
+            a, b = policy.act(obs), twin.act(other)
+            np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]], err_msg=f"step {step}")
+            assert not np.array_equal(a[1], b[1])
+            obs, _, term, trunc, _ = envs.step(a)
+            policy.reset(term | trunc)
+            twin.reset(term | trunc)
+    finally:
+        envs.close()

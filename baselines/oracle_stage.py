@@ -1,0 +1,24 @@
+"""Oracle stage: the single-step model fed the privileged stage index.
+
+The upper bound that memory could reach: it knows what a memoryless policy
+cannot. It needs ``obs_mode="privileged"`` (it reads ``stage``, never
+``hidden``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ltbench.errors import ConfigError
+from ltbench.learned import LearnedPolicy, build_policy
+
+
+def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
+         num_envs: int | None = None, **_: Any) -> LearnedPolicy:
+    if env is not None:
+        space = getattr(env, "single_observation_space", None) or env.observation_space
+        if "stage" not in space.spaces:
+            raise ConfigError("oracle_stage reads the stage index: use --obs-mode privileged")
+    return build_policy("oracle_stage", env, seed=seed, checkpoint=checkpoint,
+                        num_envs=num_envs, config={"n_stages": -1})
