@@ -14,7 +14,7 @@ score rises above it.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from ltbench.errors import ConfigError, UnknownNameError
@@ -142,6 +142,3 @@ class PerturbationRunner:
         """A stage was undone: its schedule clock starts again when it is re-reached."""
         self._stage_step.pop(stage, None)
 
-
-__all__ = ["FiredRecord", "Hook", "PerturbationRunner", "PerturbationSchedule", "replace",
-           "resolve_schedules"]
