@@ -16,6 +16,7 @@ DEFAULT_GAP = 4
 
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
-         num_envs: int | None = None, gap: int = DEFAULT_GAP, **_: Any) -> LearnedPolicy:
+         num_envs: int | None = None,
+         model: dict[str, Any] | None = None, gap: int = DEFAULT_GAP, **_: Any) -> LearnedPolicy:
     return build_policy("history", env, seed=seed, checkpoint=checkpoint, num_envs=num_envs,
-                        config={"history_gap": gap}, context_length=gap + 1)
+                        config={**(model or {}), "history_gap": gap}, context_length=gap + 1)

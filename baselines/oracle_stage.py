@@ -15,10 +15,11 @@ from ltbench.learned import LearnedPolicy, build_policy
 
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
-         num_envs: int | None = None, **_: Any) -> LearnedPolicy:
+         num_envs: int | None = None,
+         model: dict[str, Any] | None = None, **_: Any) -> LearnedPolicy:
     if env is not None:
         space = getattr(env, "single_observation_space", None) or env.observation_space
         if "stage" not in space.spaces:
             raise ConfigError("oracle_stage reads the stage index: use --obs-mode privileged")
     return build_policy("oracle_stage", env, seed=seed, checkpoint=checkpoint,
-                        num_envs=num_envs, config={"n_stages": -1})
+                        num_envs=num_envs, config={**(model or {}), "n_stages": -1})

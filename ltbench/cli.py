@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from ltbench.data import EVAL_SEED_START, register_collect, register_merge
 from ltbench.errors import LtbenchError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -191,6 +192,35 @@ def cmd_soak(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from ltbench.experiment import train_policy
+
+    out, losses = train_policy(
+        args.policy, args.task, context_length=args.context_length, preset_name=args.preset,
+        obs_mode=args.obs_mode, data=args.data, init=args.init, seed=args.seed, out=args.out,
+        steps=args.steps, workers=args.workers, progress=not args.json,
+    )
+    head, tail = losses[: max(1, len(losses) // 10)], losses[-max(1, len(losses) // 10):]
+    doc = {"checkpoint": str(out), "steps": len(losses),
+           "loss_first": sum(head) / len(head), "loss_last": sum(tail) / len(tail)}
+    _emit(args, doc, f"trained {args.policy} for {len(losses)} steps (loss "
+          f"{doc['loss_first']:.4f} -> {doc['loss_last']:.4f}); checkpoint: {out}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ltbench.learned import load_checkpoint
+
+    _, spec = load_checkpoint(args.checkpoint)
+    args.policy, args.perturb = spec.name, args.perturb
+    args.obs_mode = args.obs_mode or spec.obs_mode
+    args.control_hz = args.control_hz or spec.control_hz
+    results = _run_and_report(args, spec.name, args.episodes, {"checkpoint": args.checkpoint})
+    print(_summary(results, f"{spec.name} ({args.checkpoint}) on {args.task}"),
+          file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from ltbench import bench
     from ltbench.registry import task_id, task_specs
@@ -232,6 +262,7 @@ def build_parser() -> ArgumentParser:
 
     p = sub.add_parser("rollout", help="run a policy on a task")
     _common(p)
+    p.set_defaults(seed=EVAL_SEED_START)
     p.add_argument("--policy", required=True)
     p.add_argument("--episodes", type=_positive, default=1)
     p.add_argument("--perturb", default=None, metavar="HOOK")
@@ -268,6 +299,34 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--steps", type=_positive, default=10_000)
     p.set_defaults(func=cmd_soak)
 
+    p = sub.add_parser("train", help="train a learned policy on expert demonstrations")
+    p.add_argument("--policy", required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--context-length", type=_positive, default=1)
+    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
+    p.add_argument("--obs-mode", default="state")
+    p.add_argument("--data", default=None, metavar="DIR", help="a dataset from ltbench collect")
+    p.add_argument("--init", default=None, metavar="DIR", help="start from a checkpoint")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=_positive, default=None, help="override the preset's steps")
+    p.add_argument("--workers", type=_positive, default=1, help="collection workers")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint on evaluation seeds")
+    p.add_argument("--checkpoint", required=True, metavar="DIR")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=_positive, default=20)
+    p.add_argument("--seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")
+    p.add_argument("--mode", default="language")
+    p.add_argument("--obs-mode", default=None, help="default: the checkpoint's")
+    p.add_argument("--control-hz", type=float, default=None, help="default: the checkpoint's")
+    p.add_argument("--perturb", default=None, metavar="HOOK")
+    p.add_argument("--csv", default=None, metavar="PATH")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
     p = sub.add_parser("bench", help="performance figures, each a ratio measured in one run")
     p.add_argument("what", nargs="?", default="env", choices=["env"])
     p.add_argument("--task", default=None, help="one task (default: all)")
@@ -276,6 +335,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--repeats", type=_positive, default=7)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
+
+    register_collect(sub)
+    register_merge(sub)
 
     from ltbench.registry import command_entry_points, load_attr
 

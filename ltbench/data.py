@@ -36,12 +36,17 @@ content hash, and :func:`ltbench.results.provenance` (ltbench version, code
 revision, mujoco version, renderer).
 
 Seeds: episode ``i`` of a collection with seed ``S`` uses seed ``S + i`` for
-the environment and the policy alike, and its configuration is the split's
-``i``-th modulo their number. Collection seeds lie in
+the environment and the policy alike. Collection seeds lie in
 ``[COLLECTION_SEED_START, COLLECTION_SEED_STOP)`` = ``[0, 1_000_000)``;
 evaluation seeds start at ``EVAL_SEED_START`` = 1_000_000, so a policy is
-never scored on a layout it was trained on. Configurations are numbered
-split by split in the order of the task's ``split_sizes`` (train first).
+never scored on a layout it was trained on.
+
+Configurations (tasks with more than one): when the env has
+``split_configs(split) -> ids``, episode ``i`` takes the ``i``-th id modulo
+their number (every configuration of the split equally often); otherwise
+the reset options carry ``{"split": split}`` and the task draws one from its
+seeded stream. Either way the episode records the configuration the env
+reports (``env.unwrapped.config``; 0 for a task without one).
 
 Crash safety: workers write each finished episode atomically (a temporary
 file, then ``os.replace``) under ``OUT/.ltbench-partial/<dataset>/``, beside
@@ -117,21 +122,16 @@ def check_eval_seeds(seed: int, episodes: int = 1) -> None:
         )
 
 
-def split_configs(spec: TaskSpec, split: str) -> list[int]:
-    """The configuration ids of a split: numbered split by split, train first.
-
-    A task with one configuration uses configuration 0 in every split.
-    """
+def check_split(spec: TaskSpec, split: str) -> None:
+    """Raise unless ``split`` is one of the task's splits."""
     if split not in spec.split_sizes:
         raise UnknownNameError("split", split, spec.split_sizes, where=spec.id)
-    if spec.n_configs == 1:
-        return [0]
-    start = 0
-    for name, size in spec.split_sizes.items():
-        if name == split:
-            return list(range(start, start + size))
-        start += size
-    raise AssertionError("unreachable")
+
+
+def _split_configs(env: Any, split: str) -> tuple[int, ...] | None:
+    """The configuration ids of a split, if the task says (``split_configs(split)``)."""
+    hook = getattr(env.unwrapped, "split_configs", None)
+    return None if hook is None else tuple(int(c) for c in hook(split))
 
 
 # ------------------------------------------------------- intervention rule
@@ -242,7 +242,7 @@ class CollectConfig:
         if self.noise < 0:
             raise ConfigError(f"noise must be >= 0, got {self.noise}")
         check_collection_seeds(self.seed, self.episodes)
-        split_configs(spec, self.split)
+        check_split(spec, self.split)
         if self.perturb is not None and self.perturb not in spec.hooks:
             raise UnknownNameError("perturbation hook", self.perturb, spec.hooks, where=spec.id)
         if (self.kind == "dagger") != (self.policy is not None):
@@ -346,6 +346,7 @@ class _Worker:
         self.settings, self.staging = s, Path(job.staging)
         self.env = ltbench.make(s["task"], mode=s["mode"], obs_mode=s["obs_mode"],
                                 control_hz=s["control_hz"])
+        self.configs = _split_configs(self.env, s["split"])
         self.policy: Any = None
         if s["kind"] == "expert":
             from ltbench.policy import make_policy
@@ -367,15 +368,17 @@ class _Worker:
     def run(self, index: int) -> dict[str, Any]:
         s = self.settings
         seed = s["seed"] + index
-        configs = split_configs(_spec(s["task"]), s["split"])
-        config = configs[index % len(configs)]
         options: dict[str, Any] = {}
         if _spec(s["task"]).n_configs > 1:
-            options["config"] = config
+            if self.configs:
+                options["config"] = self.configs[index % len(self.configs)]
+            else:
+                options["split"] = s["split"]
         if s["perturb"] is not None:
             options["perturbations"] = [s["perturb"]]
         rec = _Recorder(s["kind"] == "dagger")
         obs, info = self.env.reset(seed=seed, options=options or None)
+        config = int(getattr(self.env.unwrapped, "config", 0) or 0)
         if s["kind"] == "video":
             summary = self._video(rec, obs, info)
         else:
@@ -710,6 +713,8 @@ def collect(config: CollectConfig, *, progress: bool = False,
 
     Resumes a killed collection with the same settings, starts clean
     otherwise, and reports which through ``log`` and the report's ``status``.
+    With ``workers > 1`` the episodes run in a ``spawn`` process pool, so a
+    script that calls this needs the ``if __name__ == "__main__":`` guard.
     """
     say = log or (lambda _: None)
     out = Path(config.out)
@@ -778,7 +783,7 @@ def _prepare_staging(staging: Path, settings: dict[str, Any], episodes: int,
         say(f"starting clean: discarded a partial collection with {why} in {staging}")
         shutil.rmtree(staging)
     else:
-        say(f"starting clean: {episodes} episodes")
+        say(f"starting clean: collecting {episodes} episode(s) in {staging}")
     (staging / "episodes").mkdir(parents=True)
     tmp = staging / ".manifest.json.tmp"
     tmp.write_text(json.dumps(settings, sort_keys=True))
@@ -901,7 +906,14 @@ def iterate_raw(path: str | os.PathLike[str]) -> Iterator[tuple[Any, dict[str, A
     dataset = minari.MinariDataset(folder / "data")
     metas = list(dataset.storage.get_episode_metadata(dataset.episode_indices))
     for episode, meta in zip(dataset.iterate_episodes(), metas, strict=True):
-        yield episode, {k: (v.item() if isinstance(v, np.generic) else v) for k, v in meta.items()}
+        yield episode, _plain(meta)
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars (as h5py returns attributes) as Python values, recursively."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def _raw_to_shard(episode: Any, meta: dict[str, Any], source: str) -> tuple[
