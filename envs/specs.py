@@ -45,6 +45,7 @@ CIRCUIT = TaskSpec(
     "the target only in a demonstration.",
 )
 
-ALL = [RELAY]
-"""The registered tasks. A task joins this list once its expert, rubric and
-aliasing checks pass (``ltbench verify`` / ``audit`` / ``probe-stage``)."""
+ALL = [RELAY, PUP_GO_CAR]
+"""The registered tasks: those whose scripted expert passes ``ltbench
+verify``. Each task's docstring and the README say how far its aliasing
+proofs (``audit``, ``probe-stage``) hold."""
