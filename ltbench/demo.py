@@ -37,8 +37,10 @@ def run_demo(out: Path, seeds: int = 3) -> dict[str, Path]:
     return {"results": csv_path, "picture": png}
 
 
-def draw_key_moments(task: str, seed: int, path: Path) -> None:
-    """Render the expert's episode at its start and at each stage change."""
+def draw_key_moments(task: str, seed: int, path: Path, only: set[str] | None = None,
+                     columns: int | None = None) -> None:
+    """Render the expert's episode at its start and at each stage change
+    (or only where the new stage is in ``only``), ``columns`` frames a row."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,15 +56,19 @@ def draw_key_moments(task: str, seed: int, path: Path) -> None:
         if info["stage"] != stage:
             stage = info["stage"]
             t = info["step"] / base.control_hz
-            frames.append((f"t = {t:.1f} s: next {info['stage_name']}", env.render()))
+            if only is None or info["stage_name"] in only:
+                frames.append((f"t = {t:.1f} s: next {info['stage_name']}", env.render()))
         if terminated or truncated:
             break
     env.close()
-    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 2.8))
-    for ax, (title, frame) in zip(np.atleast_1d(axes), frames, strict=True):
+    cols = columns or len(frames)
+    rows = -(-len(frames) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, (title, frame) in zip(axes.flat, frames, strict=False):
         ax.imshow(frame)
         ax.set_title(title, fontsize=9)
-        ax.axis("off")
     fig.suptitle(f"{task}: the scripted expert, seed {seed} (top camera)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
