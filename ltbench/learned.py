@@ -26,7 +26,6 @@ from ltbench.model import ModelConfig, PolicyModel, count_parameters, to_tensors
 from ltbench.policy import Policy
 from ltbench.types import ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
-
 INFERENCE_THREADS = 1
 """Torch intra-op threads while a learned policy acts. One step's batch is
 small, so more threads only add synchronisation: 26 ms per act with one
