@@ -45,7 +45,7 @@ CIRCUIT = TaskSpec(
     "the target only in a demonstration.",
 )
 
-ALL = [RELAY, PUP_GO_CAR]
+ALL = [RELAY, PUP_GO_CAR, CIRCUIT]
 """The registered tasks: those whose scripted expert passes ``ltbench
 verify``. Each task's docstring and the README say how far its aliasing
 proofs (``audit``, ``probe-stage``) hold."""

@@ -75,13 +75,17 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
     from ltbench.runner import episode_json, episode_row, run_episodes
 
     task = task_id(args.task)
+    configs = _chosen_configs(args, task, episodes)
+    if configs is not None:
+        episodes = len(configs)
     results = []
     bar = _progress(episodes, f"{policy} on {task}", enabled=not args.json and episodes > 1)
     for r in run_episodes(
         task, policy, seed=args.seed, episodes=episodes, mode=args.mode, obs_mode=args.obs_mode,
         perturb=args.perturb, video=getattr(args, "video", None),
         env_kwargs={"control_hz": args.control_hz} if args.control_hz else None,
-        policy_kwargs=policy_kwargs,
+        policy_kwargs=policy_kwargs, configs=configs,
+        split=args.split if configs is None else None,
     ):
         results.append(r)
         if args.json:
@@ -97,6 +101,35 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
         bar.update(1)
     bar.close()
     return results
+
+
+def _config_ids(task: str, split: str | None) -> tuple[int, ...]:
+    """A task's configuration ids (of ``split``), from its env class's
+    ``config_ids`` (a single-configuration task has only 0)."""
+    from ltbench.registry import load_attr, task_spec
+
+    env_cls = load_attr(task_spec(task).entry_point)
+    if hasattr(env_cls, "config_ids"):
+        return tuple(env_cls.config_ids(split))
+    return (0,)
+
+
+def _chosen_configs(args: argparse.Namespace, task: str, episodes: int) -> list[int] | None:
+    """One configuration per episode from ``--config`` / ``--all-configs``, or
+    ``None`` (the env draws them, from ``--split`` when given)."""
+    from ltbench.errors import ConfigError
+    from ltbench.registry import task_spec
+
+    n = task_spec(task).n_configs
+    if args.config is not None:
+        if args.all_configs or args.split:
+            raise ConfigError("--config cannot be combined with --split or --all-configs")
+        if not 0 <= args.config < n:
+            raise ConfigError(f"--config must be in [0, {n - 1}] for {task}, got {args.config}")
+        return [args.config] * episodes
+    if args.all_configs:
+        return list(_config_ids(task, args.split))
+    return None
 
 
 def _summary(results: Sequence[Any], label: str) -> str:
@@ -131,10 +164,17 @@ def cmd_audit(args: argparse.Namespace) -> int:
     from ltbench.registry import task_id
 
     task = task_id(args.task)
-    trajectories = aliasing.collect_expert_trajectories(
-        task, range(args.seed, args.seed + args.seeds), control_hz=args.control_hz or 30,
-        mode=args.mode,
-    )
+    seeds = range(args.seed, args.seed + args.seeds)
+    configs: list[int | None] = [args.config]
+    if args.config is None and (args.mode == "one_shot" or args.all_configs or args.split):
+        # the same layout seeds under several configurations, so the audit
+        # pairs episodes that share a layout but differ in their target
+        ids = _config_ids(task, args.split)
+        configs = list(ids if args.all_configs else ids[:: max(1, len(ids) // 4)][:4])
+    trajectories = [
+        t for config in configs for t in aliasing.collect_expert_trajectories(
+            task, seeds, control_hz=args.control_hz or 30, mode=args.mode, config=config)
+    ]
     doc = aliasing.audit(trajectories, with_hidden=args.with_hidden)
     pairs = ", ".join(f"{k}: {v}" for k, v in doc["stage_pairs"].items()) or "none"
     human = (f"{task}: {doc['aliased_decision_points']} aliased decision points over "
@@ -268,6 +308,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--perturb", default=None, metavar="HOOK")
     p.add_argument("--video", default=None, metavar="DIR", help="write one video per episode")
     p.add_argument("--csv", default=None, metavar="PATH", help="append one row per episode")
+    _config_options(p, "one episode")
     p.set_defaults(func=cmd_rollout)
 
     p = sub.add_parser("verify", help="the scripted expert's success and recovery")
@@ -276,12 +317,14 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--perturb", default=None, metavar="HOOK")
     p.add_argument("--noise", type=float, default=0.0, help="expert action noise")
     p.add_argument("--csv", default=None, metavar="PATH")
+    _config_options(p, "one episode")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("audit", help="find the aliased decision points of expert episodes")
     _common(p)
     p.add_argument("--seeds", type=_positive, default=10)
     p.add_argument("--with-hidden", action="store_true", help="add the hidden state (never stage)")
+    _config_options(p, "every seed")
     p.set_defaults(func=cmd_audit)
 
     p = sub.add_parser("probe-stage", help="can one observation tell the aliased stages apart?")
@@ -344,6 +387,14 @@ def build_parser() -> ArgumentParser:
     for path in command_entry_points().values():
         load_attr(path)(sub)
     return parser
+
+
+def _config_options(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--config", type=int, default=None, help="one configuration id")
+    p.add_argument("--split", choices=["train", "test"], default=None,
+                   help="draw configurations from a split")
+    p.add_argument("--all-configs", action="store_true",
+                   help=f"{what} per configuration of --split (all without)")
 
 
 def _positive(text: str) -> int:

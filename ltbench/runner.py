@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ltbench.errors import ConfigError
 from ltbench.policy import batch_obs, make_policy
 from ltbench.types import EpisodeResult
 
@@ -64,8 +65,17 @@ def run_episodes(
     env_kwargs: dict[str, Any] | None = None,
     policy_kwargs: dict[str, Any] | None = None,
     options: dict[str, Any] | None = None,
+    configs: Sequence[int] | None = None,
+    split: str | None = None,
 ) -> Iterator[EpisodeResult]:
-    """Yield one :class:`EpisodeResult` per episode, as each finishes."""
+    """Yield one :class:`EpisodeResult` per episode, as each finishes.
+
+    ``configs`` (one id per episode) or ``split`` (each reset draws from it)
+    choose the configurations of a task with several; ``configs`` must have
+    ``episodes`` entries.
+    """
+    if configs is not None and len(configs) != episodes:
+        raise ConfigError(f"configs has {len(configs)} entries for {episodes} episodes")
     env = make_env(task, mode=mode, obs_mode=obs_mode, render=video is not None,
                    **(env_kwargs or {}))
     if video is not None:
@@ -79,7 +89,12 @@ def run_episodes(
         if perturb is not None:
             reset_options["perturbations"] = [perturb]
         for i in range(episodes):
-            yield _episode(env, pol, task, policy, seed + i, mode, reset_options)
+            episode_options = dict(reset_options)
+            if configs is not None:
+                episode_options["config"] = int(configs[i])
+            elif split is not None:
+                episode_options["split"] = split
+            yield _episode(env, pol, task, policy, seed + i, mode, episode_options)
     finally:
         env.close()
 
@@ -109,7 +124,8 @@ def _episode(env: Any, pol: Any, task: str, policy: str, seed: int, mode: str,
         seed=seed, score=float(info["score"]), success=bool(info["success"]),
         stages=list(info.get("stages", [])), fired=fired,
         recovered=[bool(f["recovered"]) for f in fired], steps=steps, sha256=h.hexdigest(),
-        mode=mode, policy=policy, wall_s=time.perf_counter() - start,
+        mode=mode, split=str(getattr(env.unwrapped, "split", "test")), policy=policy,
+        wall_s=time.perf_counter() - start,
         latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
         extra={"broken": info.get("broken")},
     )
