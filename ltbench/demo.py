@@ -1,8 +1,9 @@
 """``make demo`` and ``make soak``: the main job for now, and the random soak.
 
 The demo runs the scripted expert and the random policy on Relay for a few
-seeds, writes one results-CSV row per episode, and draws the expert's
-episode at its key moments (a PNG a person can look at).
+seeds and the expert once on every other registered task, writes one
+results-CSV row per episode, and draws Relay's expert episode at its key
+moments (a PNG a person can look at).
 """
 
 from __future__ import annotations
@@ -25,12 +26,17 @@ def run_demo(out: Path, seeds: int = 3) -> dict[str, Path]:
     csv_path = out / "results.csv"
     csv_path.unlink(missing_ok=True)
     lines = []
-    for policy in ("expert", "random"):
-        results = list(run_episodes(DEMO_TASK, policy, seed=0, episodes=seeds))
+    from ltbench.registry import task_specs
+
+    runs = [(DEMO_TASK, policy, seeds) for policy in ("expert", "random")]
+    runs += [(task, "expert", 1) for task in sorted(task_specs()) if task != DEMO_TASK]
+    for task, policy, n in runs:
+        results = list(run_episodes(task, policy, seed=0, episodes=n))
         append_rows(csv_path, [episode_row(r) for r in results])
         ok = sum(r.success for r in results)
         mean = float(np.mean([r.score for r in results]))
-        lines.append(f"{policy:<7} {ok}/{len(results)} succeeded, mean score {mean:.3f}")
+        lines.append(f"{task:<22} {policy:<7} {ok}/{len(results)} succeeded, "
+                     f"mean score {mean:.3f}")
     print("\n".join(lines))
     png = out / "relay_expert.png"
     draw_key_moments(DEMO_TASK, seed=0, path=png)

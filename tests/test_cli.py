@@ -82,8 +82,11 @@ def test_a_wrong_argument_prints_one_line_and_exits_2(
 
 
 def test_demo_writes_results_and_a_picture(tmp_path: Path) -> None:
+    from ltbench.registry import task_specs
+
     out = ltbench("demo", "--out", str(tmp_path), "--seeds", "1").stdout
-    assert (tmp_path / "results.csv").read_text().count("\n") == 3
+    rows = (tmp_path / "results.csv").read_text().count("\n") - 1
+    assert rows == 2 + len(task_specs()) - 1  # Relay expert and random, then each task once
     png = tmp_path / "relay_expert.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     assert str(png) in out
