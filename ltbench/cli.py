@@ -368,6 +368,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--perturb", default=None, metavar="HOOK")
     p.add_argument("--csv", default=None, metavar="PATH")
     p.add_argument("--json", action="store_true")
+    _config_options(p, "one episode")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="performance figures, each a ratio measured in one run")

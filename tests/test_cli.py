@@ -96,3 +96,21 @@ def test_soak_cli_reports_finite_state_without_warnings() -> None:
     out = ltbench("soak", "--task", "Relay-v0", "--steps", "300", "--json").stdout
     report = json.loads(out)
     assert report["finite"] and report["warnings"] == {} and report["steps"] == 300
+
+
+def test_train_then_eval_a_learned_policy_end_to_end(tmp_path: Path) -> None:
+    """Collect, train a few steps and evaluate, as a user would (tiny sizes)."""
+    from ltbench.data import CollectConfig, collect
+
+    data = collect(CollectConfig(task="Relay-v0", episodes=2, out=str(tmp_path / "data"),
+                                 control_hz=5, obs_mode="privileged"))
+    ckpt = tmp_path / "ckpt"
+    doc = json.loads(ltbench("train", "--policy", "single_step", "--task", "Relay-v0",
+                             "--data", data.path, "--steps", "3", "--out", str(ckpt),
+                             "--json").stdout)
+    assert doc["steps"] == 3 and (ckpt / "model.safetensors").exists()
+    out = ltbench("eval", "--checkpoint", str(ckpt), "--task", "Relay-v0", "--episodes", "1",
+                  "--json").stdout
+    record = json.loads(out)
+    assert record["policy"] == "single_step" and record["seed"] == 1_000_000
+    assert 1 <= record["steps"] <= 160  # the time limit is 32 s at the checkpoint's 5 Hz
