@@ -306,7 +306,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--policy", required=True)
     p.add_argument("--episodes", type=_positive, default=1)
     p.add_argument("--perturb", default=None, metavar="HOOK")
-    p.add_argument("--video", default=None, metavar="DIR", help="write one video per episode")
+    p.add_argument("--video", default=None, metavar="PATH",
+                   help="a folder (one video per episode) or an .mp4 file")
     p.add_argument("--csv", default=None, metavar="PATH", help="append one row per episode")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_rollout)

@@ -8,6 +8,7 @@ observation and action stream, so two runs can be compared bit for bit.
 from __future__ import annotations
 
 import hashlib
+import shutil
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -78,10 +79,11 @@ def run_episodes(
         raise ConfigError(f"configs has {len(configs)} entries for {episodes} episodes")
     env = make_env(task, mode=mode, obs_mode=obs_mode, render=video is not None,
                    **(env_kwargs or {}))
-    if video is not None:
+    folder, target = _video_paths(video)
+    if folder is not None:
         from gymnasium.wrappers import RecordVideo
 
-        env = RecordVideo(env, str(video), episode_trigger=lambda _: True,
+        env = RecordVideo(env, str(folder), episode_trigger=lambda _: True,
                           name_prefix=policy, disable_logger=True)
     try:
         pol = make_policy(policy, env, seed=seed, **(policy_kwargs or {}))
@@ -97,6 +99,29 @@ def run_episodes(
             yield _episode(env, pol, task, policy, seed + i, mode, episode_options)
     finally:
         env.close()
+        if folder is not None and target is not None:
+            _move_videos(folder, target)
+
+
+def _video_paths(video: str | Path | None) -> tuple[Path | None, Path | None]:
+    """Where ``RecordVideo`` writes, and the file the user named (if any).
+
+    ``video`` is a folder (one ``<policy>-episode-<i>.mp4`` per episode) or a
+    ``.mp4`` file: one episode is written to exactly that path, several to
+    ``<stem>-<i>.mp4`` beside it."""
+    if video is None:
+        return None, None
+    path = Path(video)
+    if path.suffix.lower() != ".mp4":
+        return path, None
+    return path.parent / f".{path.stem}-recording", path
+
+
+def _move_videos(folder: Path, target: Path) -> None:
+    files = sorted(folder.glob("*.mp4"), key=lambda f: int(f.stem.rsplit("-", 1)[-1]))
+    for i, f in enumerate(files):
+        f.replace(target if len(files) == 1 else target.with_name(f"{target.stem}-{i}.mp4"))
+    shutil.rmtree(folder, ignore_errors=True)
 
 
 def _episode(env: Any, pol: Any, task: str, policy: str, seed: int, mode: str,

@@ -114,3 +114,14 @@ def test_train_then_eval_a_learned_policy_end_to_end(tmp_path: Path) -> None:
     record = json.loads(out)
     assert record["policy"] == "single_step" and record["seed"] == 1_000_000
     assert 1 <= record["steps"] <= 160  # the time limit is 32 s at the checkpoint's 5 Hz
+
+
+def test_rollout_video_writes_the_named_file_or_one_per_episode(tmp_path: Path) -> None:
+    ltbench("rollout", "--task", "Relay-v0", "--policy", "expert", "--control-hz", "5",
+            "--video", str(tmp_path / "out.mp4"))
+    assert (tmp_path / "out.mp4").stat().st_size > 1000
+    assert [p.name for p in tmp_path.iterdir()] == ["out.mp4"]  # no recording folder left
+    ltbench("rollout", "--task", "Relay-v0", "--policy", "random", "--control-hz", "5",
+            "--episodes", "2", "--video", str(tmp_path / "many"))
+    assert sorted(p.name for p in (tmp_path / "many").iterdir()) == [
+        "random-episode-0.mp4", "random-episode-1.mp4"]
