@@ -304,7 +304,7 @@ def build_parser() -> ArgumentParser:
     _common(p)
     p.set_defaults(seed=EVAL_SEED_START)
     p.add_argument("--policy", required=True)
-    p.add_argument("--episodes", type=_positive, default=1)
+    p.add_argument("--episodes", type=positive_int, default=1)
     p.add_argument("--perturb", default=None, metavar="HOOK")
     p.add_argument("--video", default=None, metavar="PATH",
                    help="a folder (one video per episode) or an .mp4 file")
@@ -314,7 +314,7 @@ def build_parser() -> ArgumentParser:
 
     p = sub.add_parser("verify", help="the scripted expert's success and recovery")
     _common(p)
-    p.add_argument("--seeds", type=_positive, default=20)
+    p.add_argument("--seeds", type=positive_int, default=20)
     p.add_argument("--perturb", default=None, metavar="HOOK")
     p.add_argument("--noise", type=float, default=0.0, help="expert action noise")
     p.add_argument("--csv", default=None, metavar="PATH")
@@ -323,37 +323,37 @@ def build_parser() -> ArgumentParser:
 
     p = sub.add_parser("audit", help="find the aliased decision points of expert episodes")
     _common(p)
-    p.add_argument("--seeds", type=_positive, default=10)
+    p.add_argument("--seeds", type=positive_int, default=10)
     p.add_argument("--with-hidden", action="store_true", help="add the hidden state (never stage)")
     _config_options(p, "every seed")
     p.set_defaults(func=cmd_audit)
 
     p = sub.add_parser("probe-stage", help="can one observation tell the aliased stages apart?")
     _common(p)
-    p.add_argument("--seeds", type=_positive, default=12, help="training seeds")
+    p.add_argument("--seeds", type=positive_int, default=12, help="training seeds")
     p.set_defaults(func=cmd_probe_stage)
 
     p = sub.add_parser("demo", help="the main job: expert episodes, a results CSV and a picture")
     p.add_argument("--out", default="demo_out")
-    p.add_argument("--seeds", type=_positive, default=3)
+    p.add_argument("--seeds", type=positive_int, default=3)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("soak", help="random-action soak: finite state, no MuJoCo warnings")
     _common(p, task_required=False)
-    p.add_argument("--steps", type=_positive, default=10_000)
+    p.add_argument("--steps", type=positive_int, default=10_000)
     p.set_defaults(func=cmd_soak)
 
     p = sub.add_parser("train", help="train a learned policy on expert demonstrations")
     p.add_argument("--policy", required=True)
     p.add_argument("--task", required=True)
-    p.add_argument("--context-length", type=_positive, default=1)
+    p.add_argument("--context-length", type=positive_int, default=1)
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
     p.add_argument("--obs-mode", default="state")
     p.add_argument("--data", default=None, metavar="DIR", help="a dataset from ltbench collect")
     p.add_argument("--init", default=None, metavar="DIR", help="start from a checkpoint")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=_positive, default=None, help="override the preset's steps")
-    p.add_argument("--workers", type=_positive, default=1, help="collection workers")
+    p.add_argument("--steps", type=positive_int, default=None, help="override the preset's steps")
+    p.add_argument("--workers", type=positive_int, default=1, help="collection workers")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train)
@@ -361,7 +361,7 @@ def build_parser() -> ArgumentParser:
     p = sub.add_parser("eval", help="evaluate a checkpoint on evaluation seeds")
     p.add_argument("--checkpoint", required=True, metavar="DIR")
     p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=_positive, default=20)
+    p.add_argument("--episodes", type=positive_int, default=20)
     p.add_argument("--seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")
     p.add_argument("--mode", default="language")
     p.add_argument("--obs-mode", default=None, help="default: the checkpoint's")
@@ -376,8 +376,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("what", nargs="?", default="env", choices=["env"])
     p.add_argument("--task", default=None, help="one task (default: all)")
     p.add_argument("--obs-modes", default="state,privileged,state+rgb")
-    p.add_argument("--steps", type=_positive, default=600)
-    p.add_argument("--repeats", type=_positive, default=7)
+    p.add_argument("--steps", type=positive_int, default=600)
+    p.add_argument("--repeats", type=positive_int, default=7)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
@@ -399,7 +399,8 @@ def _config_options(p: argparse.ArgumentParser, what: str) -> None:
                    help=f"{what} per configuration of --split (all without)")
 
 
-def _positive(text: str) -> int:
+def positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1."""
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")

@@ -1007,6 +1007,8 @@ def merge_datasets(sources: Sequence[str | os.PathLike[str]], out: str | os.Path
 # --------------------------------------------------------------------- CLI
 def register_collect(subparsers: Any) -> None:
     """Add ``ltbench collect`` (the ``ltbench.commands`` entry-point signature)."""
+    from ltbench.cli import positive_int as _positive
+
     p = subparsers.add_parser("collect", help="write expert, demonstration-video or DAgger "
                                               "episodes as a Minari dataset")
     p.add_argument("--task", required=True, help="task id, e.g. Relay-v0")
@@ -1087,13 +1089,6 @@ def cmd_merge(args: argparse.Namespace) -> int:
                           "steps": meta["steps"], "correction_fraction":
                           meta["correction_fraction"]}))
     return 0
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def main(argv: Sequence[str] | None = None) -> int:
