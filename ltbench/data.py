@@ -1092,19 +1092,10 @@ def cmd_merge(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m ltbench.data collect|merge ...`` (the same as ``ltbench collect|merge``)."""
-    from ltbench.cli import ArgumentParser
+    """``python -m ltbench.data collect|merge ...``: the ``ltbench`` CLI itself."""
+    from ltbench.cli import main as cli_main
 
-    parser = ArgumentParser(prog="ltbench", description="ltbench datasets")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
-    register_collect(sub)
-    register_merge(sub)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except LtbenchError as err:
-        print(f"ltbench {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    return cli_main(argv)
 
 
 if __name__ == "__main__":

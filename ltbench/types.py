@@ -4,7 +4,7 @@ travel between environments, policies, the runner and the results CSV."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -20,7 +20,6 @@ BoolMask = npt.NDArray[np.bool_]
 
 ACTION_DIM = 16
 ARM_NAMES = ("left", "right")
-ARM_ACTION_FIELDS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip", "trigger")
 CAMERAS = ("top", "bottom", "left_wrist", "right_wrist")
 OBS_MODES = ("state", "rgb", "state+rgb", "privileged")
 MODES = ("language", "one_shot")
@@ -58,16 +57,6 @@ class PolicyMetadata:
     parameter_count: int = 0
     trained_on: str = ""
     constant_memory: bool = True
-
-
-class PerturbationRecord(NamedTuple):
-    """One fired perturbation: when, on which stage, and whether it was undone."""
-
-    hook: str
-    step: int
-    stage: str
-    recovered: bool
-    recovered_step: int | None
 
 
 @dataclass

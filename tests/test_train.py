@@ -99,19 +99,25 @@ def test_tbptt_cuts_gradients_at_segment_boundaries_but_carries_the_state() -> N
     assert not torch.equal(fresh, again)  # the carried state changes the outcome
 
 
-def test_segmented_loss_equals_the_whole_sequence_loss_without_temporal_layers() -> None:
+def test_segments_are_weighted_by_their_loss_bearing_timesteps() -> None:
+    """With the second segment's loss masked out, the truncated-BPTT loss is
+    exactly the first segment's own loss (weight 1), and a masked segment
+    adds nothing."""
     from ltbench.train import batch_tensors
 
     model = PolicyModel(ModelConfig(n_blocks=1))
     t = batch_tensors(fake_batch(t=8), model)
-    whole = sequence_loss(model, t, TrainConfig(segment=0),
-                          torch.Generator().manual_seed(1), backward=False)
-    # the same draws, consumed segment by segment, give a different but
-    # comparable number; equal weights make it the same mean of per-step losses
+    t["loss_mask"][:, 4:] = False
     parts = sequence_loss(model, t, TrainConfig(segment=4),
                           torch.Generator().manual_seed(1), backward=False)
-    assert np.isfinite(whole) and np.isfinite(parts)
-    assert abs(whole - parts) < 0.5 * whole
+    first = {k: v[:, :4] for k, v in t["obs"].items()}
+    with torch.no_grad():
+        alone, _ = model.loss(first, t["actions"][:, :4], t["action_mask"][:, :4],
+                              t["loss_mask"][:, :4], t["episode_start"][:, :4],
+                              generator=torch.Generator().manual_seed(1))
+    assert parts == pytest.approx(alone.item(), rel=1e-6)
+    t["loss_mask"][:, :4] = False
+    assert sequence_loss(model, t, TrainConfig(segment=4), backward=False) == 0.0
 
 
 def test_frozen_parameters_do_not_change() -> None:
