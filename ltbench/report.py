@@ -1,0 +1,536 @@
+"""``ltbench report``: tables and plots from results CSVs (DESIGN 7).
+
+Reads one or more results CSVs (one row per episode, :mod:`ltbench.results`),
+groups the episodes by task, configuration split, mode, perturbation, policy
+and context length, and for each group gives
+
+- the mean score with a 95% percentile bootstrap interval, resampling
+  training seeds and then episodes (:func:`ltbench.stats.bootstrap_interval`);
+- full successes as k/n, with a Wilson interval;
+- recoveries: of the episodes where a perturbation fired (the ``fired``
+  column lists the hooks that fired, ``recovered`` whether each was
+  recovered from), those that recovered from every one, as k/n;
+- the episode and training-seed counts.
+
+It writes ``report.md`` (a markdown table and notes), ``summary.csv`` (one
+row per group) and two plots, each as PNG and SVG:
+
+- ``context_scaling``: score against context length (log2 axis), one panel
+  per task (and split, mode, perturbation), one curve per sequence policy,
+  with the reference policies (random: chance, single_step: memoryless,
+  expert, oracle_stage, history) drawn as horizontal lines with their
+  interval as a band;
+- ``task_bars``: the score of each policy on each task, sequence policies at
+  the longest context length they were evaluated at.
+
+When the rows come from the ``tiny`` preset (a ``preset`` column, or the
+``--preset`` flag where the CSV has none, as today's schema does not) every
+plot title says "smoke test (tiny preset)". Plots are drawn on
+:class:`matplotlib.figure.Figure` directly (the Agg canvas; no pyplot and
+no global backend switch); SVG text stays text, so titles can be searched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+from ltbench.errors import LtbenchError
+from ltbench.results import COLUMNS, read_rows, row_key
+from ltbench.stats import DEFAULT_RESAMPLES, Interval, bootstrap_interval, proportion_interval
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+REFERENCE_POLICIES = {
+    "random": "chance (random)",
+    "single_step": "memoryless (single_step)",
+    "expert": "expert",
+    "oracle_stage": "oracle (oracle_stage)",
+    "oracle": "oracle",
+    "history": "history",
+}
+"""Policies with one context length, drawn as reference lines, and their labels."""
+
+_REFERENCE_STYLE = {
+    "random": ("tab:gray", ":"), "single_step": ("tab:red", "--"), "expert": ("dimgray", "-"),
+    "oracle_stage": ("tab:green", "-."), "oracle": ("tab:green", "-."),
+    "history": ("tab:purple", "--"),
+}
+
+SUMMARY_COLUMNS = (
+    "task", "split", "mode", "perturbation", "policy", "context_length", "episodes",
+    "train_seeds", "score_mean", "score_low", "score_high", "successes", "success_rate",
+    "success_low", "success_high", "fired", "recovered", "recovery_rate", "recovery_low",
+    "recovery_high",
+)
+PLOTS = ("context_scaling", "task_bars")
+MIN_OFFICIAL_SEEDS = 3
+"""DESIGN 7: official numbers use at least 3 training seeds."""
+
+
+class ResultsError(LtbenchError, ValueError):
+    """A results CSV that is missing, empty or malformed."""
+
+
+class GroupKey(NamedTuple):
+    task: str
+    split: str
+    mode: str
+    perturbation: str
+    policy: str
+    context_length: int
+
+    @property
+    def condition(self) -> tuple[str, str, str, str]:
+        """What a plot panel holds: everything but the policy and context length."""
+        return self.task, self.split, self.mode, self.perturbation
+
+
+@dataclass(frozen=True)
+class Episode:
+    """The fields of one results row that the report uses."""
+
+    key: GroupKey
+    train_seed: str
+    score: float
+    success: bool
+    fired: bool
+    recovered: bool
+    preset: str = ""
+
+
+@dataclass(frozen=True)
+class GroupSummary:
+    key: GroupKey
+    train_seeds: int
+    score: Interval
+    successes: int
+    success: Interval
+    fired: int
+    recovered: int
+    recovery: Interval | None
+
+    @property
+    def episodes(self) -> int:
+        return self.score.n
+
+    def as_row(self) -> dict[str, Any]:
+        """The ``summary.csv`` row (and the ``--json`` group object)."""
+        rec = self.recovery
+        return {
+            **self.key._asdict(), "episodes": self.episodes, "train_seeds": self.train_seeds,
+            "score_mean": self.score.mean, "score_low": self.score.low,
+            "score_high": self.score.high, "successes": self.successes,
+            "success_rate": self.success.mean, "success_low": self.success.low,
+            "success_high": self.success.high, "fired": self.fired, "recovered": self.recovered,
+            "recovery_rate": None if rec is None else rec.mean,
+            "recovery_low": None if rec is None else rec.low,
+            "recovery_high": None if rec is None else rec.high,
+        }
+
+
+@dataclass(frozen=True)
+class Report:
+    summaries: list[GroupSummary]
+    preset: str | None
+    files: dict[str, Path]
+    notes: list[str]
+    figures: dict[str, Figure]
+
+
+# ------------------------------------------------------------------ reading
+def _read_file(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        raise ResultsError(f"results file {path} does not exist")
+    if not path.is_file():
+        raise ResultsError(f"results file {path} is not a file")
+    with path.open(newline="") as f:
+        header = next(csv.reader(f), None)
+    if not header:
+        raise ResultsError(f"results file {path} is empty (no header, no rows)")
+    missing = [c for c in COLUMNS if c not in header]
+    unexpected = [c for c in header if c not in COLUMNS]
+    if missing or unexpected:
+        raise ResultsError(f"{path} is not an ltbench results CSV: missing columns {missing}, "
+                           f"unexpected columns {unexpected}")
+    return read_rows(path)
+
+
+def _json_list(text: str, what: str, where: str) -> list[Any]:
+    try:
+        value = json.loads(text) if text else []
+    except json.JSONDecodeError as err:
+        raise ResultsError(f"{where}: {what} {text!r} is not a JSON list") from err
+    if not isinstance(value, list):
+        raise ResultsError(f"{where}: {what} {text!r} is not a JSON list")
+    return value
+
+
+def _parse(row: Mapping[str, str], where: str) -> Episode:
+    try:
+        score = float(row["score"])
+        context_length = int(row["context_length"] or 1)
+    except ValueError as err:
+        raise ResultsError(f"{where}: score {row['score']!r} and context_length "
+                           f"{row['context_length']!r} must be numbers") from err
+    if not math.isfinite(score):
+        raise ResultsError(f"{where}: score {row['score']!r} is not finite")
+    if row["success"] not in ("0", "1"):
+        raise ResultsError(f"{where}: success {row['success']!r} must be 0 or 1")
+    fired = _json_list(row["fired"], "fired", where)
+    recovered = _json_list(row["recovered"], "recovered", where)
+    key = GroupKey(row["task"], row["split"], row["mode"], row["perturbation"], row["policy"],
+                   context_length)
+    return Episode(key, row["train_seed"], score, row["success"] == "1", bool(fired),
+                   bool(fired) and all(bool(r) for r in recovered), row.get("preset", ""))
+
+
+def load_episodes(paths: Sequence[str | Path]) -> tuple[list[Episode], list[str]]:
+    """Every episode of the results CSVs, and notes on what was skipped.
+
+    An episode whose key (:data:`ltbench.results.KEY_COLUMNS`) appeared in an
+    earlier row or file is counted once. Raises :class:`ResultsError` for a
+    missing, empty or malformed file, or when there are no episodes at all.
+    """
+    if not paths:
+        raise ResultsError("no results files given")
+    seen: set[tuple[str, ...]] = set()
+    episodes: list[Episode] = []
+    duplicates = 0
+    for path in map(Path, paths):
+        for line, row in enumerate(_read_file(path), start=2):
+            key = row_key(row)
+            if key in seen:
+                duplicates += 1
+                continue
+            seen.add(key)
+            episodes.append(_parse(row, f"{path} line {line}"))
+    if not episodes:
+        raise ResultsError(f"no episodes in {', '.join(map(str, paths))} (header only)")
+    notes = [f"{duplicates} duplicate rows (same episode key) counted once"] if duplicates else []
+    return episodes, notes
+
+
+# ------------------------------------------------------------- statistics
+def summarise(episodes: Iterable[Episode], confidence: float = 0.95,
+              n_resamples: int = DEFAULT_RESAMPLES, seed: int = 0) -> list[GroupSummary]:
+    """One :class:`GroupSummary` per group, sorted by task, ..., context length."""
+    groups: dict[GroupKey, list[Episode]] = defaultdict(list)
+    for e in episodes:
+        groups[e.key].append(e)
+    out = []
+    for key in sorted(groups):
+        eps = groups[key]
+        seeds = [e.train_seed for e in eps]
+        score = bootstrap_interval([e.score for e in eps], groups=seeds, confidence=confidence,
+                                   n_resamples=n_resamples, seed=seed)
+        successes = sum(e.success for e in eps)
+        fired = [e for e in eps if e.fired]
+        recovered = sum(e.recovered for e in fired)
+        out.append(GroupSummary(
+            key, len(set(seeds)), score, successes,
+            proportion_interval(successes, len(eps), confidence), len(fired), recovered,
+            proportion_interval(recovered, len(fired), confidence) if fired else None,
+        ))
+    return out
+
+
+def detect_preset(episodes: Iterable[Episode], flag: str | None = None) -> str | None:
+    """The preset the rows come from: their ``preset`` column, else ``flag``.
+
+    Raises :class:`ResultsError` when the flag contradicts the column.
+    """
+    found = sorted({e.preset for e in episodes} - {""})
+    if flag is not None and found and found != [flag]:
+        raise ResultsError(f"--preset {flag} but the rows say preset {', '.join(found)}")
+    if found:
+        return ",".join(found)
+    return flag
+
+
+def preset_label(preset: str | None) -> str:
+    """The title suffix: ``" — smoke test (tiny preset)"`` for tiny, else the preset."""
+    if preset is None:
+        return ""
+    if "tiny" in preset.split(","):
+        return " — smoke test (tiny preset)"
+    return f" ({preset} preset)"
+
+
+# ------------------------------------------------------------------- plots
+def _condition_label(condition: tuple[str, str, str, str]) -> str:
+    task, split, mode, perturbation = condition
+    parts = [task, *([f"{split} configs"] if split else []), mode]
+    if perturbation:
+        parts.append(f"perturb {perturbation}")
+    return " · ".join(parts)
+
+
+def _is_reference(policy: str, context_lengths: set[int]) -> bool:
+    return policy in REFERENCE_POLICIES and len(context_lengths) == 1
+
+
+def _yerr(intervals: Sequence[Interval]) -> list[list[float]]:
+    return [[max(0.0, i.mean - i.low) for i in intervals],
+            [max(0.0, i.high - i.mean) for i in intervals]]
+
+
+def _by_condition(summaries: Sequence[GroupSummary],
+                  ) -> dict[tuple[str, str, str, str], dict[str, list[GroupSummary]]]:
+    panels: dict[tuple[str, str, str, str], dict[str, list[GroupSummary]]] = {}
+    for s in summaries:
+        panels.setdefault(s.key.condition, {}).setdefault(s.key.policy, []).append(s)
+    return panels
+
+
+def _scaling_panel(ax: Any, policies: Mapping[str, list[GroupSummary]],
+                   ticks: list[int]) -> None:
+    for policy, groups in sorted(policies.items()):
+        groups = sorted(groups, key=lambda s: s.key.context_length)
+        if _is_reference(policy, {s.key.context_length for s in groups}):
+            color, style = _REFERENCE_STYLE[policy]
+            score = groups[0].score
+            ax.axhline(score.mean, color=color, linestyle=style, linewidth=1.2,
+                       label=REFERENCE_POLICIES[policy])
+            ax.axhspan(score.low, score.high, color=color, alpha=0.1, linewidth=0)
+            continue
+        intervals = [s.score for s in groups]
+        ax.errorbar([s.key.context_length for s in groups], [i.mean for i in intervals],
+                    yerr=_yerr(intervals), marker="o", capsize=3, label=policy)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(ticks, labels=[str(t) for t in ticks])
+    ax.minorticks_off()
+    if len(ticks) == 1:
+        ax.set_xlim(ticks[0] / 2, ticks[0] * 2)
+    ax.set_xlabel("context length (timesteps, log2 axis)")
+    ax.set_ylabel("mean score (95% CI)")
+    ax.legend(fontsize="small")
+    _unit_ylim(ax, [s for groups in policies.values() for s in groups])
+
+
+def _curve_lengths(policies: Mapping[str, list[GroupSummary]]) -> set[int]:
+    """The context lengths of a panel's curves (policies not drawn as references)."""
+    return {s.key.context_length for p, groups in policies.items()
+            if not _is_reference(p, {g.key.context_length for g in groups}) for s in groups}
+
+
+def plot_context_scaling(summaries: Sequence[GroupSummary], preset: str | None = None) -> Figure:
+    """Score against context length, one panel per task condition that has a
+    curve (every condition when none has: then the plot holds references only)."""
+    from matplotlib.figure import Figure
+
+    panels = sorted(_by_condition(summaries).items())
+    with_curves = [(c, p) for c, p in panels if _curve_lengths(p)]
+    panels = with_curves or panels
+    ticks = sorted(set().union(*(_curve_lengths(p) for _, p in panels))
+                   or {s.key.context_length for s in summaries})
+    cols = min(3, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig = Figure(figsize=(5.0 * cols, 3.8 * rows + 0.6), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, (condition, policies) in zip(axes, panels, strict=False):
+        _scaling_panel(ax, policies, ticks)
+        ax.set_title(_condition_label(condition), fontsize="medium")
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    note = "" if with_curves else " (no policy beyond the reference policies)"
+    fig.suptitle(f"Context scaling{preset_label(preset)}{note}")
+    return fig
+
+
+def _bar_label(policy: str, groups: Sequence[GroupSummary]) -> tuple[str, GroupSummary]:
+    """A policy's bar: its group at the longest context length it was run at."""
+    longest = max(groups, key=lambda s: s.key.context_length)
+    if _is_reference(policy, {s.key.context_length for s in groups}):
+        return REFERENCE_POLICIES[policy], longest
+    return f"{policy} (L={longest.key.context_length})", longest
+
+
+def plot_task_bars(summaries: Sequence[GroupSummary], preset: str | None = None) -> Figure:
+    """Per-task bars per policy with interval error bars (sequence policies at
+    their longest context length; a task's bars are packed side by side)."""
+    from matplotlib.figure import Figure
+
+    panels = sorted(_by_condition(summaries).items())
+    bars: dict[str, tuple[str | None, list[float], list[GroupSummary]]] = {}
+    widest = max(len(policies) for _, policies in panels)
+    width = 0.8 / widest
+    for x, (_, policies) in enumerate(panels):
+        for i, (policy, groups) in enumerate(sorted(policies.items())):
+            label, group = _bar_label(policy, groups)
+            color = _REFERENCE_STYLE[policy][0] if label == REFERENCE_POLICIES.get(policy) \
+                else None
+            entry = bars.setdefault(label, (color, [], []))
+            entry[1].append(x + (i - (len(policies) - 1) / 2) * width)
+            entry[2].append(group)
+    fig = Figure(figsize=(min(24.0, max(6.0, 2.5 + 0.4 * len(panels) * widest)), 4.5),
+                 layout="constrained")
+    ax = fig.subplots()
+    for label, (color, xs, groups) in bars.items():
+        intervals = [g.score for g in groups]
+        ax.bar(xs, [i.mean for i in intervals], width * 0.95, yerr=_yerr(intervals),
+               capsize=3, label=label, color=color, edgecolor="black", linewidth=0.5)
+    ax.set_xticks(range(len(panels)),
+                  labels=[_condition_label(c).replace(" · ", "\n") for c, _ in panels])
+    ax.set_ylabel("mean score (95% CI)")
+    _unit_ylim(ax, summaries)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
+    fig.suptitle(f"Score per task and policy{preset_label(preset)}")
+    return fig
+
+
+def _unit_ylim(ax: Any, summaries: Sequence[GroupSummary]) -> None:
+    """Scores in [0, 1] get the whole [0, 1] axis, so panels compare at a glance."""
+    if all(0.0 <= v <= 1.0 for s in summaries for v in s.score[:3]):
+        ax.set_ylim(-0.05, 1.05)
+
+
+def save_figure(fig: Figure, stem: Path) -> tuple[Path, Path]:
+    """Write ``stem.png`` and ``stem.svg`` (text kept as text, no date stamp)."""
+    import matplotlib
+
+    png, svg = stem.with_suffix(".png"), stem.with_suffix(".svg")
+    fig.savefig(png, dpi=150)
+    with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "ltbench"}):
+        fig.savefig(svg, metadata={"Date": None})
+    return png, svg
+
+
+# ------------------------------------------------------------------ tables
+def _cell(value: Any) -> str:
+    if value is None:
+        return ""
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def write_summary_csv(summaries: Sequence[GroupSummary], path: Path) -> Path:
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f, lineterminator="\n")
+        writer.writerow(SUMMARY_COLUMNS)
+        for s in summaries:
+            row = s.as_row()
+            writer.writerow([_cell(row[c]) for c in SUMMARY_COLUMNS])
+    return path
+
+
+def _md(text: str) -> str:
+    return text.replace("|", "\\|") or "—"
+
+
+def _markdown_row(s: GroupSummary) -> str:
+    k = s.key
+    recovered = (f"{s.recovered}/{s.fired} {s.recovery.format(2)}" if s.recovery is not None
+                 else "—")
+    cells = [k.task, k.split, k.mode, k.perturbation, k.policy, str(k.context_length),
+             str(s.episodes), str(s.train_seeds), s.score.format(3),
+             f"{s.successes}/{s.episodes}", recovered]
+    return "| " + " | ".join(_md(c) for c in cells) + " |"
+
+
+def render_markdown(summaries: Sequence[GroupSummary], *, preset: str | None,
+                    sources: Sequence[str], notes: Sequence[str], confidence: float,
+                    n_resamples: int, seed: int) -> str:
+    pct = f"{100 * confidence:g}%"
+    lines = ["# ltbench report", ""]
+    if preset is not None:
+        lines += [f"Preset: {preset}{preset_label(preset)}.", ""]
+    lines += [
+        f"Sources: {', '.join(sources)}; {sum(s.episodes for s in summaries)} episodes in "
+        f"{len(summaries)} groups.", "",
+        f"Mean score with a {pct} percentile bootstrap interval, resampling training seeds "
+        f"and then episodes ({n_resamples} resamples, seed {seed}); full successes and "
+        f"recoveries as k/n with a {pct} Wilson interval. \"recovered\" counts the episodes "
+        "that recovered from every perturbation that fired, out of those where one fired "
+        "(the `fired` column); — where none fired.", "",
+        "| task | split | mode | perturbation | policy | context | episodes | train seeds "
+        f"| mean score [{pct} CI] | full successes | recovered [{pct} CI] |",
+        "|" + "---|" * 11,
+        *(_markdown_row(s) for s in summaries),
+    ]
+    few = sum(s.train_seeds < MIN_OFFICIAL_SEEDS for s in summaries)
+    all_notes = list(notes)
+    if few:
+        all_notes.append(f"{few} of {len(summaries)} groups have fewer than "
+                         f"{MIN_OFFICIAL_SEEDS} training seeds (official numbers use at least "
+                         f"{MIN_OFFICIAL_SEEDS}; policies that are not trained count as one)")
+    if all_notes:
+        lines += ["", "Notes:", *(f"- {n}" for n in all_notes)]
+    lines += ["", "Plots:", *(f"- [{p}]({p}.svg) ([png]({p}.png))" for p in PLOTS), ""]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ driver
+def make_report(paths: Sequence[str | Path], out: str | Path, *, preset: str | None = None,
+                confidence: float = 0.95, n_resamples: int = DEFAULT_RESAMPLES,
+                seed: int = 0) -> Report:
+    """Read ``paths``, write ``report.md``, ``summary.csv`` and the plots to ``out``."""
+    episodes, notes = load_episodes(paths)
+    found = detect_preset(episodes, preset)
+    summaries = summarise(episodes, confidence, n_resamples, seed)
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {"report": folder / "report.md", "summary": folder / "summary.csv"}
+    figures = {"context_scaling": plot_context_scaling(summaries, found),
+               "task_bars": plot_task_bars(summaries, found)}
+    for name, fig in figures.items():
+        files[f"{name}_png"], files[f"{name}_svg"] = save_figure(fig, folder / name)
+    write_summary_csv(summaries, files["summary"])
+    files["report"].write_text(render_markdown(
+        summaries, preset=found, sources=[str(p) for p in paths], notes=notes,
+        confidence=confidence, n_resamples=n_resamples, seed=seed))
+    return Report(summaries, found, files, notes, figures)
+
+
+def _confidence(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {value}")
+    return value
+
+
+def register_report(subparsers: Any) -> None:
+    """Add ``ltbench report`` (the ``ltbench.commands`` entry-point signature)."""
+    from ltbench.cli import positive_int as _positive
+    from ltbench.presets import PRESETS
+
+    p = subparsers.add_parser("report", help="tables and plots (with bootstrap intervals) "
+                                             "from results CSVs")
+    p.add_argument("results", nargs="+", metavar="RESULTS.csv", help="results CSVs")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="writes report.md, summary.csv and PNG/SVG plots here")
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                   help="the preset the rows come from, where the CSV does not say")
+    p.add_argument("--confidence", type=_confidence, default=0.95)
+    p.add_argument("--resamples", type=_positive, default=DEFAULT_RESAMPLES,
+                   help=f"bootstrap resamples (default {DEFAULT_RESAMPLES})")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON document")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    report = make_report(args.results, args.out, preset=args.preset,
+                         confidence=args.confidence, n_resamples=args.resamples, seed=args.seed)
+    if args.json:
+        print(json.dumps({
+            "preset": report.preset, "notes": report.notes,
+            "files": {k: str(v) for k, v in report.files.items()},
+            "groups": [s.as_row() for s in report.summaries],
+        }))
+        return 0
+    for s in report.summaries:
+        k = s.key
+        print(f"{k.task:<20} {k.mode:<9} {k.perturbation or '-':<10} {k.policy:<14} "
+              f"L={k.context_length:<6} score {s.score.format(3)}  "
+              f"success {s.successes}/{s.episodes}  (n={s.episodes}, seeds={s.train_seeds})")
+    print(f"report: {report.files['report']}", file=sys.stdout)
+    return 0
