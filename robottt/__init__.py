@@ -1,5 +1,15 @@
-"""RoboTTT: the test-time-training temporal layer and policy.
+"""RoboTTT: the test-time-training temporal layer and policy (DESIGN 6).
 
-Empty until the RoboTTT issue lands; it registers through the
-``ltbench.policies`` entry-point group.
+- :mod:`robottt.ttt`: :class:`~robottt.ttt.TTTLayer`, a TTT layer across
+  timesteps (two-layer GeLU MLP or linear fast model, analytic inner
+  gradient, learned ``W0`` and inner learning rate, RoPE on the timestep
+  index), its ``temporal_factory`` and a per-step latency measurement;
+- :mod:`robottt.policy`: ``make``, the ``robottt`` entry point of the
+  ``ltbench.policies`` group, and ``init_from_single_step``.
 """
+
+from robottt.policy import init_from_single_step, make
+from robottt.ttt import TTTLayer, step_latency, temporal_name, ttt_factory
+
+__all__ = ["TTTLayer", "init_from_single_step", "make", "step_latency", "temporal_name",
+           "ttt_factory"]

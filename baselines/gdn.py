@@ -1,0 +1,381 @@
+"""Gated DeltaNet (GDN): a linear-recurrent temporal layer across timesteps.
+
+The GDN policy is the shared DiT head (DESIGN 6) with this layer after the
+attention of every block and 16 register tokens per timestep. Its inference
+state has the same size at timestep 1 and at timestep 8192.
+
+The gated delta rule, per head, with a state ``S`` of shape (d_k, d_v) and,
+for each token written, a decay ``alpha = exp(g)`` and a write strength
+``beta``::
+
+    S <- alpha * S
+    u  = beta * (v - S^T k)        # the delta rule: correct what S recalls for k
+    S <- S + k u^T
+    o  = S^T q / sqrt(d_k)         # a read
+
+with ``g = -exp(A_log) * softplus(W_a x + dt_bias)``, ``beta = sigmoid(W_b x)``,
+q and k L2-normalised. Around the rule: a pre-norm (LayerNorm, since the DiT
+block hands the layer its residual stream), linear q, k, v projections, a
+causal depthwise convolution (kernel 4) followed by SiLU, and the gated output
+``RMSNorm(o) * silu(W_gate x)`` before the output projection.
+
+How one timestep's L tokens (registers, proprio, action tokens) are handled:
+the T x L tokens form one stream, timestep by timestep, in the DiT's token
+order. Each timestep's L tokens are first all written into ``S``, one delta
+step per token (each with its own alpha and beta), and only then read by the
+timestep's L queries: *update then apply*, as in RoboTTT. So timestep t's
+outputs depend on every token of timesteps <= t, and on nothing later; one
+state per head serves all token positions, and its size does not depend on T.
+
+The short convolution runs along the *time* axis, separately for each token
+position l (weights shared across positions): its input at (t, l) mixes the
+projections at (t - 3 .. t, l). Its state, the last three timesteps'
+projections (B, 3, L, C), is carried across segments and steps with ``S``.
+
+``episode_start[b, t]`` resets both to their initial value (zeros) before
+timestep t: convolution taps and delta-rule terms that would reach across the
+reset are masked out, so a reset inside a chunk is exact.
+
+Two forms of the rule, which agree (tests: 1e-5 in float32, 1e-10 in float64):
+
+- ``recurrent``: the definition above, one token at a time (the reference);
+- ``chunk`` (the default, used for training and for inference): chunks of
+  whole timesteps (about ``chunk_tokens`` tokens each). Within a chunk the
+  writes are solved at once with the WY/UT form: with cumulative log-decays
+  ``G``, the pseudo-values ``U`` solve the unit lower-triangular system
+  ``(I + A) U = diag(beta) (V - diag(exp G) K S0)``,
+  ``A_ij = beta_i exp(G_i - G_j) k_i.k_j`` for j < i in the same episode; each
+  query reads the state at the end of its timestep; the state is carried to
+  the next chunk with the chunk-end decay.
+
+Parameter matching: :func:`ttt_layer_parameter_count` is the size of the
+RoboTTT layer of one block; :func:`gdn_layer`, the policy's factory, picks the
+key head width whose :func:`gdn_parameter_count` is closest to it (within 5%).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ltbench.errors import ConfigError
+from ltbench.learned import LearnedPolicy, build_policy
+from ltbench.model import ModelConfig
+
+CONV_SIZE = 4
+CHUNK_TOKENS = 64
+"""Tokens per chunk of the chunked form, rounded down to whole timesteps."""
+FORMS = ("chunk", "recurrent")
+DEFAULT_REGISTERS = 16
+EXPAND_V = 2.0
+MATCH_TOLERANCE = 0.05
+NORM_EPS = 1e-5
+
+State = dict[str, Tensor]
+"""``{"S": (B, H, d_k, d_v), "conv": (B, CONV_SIZE - 1, L, C)}``."""
+
+
+# --------------------------------------------------------------- sizes
+def ttt_layer_parameter_count(d_model: int, n_heads: int) -> int:
+    """Parameters of one RoboTTT temporal layer, the size GDN is matched to.
+
+    With head width ``hd = d_model / n_heads``: Q, K, V and output projections
+    (``4 d^2``, no biases); the learned initial fast weights of a per-head
+    two-layer GeLU MLP with hidden width ``4 hd`` (``W1`` hd x 4hd, ``b1``,
+    ``W2`` 4hd x hd, ``b2``: ``8 hd^2 + 5 hd`` per head); and the per-token
+    inner learning-rate projection ``d -> n_heads`` with bias.
+    """
+    if d_model % n_heads:
+        raise ConfigError(f"Got {d_model} for `d_model` and {n_heads} for `n_heads`; "
+                          "need d_model divisible by n_heads")
+    hd = d_model // n_heads
+    projections = 4 * d_model * d_model
+    fast_weights = n_heads * (hd * 4 * hd + 4 * hd + 4 * hd * hd + hd)
+    inner_lr = d_model * n_heads + n_heads
+    return projections + fast_weights + inner_lr
+
+
+def gdn_parameter_count(d_model: int, n_heads: int, head_k_dim: int, head_v_dim: int,
+                        conv_size: int = CONV_SIZE) -> int:
+    """Parameters of :class:`GatedDeltaNet` with these widths (no biases but the norm's)."""
+    kd, vd = n_heads * head_k_dim, n_heads * head_v_dim
+    pre_norm = 2 * d_model
+    projections = d_model * (2 * kd + 2 * vd) + vd * d_model  # q, k, v, gate; out
+    gates = 2 * d_model * n_heads + 2 * n_heads  # a, b projections; A_log, dt_bias
+    conv = conv_size * (2 * kd + vd)
+    return pre_norm + projections + gates + conv + head_v_dim
+
+
+def match_head_k_dim(d_model: int, n_heads: int, target: int, expand_v: float = EXPAND_V,
+                     conv_size: int = CONV_SIZE) -> int:
+    """The key head width whose layer size is closest to ``target`` (within 5%)."""
+    def count(dk: int) -> int:
+        return gdn_parameter_count(d_model, n_heads, dk, _v_dim(dk, expand_v), conv_size)
+
+    best = min(range(1, 4 * d_model + 1), key=lambda dk: abs(count(dk) - target))
+    err = abs(count(best) - target) / target
+    if err > MATCH_TOLERANCE:
+        raise ConfigError(
+            f"Got {target} for `match_params_to`; the closest GDN (d_model={d_model}, "
+            f"n_heads={n_heads}, expand_v={expand_v}) has {count(best)} parameters, "
+            f"{100 * err:.1f}% off; need within {100 * MATCH_TOLERANCE:.0f}%"
+        )
+    return best
+
+
+def _v_dim(head_k_dim: int, expand_v: float) -> int:
+    return max(1, round(head_k_dim * expand_v))
+
+
+def tokens_per_timestep(cfg: ModelConfig) -> int:
+    """L: the DiT tokens of one timestep (registers, proprio, action chunk)."""
+    return cfg.registers + 1 + cfg.chunk
+
+
+# ------------------------------------------------------- the gated delta rule
+def gated_delta_recurrent(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor,
+                          episode_start: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
+    """The rule one token at a time; each timestep's queries read after its writes.
+
+    q, k (B, T, L, H, dk); v (B, T, L, H, dv); g, beta (B, T, L, H);
+    episode_start (B, T); s (B, H, dk, dv). Returns o (B, T, L, H, dv), s.
+    q carries the 1/sqrt(dk) scale already.
+    """
+    outs = []
+    for t in range(q.shape[1]):
+        s = s * (~episode_start[:, t]).to(s.dtype)[:, None, None, None]
+        for i in range(q.shape[2]):
+            s = s * g[:, t, i].exp()[..., None, None]
+            kt = k[:, t, i]  # (B, H, dk)
+            recalled = torch.einsum("bhk,bhkv->bhv", kt, s)
+            u = beta[:, t, i, :, None] * (v[:, t, i] - recalled)  # (B, H, dv)
+            s = s + kt[..., :, None] * u[..., None, :]
+        outs.append(torch.einsum("blhk,bhkv->blhv", q[:, t], s))
+    return torch.stack(outs, 1), s
+
+
+def gated_delta_chunked(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor,
+                        episode_start: Tensor, s: Tensor, chunk: int,
+                        ) -> tuple[Tensor, Tensor]:
+    """The same rule over chunks of ``chunk`` timesteps (same arguments and result)."""
+    b, t, tok, h, dk = q.shape
+    dv = v.shape[-1]
+    n = -(-t // chunk)
+    pad = n * chunk - t
+    if pad:
+        q, k, v, g, beta = (F.pad(z, (0, 0) * (z.dim() - 2) + (0, pad))
+                            for z in (q, k, v, g, beta))
+        episode_start = F.pad(episode_start, (0, pad))
+    m = chunk * tok
+
+    def blocks(z: Tensor) -> Tensor:  # (B, n*chunk, L, H, ...) -> (B, H, n, M, ...)
+        return z.reshape(b, n, m, h, *z.shape[4:]).movedim(3, 1)
+
+    qc, kc, vc, gc, bc = (blocks(z) for z in (q, k, v, g, beta))
+    idx = torch.arange(m, device=q.device)
+    step = idx // tok  # timestep of each token within its chunk
+    end = (step + 1) * tok - 1  # the token after which a timestep's queries read
+    # episode segment of each token within its chunk, (B, 1, n, M)
+    seg = episode_start.reshape(b, n, chunk).long().cumsum(-1)[:, None][..., step]
+    same = seg[..., :, None] == seg[..., None, :]  # (B, 1, n, M, M)
+    big_g = gc.cumsum(-1)  # (B, H, n, M) cumulative log-decay
+    first = (seg == 0).to(q.dtype)  # tokens still in the episode of the incoming state
+
+    def decay(rows: Tensor, allowed: Tensor) -> Tensor:  # exp(rows_i - G_j) where allowed
+        return (rows[..., :, None] - big_g[..., None, :]).masked_fill(~allowed, -math.inf).exp()
+
+    # the writes: (I + A) [U | W] = [beta V | beta exp(G) K], u = U - W S0
+    a = bc[..., :, None] * (kc @ kc.transpose(-1, -2)) * decay(
+        big_g, same & (idx[:, None] > idx[None, :]))
+    rhs = torch.cat([bc[..., None] * vc, (bc * big_g.exp() * first)[..., None] * kc], -1)
+    eye = torch.eye(m, dtype=q.dtype, device=q.device)
+    u_v, w_k = torch.linalg.solve_triangular(eye + a, rhs, upper=False,
+                                             unitriangular=True).split([dv, dk], -1)
+    # the reads: each query sees the state after its timestep's last write
+    g_end = big_g[..., end]  # (B, H, n, M)
+    read = (qc @ kc.transpose(-1, -2)) * decay(g_end, same & (idx[None, :] <= end[:, None]))
+    q_state = (first * g_end.exp())[..., None] * qc  # (B, H, n, M, dk)
+    # the carry to the next chunk
+    g_last, seg_last = big_g[..., -1:], seg[..., -1:]
+    k_carry = ((g_last - big_g).masked_fill(seg != seg_last, -math.inf).exp()[..., None]
+               * kc).transpose(-1, -2)  # (B, H, n, dk, M)
+    s_decay = ((seg_last == 0) * g_last.exp())[..., None]  # (B, H, n, 1, 1)
+    outs = []
+    for i in range(n):
+        u = u_v[:, :, i] - w_k[:, :, i] @ s  # (B, H, M, dv)
+        outs.append(read[:, :, i] @ u + q_state[:, :, i] @ s)
+        s = s_decay[:, :, i] * s + k_carry[:, :, i] @ u
+    o = torch.stack(outs, 2).movedim(1, 3).reshape(b, n * chunk, tok, h, dv)
+    return o[:, :t], s
+
+
+def causal_time_conv(x: Tensor, state: Tensor, weight: Tensor, episode_start: Tensor,
+                     ) -> tuple[Tensor, Tensor]:
+    """Depthwise causal convolution along time, per token position, reset-aware.
+
+    x (B, T, L, C); state (B, K-1, L, C), the previous timesteps' inputs;
+    weight (C, K), the last tap on the current timestep. Taps reaching back
+    across an episode start read zeros. Returns (B, T, L, C) and the new state.
+    """
+    size = weight.shape[1]
+    b, t = x.shape[:2]
+    padded = torch.cat([state, x], 1)  # (B, K-1+T, L, C)
+    ids = torch.cat([torch.zeros(b, size - 1, dtype=torch.long, device=x.device),
+                     episode_start.long().cumsum(1)], 1)  # (B, K-1+T) episode index
+    out = x * weight[:, -1]
+    for lag in range(1, size):
+        lo = size - 1 - lag
+        same = (ids[:, lo:lo + t] == ids[:, size - 1:]).to(x.dtype)[..., None, None]
+        out = out + padded[:, lo:lo + t] * same * weight[:, lo]
+    keep = (ids[:, t:] == ids[:, -1:]).to(x.dtype)[..., None, None]
+    return out, padded[:, t:] * keep
+
+
+# ------------------------------------------------------------------ the layer
+class GatedDeltaNet(nn.Module):
+    """The temporal layer (``ltbench.model.TemporalLayer``): (B, T, L, D) -> (B, T, L, D)."""
+
+    def __init__(self, d_model: int, n_heads: int, tokens: int, head_k_dim: int | None = None,
+                 expand_v: float = EXPAND_V, conv_size: int = CONV_SIZE,
+                 chunk_tokens: int = CHUNK_TOKENS, form: str = "chunk") -> None:
+        super().__init__()
+        if form not in FORMS:
+            raise ConfigError(f"form must be one of {FORMS}, got {form!r}")
+        for name, value in (("tokens", tokens), ("conv_size", conv_size),
+                            ("chunk_tokens", chunk_tokens), ("n_heads", n_heads)):
+            if value < 1:
+                raise ConfigError(f"Got {value} for `{name}`; need >= 1")
+        dk = head_k_dim if head_k_dim is not None else d_model // n_heads
+        dv = _v_dim(dk, expand_v)
+        self.n_heads, self.tokens, self.head_k_dim, self.head_v_dim = n_heads, tokens, dk, dv
+        self.chunk = max(1, chunk_tokens // tokens)  # timesteps per chunk
+        self.form = form
+        kd, vd = n_heads * dk, n_heads * dv
+        self.norm = nn.LayerNorm(d_model)
+        self.q_proj = nn.Linear(d_model, kd, bias=False)
+        self.k_proj = nn.Linear(d_model, kd, bias=False)
+        self.v_proj = nn.Linear(d_model, vd, bias=False)
+        self.conv_weight = nn.Parameter(
+            torch.empty(2 * kd + vd, conv_size).uniform_(-1, 1) / math.sqrt(conv_size))
+        self.a_proj = nn.Linear(d_model, n_heads, bias=False)
+        self.b_proj = nn.Linear(d_model, n_heads, bias=False)
+        # decay rate A in [1, 16]; softplus(dt_bias) log-uniform in [0.001, 0.1]
+        self.A_log = nn.Parameter(torch.empty(n_heads).uniform_(1, 16).log())
+        dt = torch.exp(torch.empty(n_heads).uniform_(math.log(1e-3), math.log(0.1)))
+        self.dt_bias = nn.Parameter(dt + torch.log(-torch.expm1(-dt)))
+        self.g_proj = nn.Linear(d_model, vd, bias=False)
+        self.o_norm = nn.Parameter(torch.ones(dv))
+        self.o_proj = nn.Linear(vd, d_model, bias=False)
+
+    @classmethod
+    def for_model(cls, cfg: ModelConfig, match_params_to: int | None = None,
+                  **kwargs: Any) -> GatedDeltaNet:
+        """The layer for a model config; ``match_params_to`` picks the key head
+        width whose parameter count is closest to that number."""
+        if match_params_to is not None:
+            kwargs["head_k_dim"] = match_head_k_dim(
+                cfg.d_model, cfg.n_heads, match_params_to,
+                kwargs.get("expand_v", EXPAND_V), kwargs.get("conv_size", CONV_SIZE))
+        return cls(cfg.d_model, cfg.n_heads, tokens_per_timestep(cfg), **kwargs)
+
+    def initial_state(self, batch: int, device: torch.device | str) -> State:
+        dtype = self.o_norm.dtype
+        h, dk, dv = self.n_heads, self.head_k_dim, self.head_v_dim
+        return {
+            "S": torch.zeros(batch, h, dk, dv, dtype=dtype, device=device),
+            "conv": torch.zeros(batch, self.conv_weight.shape[1] - 1, self.tokens,
+                                self.conv_weight.shape[0], dtype=dtype, device=device),
+        }
+
+    def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
+        b, t, tok, _ = x.shape  # (B, T, L, D)
+        if tok != self.tokens:
+            raise ConfigError(f"GatedDeltaNet built for {self.tokens} tokens per timestep, "
+                              f"got {tok}")
+        h, dk, dv = self.n_heads, self.head_k_dim, self.head_v_dim
+        z = self.norm(x)
+        qkv = torch.cat([self.q_proj(z), self.k_proj(z), self.v_proj(z)], -1)  # (B, T, L, C)
+        qkv, conv = causal_time_conv(qkv, state["conv"], self.conv_weight, episode_start)
+        q, k, v = F.silu(qkv).split([h * dk, h * dk, h * dv], -1)
+        q = F.normalize(q.reshape(b, t, tok, h, dk), dim=-1) / math.sqrt(dk)
+        k = F.normalize(k.reshape(b, t, tok, h, dk), dim=-1)
+        v = v.reshape(b, t, tok, h, dv)
+        beta = torch.sigmoid(self.b_proj(z))  # (B, T, L, H)
+        g = -self.A_log.exp() * F.softplus(self.a_proj(z) + self.dt_bias)  # (B, T, L, H)
+        if self.form == "chunk":
+            o, s = gated_delta_chunked(q, k, v, g, beta, episode_start, state["S"],
+                                       min(self.chunk, t))
+        else:
+            o, s = gated_delta_recurrent(q, k, v, g, beta, episode_start, state["S"])
+        o = o * torch.rsqrt(o.pow(2).mean(-1, keepdim=True) + NORM_EPS) * self.o_norm
+        o = o * F.silu(self.g_proj(z).reshape(b, t, tok, h, dv))  # (B, T, L, H, dv)
+        return self.o_proj(o.reshape(b, t, tok, h * dv)), {"S": s, "conv": conv}
+
+
+def gdn_layer(cfg: ModelConfig) -> GatedDeltaNet:
+    """The GDN policy's temporal factory: one layer per DiT block, its size
+    matched to the RoboTTT layer of the same width and heads."""
+    return GatedDeltaNet.for_model(
+        cfg, match_params_to=ttt_layer_parameter_count(cfg.d_model, cfg.n_heads))
+
+
+def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
+         num_envs: int | None = None, model: dict[str, Any] | None = None,
+         context_length: int = 64, **_: Any) -> LearnedPolicy:
+    """The GDN policy: 16 registers unless ``model`` says otherwise (the tiny preset: 4)."""
+    config = {"registers": DEFAULT_REGISTERS, **(model or {}), "temporal": "gdn"}
+    return build_policy("gdn", env, seed=seed, checkpoint=checkpoint, num_envs=num_envs,
+                        config=config, temporal_factory=gdn_layer, context_length=context_length)
+
+
+# ------------------------------------------------------------------- latency
+def step_latency(positions: tuple[int, ...] = (16, 1024, 8192), d_model: int = 64,
+                 n_heads: int = 4, tokens: int = DEFAULT_REGISTERS + 5, repeats: int = 30,
+                 rounds: int = 5, fill_segment: int = 256, seed: int = 0) -> dict[str, Any]:
+    """Per-step inference latency of the layer alone at context positions.
+
+    The state is filled to each position by running the layer over that many
+    random timesteps (chunked, in segments); then one timestep (T = 1, batch 1)
+    is timed against it, as a denoising pass reads the state. Positions are
+    timed in interleaved rounds; each figure is the median in milliseconds.
+    """
+    torch.manual_seed(seed)
+    cfg = ModelConfig(d_model=d_model, n_heads=n_heads, registers=tokens - 5, chunk=4)
+    layer = gdn_layer(cfg).eval()
+    device = torch.device("cpu")
+    x1 = torch.randn(1, 1, tokens, d_model)
+    no_start = torch.zeros(1, 1, dtype=torch.bool)
+    states: dict[int, State] = {}
+    with torch.inference_mode():
+        state, filled = layer.initial_state(1, device), 0
+        for p in sorted(positions):
+            while filled < p:
+                n = min(fill_segment, p - filled)
+                start = torch.zeros(1, n, dtype=torch.bool)
+                start[0, 0] = filled == 0
+                _, state = layer(torch.randn(1, n, tokens, d_model), state, start)
+                filled += n
+            states[p] = state
+        times: dict[int, list[float]] = {p: [] for p in positions}
+        for _ in range(rounds):
+            for p in positions:
+                layer(x1, states[p], no_start)  # warm-up
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    layer(x1, states[p], no_start)
+                    times[p].append(time.perf_counter() - t0)
+    ms = {p: 1e3 * statistics.median(v) for p, v in times.items()}
+    lo, hi = min(positions), max(positions)
+    return {
+        "layer": "gdn", "d_model": d_model, "tokens": tokens,
+        "latency_ms": {str(p): ms[p] for p in positions},
+        "state_numel": {str(p): sum(v.numel() for v in states[p].values()) for p in positions},
+        f"ratio_{hi}_{lo}": ms[hi] / ms[lo],
+    }
