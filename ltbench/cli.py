@@ -22,6 +22,7 @@ from typing import Any, NoReturn
 
 from ltbench.data import EVAL_SEED_START, register_collect, register_merge
 from ltbench.errors import LtbenchError
+from ltbench.report import register_report
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -133,10 +134,14 @@ def _chosen_configs(args: argparse.Namespace, task: str, episodes: int) -> list[
 
 
 def _summary(results: Sequence[Any], label: str) -> str:
+    from ltbench.stats import bootstrap_interval
+
     n = len(results)
+    if n == 0:
+        return f"{label}: no episodes"
     ok = sum(r.success for r in results)
-    mean = sum(r.score for r in results) / max(n, 1)
-    text = f"{label}: {ok}/{n} succeeded, mean score {mean:.3f}"
+    score = bootstrap_interval([r.score for r in results])
+    text = f"{label}: {ok}/{n} succeeded, mean score {score.format(3)} (95% bootstrap CI)"
     fired = [r for r in results if r.fired]
     if fired:
         rec = sum(all(r.recovered) for r in fired)
@@ -241,17 +246,26 @@ def cmd_train(args: argparse.Namespace) -> int:
         steps=args.steps, workers=args.workers, progress=not args.json,
     )
     head, tail = losses[: max(1, len(losses) // 10)], losses[-max(1, len(losses) // 10):]
-    doc = {"checkpoint": str(out), "steps": len(losses),
-           "loss_first": sum(head) / len(head), "loss_last": sum(tail) / len(tail)}
-    _emit(args, doc, f"trained {args.policy} for {len(losses)} steps (loss "
-          f"{doc['loss_first']:.4f} -> {doc['loss_last']:.4f}); checkpoint: {out}")
+    doc: dict[str, Any] = {"checkpoint": str(out), "steps": len(losses),
+                           "loss_first": sum(head) / len(head),
+                           "loss_last": sum(tail) / len(tail)}
+    text = (f"trained {args.policy} for {len(losses)} steps (loss {doc['loss_first']:.4f} -> "
+            f"{doc['loss_last']:.4f}); checkpoint: {out}")
+    heldout = Path(out) / "heldout.json"
+    if heldout.exists():
+        doc["heldout"] = json.loads(heldout.read_text())
+        h = doc["heldout"]
+        text += (f"\nheld-out action-chunk MSE {h['model_mse']:.4f} against "
+                 f"{h['mean_action_mse']:.4f} for the mean action (ratio {h['ratio']:.2f}, "
+                 f"{h['episodes']} episodes)")
+    _emit(args, doc, text)
     return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from ltbench.learned import load_checkpoint
+    from ltbench.learned import read_spec
 
-    _, spec = load_checkpoint(args.checkpoint)
+    spec = read_spec(args.checkpoint)
     args.policy, args.perturb = spec.name, args.perturb
     args.obs_mode = args.obs_mode or spec.obs_mode
     args.control_hz = args.control_hz or spec.control_hz
@@ -383,6 +397,7 @@ def build_parser() -> ArgumentParser:
 
     register_collect(sub)
     register_merge(sub)
+    register_report(sub)
 
     from ltbench.registry import command_entry_points, load_attr
 

@@ -25,8 +25,11 @@ Per episode (Minari's layout): ``observations`` has one more entry than
 observations (entry 0 is the reset's) and holds ``stage`` (int), ``phase``
 (int), ``score`` (float) and ``is_correction`` (bool: whether ``actions[t]``
 came from the expert intervening; ``False`` outside DAgger and at the final
-observation). DAgger datasets add ``expert_action`` (the noise-free expert's
-action at every observation, zeros at the final one). Episode metadata
+observation). DAgger datasets, and expert datasets collected with action
+noise, add ``expert_action`` (the noise-free expert's action at every
+observation, zeros at the final one): the training targets of noisy
+demonstrations, which visit off-course states and are labelled with the
+way back. Episode metadata
 (``dataset.storage.get_episode_metadata``) holds ``config``, ``seed``,
 ``kind``, ``policy``, ``score``, ``success``, ``steps``, ``stages`` (JSON),
 ``corrections``, ``interventions`` and ``sha256`` (of the episode's arrays).
@@ -376,7 +379,7 @@ class _Worker:
                 options["split"] = s["split"]
         if s["perturb"] is not None:
             options["perturbations"] = [s["perturb"]]
-        rec = _Recorder(s["kind"] == "dagger")
+        rec = _Recorder(s["kind"] == "dagger" or (s["kind"] == "expert" and bool(s["noise"])))
         obs, info = self.env.reset(seed=seed, options=options or None)
         config = int(getattr(self.env.unwrapped, "config", 0) or 0)
         if s["kind"] == "video":
@@ -403,6 +406,8 @@ class _Worker:
         while True:
             action = np.asarray(self.policy.act(batch_obs(obs))[0], dtype=np.float32)
             correction, expert = False, None
+            if rec.expert is not None and dagger is None:
+                expert = self.policy.clean[0].copy()
             if dagger is not None:
                 expert = np.asarray(base.expert_action(), dtype=np.float32)
                 correction = dagger.step(action, expert, int(info["stage"]))
@@ -413,7 +418,7 @@ class _Worker:
             rec.step(float(reward), bool(terminated), bool(truncated))
             if terminated or truncated:
                 break
-        final_expert = None if dagger is None else np.zeros(ACTION_DIM, np.float32)
+        final_expert = None if rec.expert is None else np.zeros(ACTION_DIM, np.float32)
         rec.add(obs, info, None, False, final_expert)
         return _summary(rec, info, 0 if dagger is None else dagger.interventions)
 

@@ -9,6 +9,7 @@ overlap collection seeds.
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -20,6 +21,8 @@ from ltbench.learned import LearnedPolicy, PolicySpec
 from ltbench.presets import Preset, preset
 from ltbench.train import TrainConfig, train
 
+DATA_VERSION = "v2"
+"""Bumped when what a collection records changes (v2: noise-free labels)."""
 DATA_OBS_MODE = "privileged"
 """Demonstrations are stored with the privileged keys, a superset of what
 every state-based policy reads (the oracle reads ``stage``)."""
@@ -27,19 +30,38 @@ every state-based policy reads (the oracle reads ``stage``)."""
 
 @dataclass(frozen=True)
 class TrainPlan:
-    """What the presets fix for a training run."""
+    """What the presets fix for a training run.
+
+    ``timesteps`` is the number of timesteps per batch, whatever the
+    context length: a batch holds ``timesteps // context`` sequences, so a
+    single-step model sees as many samples per step as a sequence model
+    (a matched compute budget, DESIGN 6).
+    """
 
     episodes: int
     steps: int
-    batch_size: int
+    timesteps: int
     lr: float
+    """Peak learning rate. At ``tiny`` the held-out error of a single-step
+    model after 800 steps was 0.70 of the mean action's at 1e-3 and 0.29
+    at 3e-3."""
     noise: float
+    """Expert action noise. Per-second drift grows as ``noise / sqrt(control_hz)``,
+    so 0.03 at 5 Hz drifts like 0.07 at 30 Hz. With 0.1 at 5 Hz the Relay
+    expert, which switches between approach, descent and rise at
+    millimetre thresholds, chattered and timed out in all 60 tiny
+    demonstrations, and even a plain regressor's held-out error was 0.8 of
+    the mean action's (0.24 at 0.03, 0.07 without noise)."""
+    heldout: int
+    """Collected episodes kept out of training to measure the held-out error."""
 
 
 PLANS = {
-    "tiny": TrainPlan(episodes=60, steps=600, batch_size=16, lr=1e-3, noise=0.1),
-    "small": TrainPlan(episodes=150, steps=3000, batch_size=32, lr=5e-4, noise=0.1),
-    "paper": TrainPlan(episodes=1000, steps=20_000, batch_size=16, lr=5e-5, noise=0.1),
+    "tiny": TrainPlan(episodes=60, steps=800, timesteps=256, lr=3e-3, noise=0.03, heldout=6),
+    "small": TrainPlan(episodes=150, steps=3000, timesteps=512, lr=2e-3, noise=0.05,
+                       heldout=10),
+    "paper": TrainPlan(episodes=1000, steps=20_000, timesteps=16_384, lr=5e-5, noise=0.1,
+                       heldout=20),
 }
 
 
@@ -54,7 +76,8 @@ def demonstrations(task: str, p: Preset, seed: int, obs_mode: str, workers: int 
 
     plan = PLANS[p.name]
     mode = DATA_OBS_MODE if obs_mode in ("state", "privileged") else obs_mode
-    out = (root or cache_root() / "datasets") / f"{p.name}-seed{seed}"
+    name = f"{p.name}-seed{seed}-noise{plan.noise}-{DATA_VERSION}"
+    out = (root or cache_root() / "datasets") / name
     report = collect(CollectConfig(task=task, episodes=plan.episodes, out=str(out), seed=seed,
                                    noise=plan.noise, workers=workers, obs_mode=mode,
                                    control_hz=p.control_hz), progress=progress)
@@ -85,24 +108,98 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
                                                   progress=progress)
     env = ltbench.make(task, obs_mode=obs_mode, control_hz=p.control_hz)
     try:
-        learned = make_policy(policy, env, seed=seed, checkpoint=init,
-                              model=model_overrides(p, policy))
+        learned = make_policy(policy, env, seed=seed, model=model_overrides(p, policy),
+                              **_init_kwargs(init, policy))
     finally:
         env.close()
     if not isinstance(learned, LearnedPolicy):
         raise ConfigError(f"policy {policy!r} is not a learned policy; nothing to train")
     spec = PolicySpec(name=learned.spec.name, model=learned.spec.model,
-                      context_length=max(context_length, learned.context_length),
+                      context_length=(context_length if learned.model.has_temporal
+                                      else max(context_length, learned.context_length)),
                       obs_mode=obs_mode, control_hz=p.control_hz,
                       trained_on=f"{task} expert demonstrations ({path.name}), preset {p.name}")
     seq_len = context_length if learned.model.has_temporal else max(
         1, learned.spec.model.history_gap + 1)
-    loader = SequenceLoader(read_episodes(path), context_length=seq_len,
-                            chunk_size=spec.model.chunk, batch_size=plan.batch_size, seed=seed)
+    episodes = read_episodes(path)
+    train_eps, heldout = split_heldout(episodes, plan.heldout)
+    if init is None:
+        fit_normalization(learned.model, train_eps)
+    loader = SequenceLoader(train_eps, context_length=seq_len, chunk_size=spec.model.chunk,
+                            batch_size=max(1, plan.timesteps // seq_len), seed=seed)
     cfg = TrainConfig(steps=steps or plan.steps, lr=plan.lr, seed=seed,
                       warmup=min(50, (steps or plan.steps) // 10))
     losses = train(learned.model, _forever(loader), cfg, spec, out=out, progress=progress)
+    if heldout:
+        probe = LearnedPolicy(learned.model, spec, num_envs=len(heldout), seed=seed)
+        errors = heldout_chunk_error(probe, heldout, mean_action(train_eps))
+        (Path(out) / "heldout.json").write_text(json.dumps(errors, indent=1))
     return Path(out), losses
+
+
+def _init_kwargs(init: str | None, policy: str) -> dict[str, Any]:
+    """``--init`` of the same policy resumes from its weights; of another (RoboTTT
+    from a single-step checkpoint), the policy's ``init`` option takes it."""
+    from ltbench.learned import read_spec
+
+    if init is None:
+        return {}
+    return {"checkpoint": init} if read_spec(init).name == policy else {"init": init}
+
+
+def split_heldout(episodes: list[Any], n: int) -> tuple[list[Any], list[Any]]:
+    """The last ``n`` episodes (by seed) are held out; never fewer than one left to train."""
+    ordered = sorted(episodes, key=lambda e: e.seed)
+    n = min(n, len(ordered) - 1)
+    return (ordered[:len(ordered) - n], ordered[len(ordered) - n:]) if n > 0 else (ordered, [])
+
+
+def fit_normalization(model: Any, episodes: list[Any]) -> None:
+    """The model's state and action statistics from the training episodes' steps."""
+    import numpy as np
+    import torch
+
+    def cat(key: str) -> Any:
+        return torch.as_tensor(np.concatenate([np.asarray(e.obs[key])[:len(e)]
+                                               for e in episodes]))
+
+    actions = np.concatenate([e.actions[e.phase == 0] for e in episodes])
+    objects = cat("objects") if "objects" in episodes[0].obs else None
+    model.fit_normalization(cat("proprio"), objects, torch.as_tensor(actions))
+
+
+def mean_action(episodes: list[Any]) -> Any:
+    import numpy as np
+
+    return np.concatenate([e.actions[e.phase == 0] for e in episodes]).mean(0)
+
+
+def heldout_chunk_error(policy: LearnedPolicy, episodes: list[Any], mean: Any) -> dict[str, float]:
+    """Mean squared error of the sampled action chunks on held-out episodes
+    (teacher-forced), against predicting the training data's mean action.
+
+    Both over every real target entry of every step's chunk; ``ratio`` below
+    0.5 is the bar that learning is real (a falling loss is not enough).
+    """
+    import numpy as np
+
+    from ltbench.learned import teacher_forced_chunks
+
+    h = policy.spec.model.chunk
+    chunks = teacher_forced_chunks(policy, episodes)
+    model_se, mean_se, count = 0.0, 0.0, 0
+    for e, pred in zip(episodes, chunks, strict=True):
+        n = len(e)
+        ix = np.arange(n)[:, None] + np.arange(h)[None]  # (n, H)
+        inside = (ix < n) & (e.phase[np.minimum(ix, n - 1)] == 0) & (e.phase[:, None] == 0)
+        target = e.actions[np.minimum(ix, n - 1)]
+        model_se += float((((np.clip(pred, -1, 1) - target) ** 2).mean(-1) * inside).sum())
+        mean_se += float((((mean - target) ** 2).mean(-1) * inside).sum())
+        count += int(inside.sum())
+    model_mse, mean_mse = model_se / max(count, 1), mean_se / max(count, 1)
+    return {"model_mse": model_mse, "mean_action_mse": mean_mse,
+            "ratio": model_mse / mean_mse if mean_mse else float("nan"),
+            "episodes": len(episodes), "chunks": count}
 
 
 def _forever(loader: Any) -> Iterator[Any]:

@@ -63,13 +63,19 @@ def save_checkpoint(directory: str | Path, model: PolicyModel, spec: PolicySpec)
     return path
 
 
+def read_spec(directory: str | Path) -> PolicySpec:
+    """A checkpoint's record (policy name, model config, ...) without its weights."""
+    path = Path(directory)
+    if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
+        raise ConfigError(f"{path} is not a checkpoint (needs config.json and model.safetensors)")
+    return PolicySpec.from_json((path / "config.json").read_text())
+
+
 def load_checkpoint(directory: str | Path, temporal_factory: Any = None) -> tuple[
     PolicyModel, PolicySpec
 ]:
     path = Path(directory)
-    if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
-        raise ConfigError(f"{path} is not a checkpoint (needs config.json and model.safetensors)")
-    spec = PolicySpec.from_json((path / "config.json").read_text())
+    spec = read_spec(path)
     model = PolicyModel(spec.model, temporal_factory)
     model.load_state_dict(load_file(str(path / "model.safetensors")))
     return model.eval(), spec
@@ -112,6 +118,11 @@ class LearnedPolicy(Policy):
         self.states = [_select_state(m, a, b) for a, b in zip(init, self.states, strict=True)]
 
     def act(self, obs: ObsBatch) -> ActionBatch:
+        return np.clip(self.act_chunk(obs)[:, 0], -1.0, 1.0).astype(np.float32)
+
+    def act_chunk(self, obs: ObsBatch) -> np.ndarray:
+        """This step's whole sampled action chunk, (num_envs, H, 16), unclipped;
+        advances the policy's state exactly as :meth:`act` does."""
         gap = self.spec.model.history_gap
         keys = [k for k in obs if k not in ("hidden",)]
         frames = []
@@ -132,7 +143,36 @@ class LearnedPolicy(Policy):
         chunk, self.states = self.model.sample(tensors, self.states, torch.as_tensor(start),
                                                commit=self.commit, noise=noise)
         self._fresh[:] = False
-        return np.clip(chunk[:, 0].numpy(), -1.0, 1.0).astype(np.float32)
+        return chunk.numpy()
+
+
+def teacher_forced_chunks(policy: LearnedPolicy, episodes: Sequence[Any]) -> list[np.ndarray]:
+    """The chunks ``policy`` samples along recorded episodes, (len, H, 16) each.
+
+    Teacher forcing: at every step the policy is fed the episode's own
+    observation, through the same :meth:`LearnedPolicy.act_chunk` path a
+    rollout uses, so its memory holds the recorded history. Episodes run
+    side by side, ``policy.num_envs`` at a time (shorter ones are padded with
+    their last observation and the padding is dropped).
+    """
+    out: list[np.ndarray] = []
+    n = policy.num_envs
+    for k in range(0, len(episodes), n):
+        group = list(episodes[k:k + n])
+        policy.reset()
+        longest = max(len(e) for e in group)
+        chunks = []
+        for t in range(longest):
+            rows = [min(t, len(e) - 1) for e in group] + [0] * (n - len(group))
+            eps = group + [group[0]] * (n - len(group))
+            obs: dict[str, Any] = {key: np.stack([e.obs[key][r] for e, r in zip(eps, rows,
+                                                                                  strict=True)])
+                                   for key in eps[0].obs}
+            obs["instruction"] = tuple(e.instruction for e in eps)
+            chunks.append(policy.act_chunk(obs))
+        stacked = np.stack(chunks, axis=1)  # (n, longest, H, 16)
+        out.extend(stacked[i, :len(e)] for i, e in enumerate(group))
+    return out
 
 
 def _select_state(mask: torch.Tensor, init: Any, current: Any) -> Any:

@@ -6,7 +6,10 @@ episode followed by a sub-trajectory of a robot episode of the same
 configuration). Each timestep ``t`` carries the action-chunk target
 ``A_t = a_t .. a_{t+H-1}`` (``H = chunk_size``), taken from the episode, so
 a chunk may reach past the end of the sequence but never past the end of
-its episode.
+its episode. The targets of an expert episode collected with action noise
+are the noise-free expert actions it recorded (``expert_action``), not the
+noisy ones it executed: the noise makes the demonstrations visit states off
+the expert's path, and the label there is the way back.
 
 Masks (every array is padding-safe: padded entries are zeros / ``False``):
 
@@ -149,13 +152,17 @@ def read_episodes(path: str | os.PathLike[str]) -> list[Episode]:
         instructions = raw.observations.get("instruction", [""])
         infos = raw.infos or {}
         config = meta.get("options", {}).get("config", meta.get("config", 0))
+        kind = str(meta.get("kind", "expert"))
+        actions = raw.actions
+        if kind == "expert" and "expert_action" in infos:
+            actions = infos["expert_action"][:n]
         episodes.append(Episode(
             obs=obs, instruction=str(instructions[0]),
-            actions=np.asarray(raw.actions, np.float32),
+            actions=np.asarray(actions, np.float32),
             stage=np.asarray(infos["stage"][:n], np.int64),
             phase=np.asarray(infos["phase"][:n], np.int64),
             is_correction=np.asarray(infos["is_correction"][:n], bool),
-            kind=str(meta.get("kind", "expert")), config=int(config),
+            kind=kind, config=int(config),
             seed=int(meta.get("seed", -1)), source=str(meta.get("source", source)), meta=meta,
         ))
     return episodes

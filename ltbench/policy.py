@@ -97,7 +97,8 @@ class ExpertPolicy(_PerEnvRandom):
 
     Each action comes from the environment's ``expert_action()`` (privileged
     simulator state), plus Gaussian noise of scale ``noise`` from the
-    policy's per-environment streams, clipped to [-1, 1].
+    policy's per-environment streams, clipped to [-1, 1]. ``clean`` holds
+    the last step's noise-free actions: the labels of noisy demonstrations.
     """
 
     metadata = PolicyMetadata(name="expert")
@@ -110,12 +111,14 @@ class ExpertPolicy(_PerEnvRandom):
             raise ConfigError(f"noise must be >= 0, got {noise}")
         super().__init__(_num_envs(env), seed)
         self.env, self.noise = env, float(noise)
+        self.clean = np.zeros((self.num_envs, ACTION_DIM), np.float32)
 
     def act(self, obs: ObsBatch) -> ActionBatch:
         if hasattr(self.env, "call") and hasattr(self.env, "num_envs"):
             actions = np.stack(self.env.call("expert_action")).astype(np.float32)
         else:
             actions = self.env.unwrapped.expert_action()[None].astype(np.float32)
+        self.clean = np.clip(actions, -1, 1)
         if self.noise:
             for i, rng in enumerate(self.rngs):
                 actions[i] += rng.normal(0, self.noise, ACTION_DIM).astype(np.float32)

@@ -76,6 +76,7 @@ def test_expert_dataset_loads_with_minari_and_round_trips_exactly(
             assert not episode.infos["is_correction"][t]
             action = policy.act(batch_obs(obs))[0]
             assert np.array_equal(episode.actions[t], action)
+            assert np.array_equal(episode.infos["expert_action"][t], policy.clean[0])
             obs, reward, terminated, truncated, info = env.step(action)
             assert episode.rewards[t] == reward and episode.terminations[t] == terminated
             t += 1
@@ -88,7 +89,9 @@ def test_expert_dataset_loads_with_minari_and_round_trips_exactly(
     episodes = read_episodes(expert_root)
     raw = next(dataset.iterate_episodes())
     assert np.array_equal(episodes[0].obs["objects"], raw.observations["objects"][:-1])
-    assert np.array_equal(episodes[0].actions, raw.actions)
+    # A noisy expert's targets are the noise-free actions it recorded.
+    assert not np.array_equal(raw.infos["expert_action"][:-1], raw.actions)
+    assert np.array_equal(episodes[0].actions, raw.infos["expert_action"][:-1])
     assert episodes[0].instruction == raw.observations["instruction"][0]
 
 
