@@ -74,6 +74,7 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
     from ltbench.registry import task_id
     from ltbench.results import append_rows
     from ltbench.runner import episode_json, episode_row, run_episodes
+    from ltbench.vector_eval import run_episodes_vector
 
     task = task_id(args.task)
     configs = _chosen_configs(args, task, episodes)
@@ -81,13 +82,19 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
         episodes = len(configs)
     results = []
     bar = _progress(episodes, f"{policy} on {task}", enabled=not args.json and episodes > 1)
-    for r in run_episodes(
-        task, policy, seed=args.seed, episodes=episodes, mode=args.mode, obs_mode=args.obs_mode,
-        perturb=args.perturb, video=getattr(args, "video", None),
+    common: dict[str, Any] = dict(
+        seed=args.seed, episodes=episodes, mode=args.mode, obs_mode=args.obs_mode,
+        perturb=args.perturb,
         env_kwargs={"control_hz": args.control_hz} if args.control_hz else None,
         policy_kwargs=policy_kwargs, configs=configs,
         split=args.split if configs is None else None,
-    ):
+    )
+    video = getattr(args, "video", None)
+    num_envs = getattr(args, "num_envs", 1)
+    runs = (run_episodes_vector(task, policy, num_envs=num_envs, **common)
+            if num_envs > 1 and video is None else run_episodes(task, policy, video=video,
+                                                                **common))
+    for r in runs:
         results.append(r)
         if args.json:
             print(json.dumps(episode_json(r)), flush=True)
@@ -238,6 +245,8 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """Under ``torchrun`` every rank trains (data parallel) and rank 0 reports."""
+    from ltbench import distributed
     from ltbench.experiment import train_policy
 
     out, losses = train_policy(
@@ -245,6 +254,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         obs_mode=args.obs_mode, data=args.data, init=args.init, seed=args.seed, out=args.out,
         steps=args.steps, workers=args.workers, progress=not args.json,
     )
+    if not distributed.is_main():
+        return 0
     head, tail = losses[: max(1, len(losses) // 10)], losses[-max(1, len(losses) // 10):]
     doc: dict[str, Any] = {"checkpoint": str(out), "steps": len(losses),
                            "loss_first": sum(head) / len(head),
@@ -323,6 +334,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--video", default=None, metavar="PATH",
                    help="a folder (one video per episode) or an .mp4 file")
     p.add_argument("--csv", default=None, metavar="PATH", help="append one row per episode")
+    p.add_argument("--num-envs", type=positive_int, default=1,
+                   help="environments stepped in one batch (not with --video)")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_rollout)
 
@@ -382,6 +395,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--control-hz", type=float, default=None, help="default: the checkpoint's")
     p.add_argument("--perturb", default=None, metavar="HOOK")
     p.add_argument("--csv", default=None, metavar="PATH")
+    p.add_argument("--num-envs", type=positive_int, default=8,
+                   help="environments stepped in one batch (default 8, at most --episodes)")
     p.add_argument("--json", action="store_true")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_eval)

@@ -5,6 +5,12 @@ first and caches them (under ``$LTBENCH_CACHE``, default
 ``~/.cache/ltbench``), keyed by everything that decides their content, so a
 second run reuses them. Evaluation runs on evaluation seeds, which never
 overlap collection seeds.
+
+Under ``torchrun`` (``torchrun --nproc_per_node 2 -m ltbench.cli train ...``)
+training is data parallel (:mod:`ltbench.train`): rank 0 collects the
+demonstrations while the others wait and then read its cache, each rank
+samples its own batches (loader seed ``seed + rank``), and only rank 0
+writes the checkpoint and the held-out error.
 """
 
 from __future__ import annotations
@@ -97,6 +103,7 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
                  progress: bool = True) -> tuple[Path, list[float]]:
     """Train one policy on one task's demonstrations; returns the checkpoint and losses."""
     import ltbench
+    from ltbench import distributed
     from ltbench.loader import SequenceLoader, read_episodes
     from ltbench.policy import make_policy
     from ltbench.registry import task_id
@@ -104,8 +111,10 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
     p = preset(preset_name)
     task = task_id(task)
     plan = PLANS[p.name]
-    path = Path(data) if data else demonstrations(task, p, seed, obs_mode, workers,
-                                                  progress=progress)
+    distributed.init_from_env()
+    with distributed.main_first():
+        path = Path(data) if data else demonstrations(
+            task, p, seed, obs_mode, workers, progress=progress and distributed.is_main())
     env = ltbench.make(task, obs_mode=obs_mode, control_hz=p.control_hz)
     try:
         learned = make_policy(policy, env, seed=seed, model=model_overrides(p, policy),
@@ -126,14 +135,16 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
     if init is None:
         fit_normalization(learned.model, train_eps)
     loader = SequenceLoader(train_eps, context_length=seq_len, chunk_size=spec.model.chunk,
-                            batch_size=max(1, plan.timesteps // seq_len), seed=seed)
+                            batch_size=max(1, plan.timesteps // seq_len),
+                            seed=seed + distributed.rank())
     cfg = TrainConfig(steps=steps or plan.steps, lr=plan.lr, seed=seed,
                       warmup=min(50, (steps or plan.steps) // 10))
     losses = train(learned.model, _forever(loader), cfg, spec, out=out, progress=progress)
-    if heldout:
+    if heldout and distributed.is_main():
         probe = LearnedPolicy(learned.model, spec, num_envs=len(heldout), seed=seed)
         errors = heldout_chunk_error(probe, heldout, mean_action(train_eps))
         (Path(out) / "heldout.json").write_text(json.dumps(errors, indent=1))
+    distributed.barrier()
     return Path(out), losses
 
 

@@ -8,10 +8,35 @@ carried across segment boundaries and detached there; freezing all but the
 temporal layers and registers for pretraining; AdamW with a cosine or
 warmup-stable-decay schedule; gradient clipping; safetensors checkpoints
 that resume; a progress bar.
+
+Data parallel under ``torchrun`` (DDP). Started as ::
+
+    torchrun --nproc_per_node 2 -m ltbench.cli train --policy single_step \
+        --task Relay-v0 --preset tiny --out runs/relay
+
+each process is one rank of a gloo process group (:mod:`ltbench.distributed`
+joins it from torchrun's ``RANK``/``WORLD_SIZE``/``MASTER_*`` variables;
+:func:`train` does so itself when the caller has not). :func:`train` then
+wraps the model in :class:`~torch.nn.parallel.DistributedDataParallel`
+through :class:`LossModule` (DDP wraps ``forward``; the model's loss is the
+method :meth:`PolicyModel.loss`), which broadcasts rank 0's weights and
+buffers (the normalisation statistics) at the start and averages the
+gradients of every step, so all ranks take the same optimiser steps and
+end with identical weights. Each rank should draw different batches: the
+caller seeds its loader with ``seed + rank`` (as
+:func:`ltbench.experiment.train_policy` does), and the flow noise of rank
+``r`` comes from its own stream. A truncated-BPTT step runs every segment's
+backward without synchronising (``no_sync``) and reduces once, on the
+last. Only rank 0 shows the progress bar and writes the checkpoint; the
+other ranks wait for it. The losses returned (and saved) are the means
+over ranks. The effective batch is ``world_size`` times the loader's; the
+learning rate is not rescaled.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
 import math
 import time
@@ -22,8 +47,10 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
+from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from ltbench import distributed
 from ltbench.errors import ConfigError
 from ltbench.learned import PolicySpec, save_checkpoint
 from ltbench.model import PolicyModel, to_tensors
@@ -97,28 +124,47 @@ def batch_tensors(batch: Any, model: PolicyModel, device: str = "cpu") -> dict[s
     }
 
 
+class LossModule(torch.nn.Module):
+    """The model with :meth:`PolicyModel.loss` as its ``forward``, for DDP to wrap."""
+
+    def __init__(self, model: PolicyModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args: Any, **kwargs: Any) -> tuple[torch.Tensor, list[Any]]:
+        return self.model.loss(*args, **kwargs)
+
+
 def sequence_loss(model: PolicyModel, t: dict[str, Any], cfg: TrainConfig,
-                  generator: torch.Generator | None = None, backward: bool = True) -> float:
+                  generator: torch.Generator | None = None, backward: bool = True,
+                  ddp: DistributedDataParallel | None = None) -> float:
     """The loss of one batch, with truncated BPTT over segments.
 
     Each segment's loss is weighted by its share of the batch's loss-bearing
     timesteps, so the result equals the whole-sequence loss; the temporal
-    state carries into the next segment, detached.
+    state carries into the next segment, detached. With ``ddp`` (the model
+    wrapped in a :class:`LossModule`) the gradients are averaged over ranks
+    once, in the last segment's backward; every segment runs its backward,
+    even one without loss-bearing steps, so the ranks' reductions pair up.
     """
     total_t = t["actions"].shape[1]
     seg = cfg.segment or total_t
     weight_all = t["loss_mask"].float().sum().clamp(min=1.0)
+    loss_fn = ddp if ddp is not None else model.loss
     states = None
     total = 0.0
     for s0 in range(0, total_t, seg):
         sl = slice(s0, s0 + seg)
+        last = s0 + seg >= total_t
         obs = {k: v[:, sl] for k, v in t["obs"].items()}
-        loss, states = model.loss(obs, t["actions"][:, sl], t["action_mask"][:, sl],
-                                  t["loss_mask"][:, sl], t["episode_start"][:, sl], states,
-                                  shared_tau=cfg.shared_tau, generator=generator)
-        w = t["loss_mask"][:, sl].float().sum() / weight_all
-        if backward and w > 0:
-            (loss * w).backward()
+        sync = ddp.no_sync() if ddp is not None and not last else contextlib.nullcontext()
+        with sync:
+            loss, states = loss_fn(obs, t["actions"][:, sl], t["action_mask"][:, sl],
+                                   t["loss_mask"][:, sl], t["episode_start"][:, sl], states,
+                                   shared_tau=cfg.shared_tau, generator=generator)
+            w = t["loss_mask"][:, sl].float().sum() / weight_all
+            if backward and (w > 0 or ddp is not None):
+                (loss * w).backward()
         total += float(loss.detach() * w)
         states = detach_state(states)
     return total
@@ -136,10 +182,20 @@ def detach_state(state: Any) -> Any:
     raise TypeError(f"unsupported temporal state type {type(state).__name__}")
 
 
+RANK_STREAM = 1_000_003
+"""Rank ``r``'s flow-noise stream starts at ``seed + step + r * RANK_STREAM``."""
+
+
 def train(model: PolicyModel, batches: Iterator[Any], cfg: TrainConfig, spec: PolicySpec,
           out: str | Path | None = None, progress: bool = True) -> list[float]:
     """Train ``model`` for ``cfg.steps`` batches; checkpoint into ``out``
-    (resuming from it when it holds an unfinished run). Returns the losses."""
+    (resuming from it when it holds an unfinished run). Returns the losses.
+
+    Under ``torchrun`` this is one rank of a data-parallel run (see the
+    module docstring); ``out`` must then be a directory every rank sees.
+    """
+    distributed.init_from_env()
+    rank = distributed.rank()
     torch.manual_seed(cfg.seed)
     params = set_trainable(model, cfg.trainable)
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -147,25 +203,52 @@ def train(model: PolicyModel, batches: Iterator[Any], cfg: TrainConfig, spec: Po
     losses: list[float] = []
     if out is not None and (Path(out) / "train_state.json").exists():
         start, losses = _resume(Path(out), model, opt)
-    gen = torch.Generator().manual_seed(cfg.seed + start)
+    start = distributed.same_on_all_ranks(start, "the step to resume from")
     model.train()
-    bar = tqdm(range(start, cfg.steps), desc=f"train {spec.name}", disable=not progress,
-               leave=False)
+    ddp = None
+    if distributed.is_distributed() and start < cfg.steps:
+        first = next(batches)
+        batches = itertools.chain([first], batches)
+        unused = leaves_parameters_unused(model, batch_tensors(first, model), cfg, params)
+        ddp = DistributedDataParallel(LossModule(model), find_unused_parameters=unused)
+    gen = torch.Generator().manual_seed(cfg.seed + start + rank * RANK_STREAM)
+    bar = tqdm(range(start, cfg.steps), desc=f"train {spec.name}",
+               disable=not progress or rank != 0, leave=False)
     t0 = time.perf_counter()
     for step in bar:
         for group in opt.param_groups:
             group["lr"] = learning_rate(step, cfg)
         opt.zero_grad(set_to_none=True)
-        loss = sequence_loss(model, batch_tensors(next(batches), model), cfg, gen)
+        loss = sequence_loss(model, batch_tensors(next(batches), model), cfg, gen, ddp=ddp)
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
-        losses.append(loss)
+        losses.append(distributed.mean_over_ranks(loss))
         if step % cfg.log_every == 0:
-            bar.set_postfix(loss=f"{loss:.4f}")
+            bar.set_postfix(loss=f"{losses[-1]:.4f}")
     model.eval()
-    if out is not None:
+    if out is not None and rank == 0:
         save_training(Path(out), model, spec, opt, cfg, losses, time.perf_counter() - t0)
+    distributed.barrier()
     return losses
+
+
+def leaves_parameters_unused(model: PolicyModel, t: dict[str, Any], cfg: TrainConfig,
+                             params: list[torch.nn.Parameter]) -> bool:
+    """Whether the loss of a batch's first segment leaves a trainable parameter
+    without a gradient (the object encoder of a model without objects): DDP
+    must then look for unused parameters every step, and only then.
+
+    Reads gradients with :func:`torch.autograd.grad` and draws its noise from
+    its own stream, so the training run itself is untouched.
+    """
+    seg = cfg.segment or t["actions"].shape[1]
+    sl = slice(0, seg)
+    loss, _ = model.loss({k: v[:, sl] for k, v in t["obs"].items()}, t["actions"][:, sl],
+                         t["action_mask"][:, sl], t["loss_mask"][:, sl],
+                         t["episode_start"][:, sl], shared_tau=cfg.shared_tau,
+                         generator=torch.Generator().manual_seed(0))
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    return any(g is None for g in grads)
 
 
 def save_training(out: Path, model: PolicyModel, spec: PolicySpec, opt: torch.optim.Optimizer,

@@ -1,0 +1,64 @@
+"""Batched evaluation plays the sequential runner's episodes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from ltbench.errors import ConfigError
+from ltbench.runner import run_episodes
+from ltbench.types import EpisodeResult
+from ltbench.vector_eval import run_episodes_vector
+
+SEED = 1_000_000
+HZ = {"control_hz": 5}
+
+
+def record(r: EpisodeResult, with_hash: bool = True) -> tuple[Any, ...]:
+    """Everything an episode reports but its timings."""
+    row = (r.task, r.config, r.split, r.mode, r.policy, r.seed, r.score, r.success,
+           tuple(r.stages), r.steps, repr(r.fired), tuple(r.recovered), r.extra)
+    return (*row, r.sha256) if with_hash else row
+
+
+@pytest.fixture(scope="module")
+def single_step_sequential() -> list[EpisodeResult]:
+    return list(run_episodes("Relay-v0", "single_step", seed=SEED, episodes=3, env_kwargs=HZ))
+
+
+def test_noisy_perturbed_expert_matches_the_sequential_runner_bit_for_bit() -> None:
+    """Two envs for three episodes: one env takes a second episode (a seeded
+    reset, a policy stream reseeded) while the other runs as filler."""
+    kwargs: dict[str, Any] = {"seed": SEED, "episodes": 3, "perturb": "push_gripper",
+                              "env_kwargs": HZ, "policy_kwargs": {"noise": 0.03},
+                              "configs": [0, 0, 0]}
+    seq = list(run_episodes("Relay-v0", "expert", **kwargs))
+    vec = list(run_episodes_vector("Relay-v0", "expert", num_envs=2, **kwargs))
+    assert [r.seed for r in vec] == [SEED, SEED + 1, SEED + 2]  # in episode order
+    assert [record(r) for r in vec] == [record(r) for r in seq]
+    assert all(r.fired and r.success for r in vec)  # the perturbation ran and was recorded
+    assert len({r.steps for r in vec}) > 1  # episodes of different lengths
+    assert all(r.latency_ms_mean > 0 and r.wall_s > 0 for r in vec)
+
+
+def test_learned_policy_on_one_env_matches_bit_for_bit(
+        single_step_sequential: list[EpisodeResult]) -> None:
+    vec = list(run_episodes_vector("Relay-v0", "single_step", seed=SEED, episodes=3,
+                                   num_envs=1, env_kwargs=HZ))
+    assert [record(r) for r in vec] == [record(r) for r in single_step_sequential]
+
+
+def test_learned_policy_in_a_batch_plays_the_same_episodes(
+        single_step_sequential: list[EpisodeResult]) -> None:
+    vec = list(run_episodes_vector("Relay-v0", "single_step", seed=SEED, episodes=3,
+                                   num_envs=8, env_kwargs=HZ))  # capped at 3 envs
+    assert [record(r, with_hash=False) for r in vec] == [
+        record(r, with_hash=False) for r in single_step_sequential]
+
+
+def test_bad_arguments_raise() -> None:
+    with pytest.raises(ConfigError, match="configs has 1 entries for 2 episodes"):
+        next(run_episodes_vector("Relay-v0", "random", seed=SEED, episodes=2, configs=[0]))
+    with pytest.raises(ConfigError, match="num_envs must be >= 1, got 0"):
+        next(run_episodes_vector("Relay-v0", "random", seed=SEED, episodes=2, num_envs=0))
