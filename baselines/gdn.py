@@ -328,11 +328,13 @@ def gdn_layer(cfg: ModelConfig) -> GatedDeltaNet:
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
          num_envs: int | None = None, model: dict[str, Any] | None = None,
-         context_length: int = 64, **_: Any) -> LearnedPolicy:
-    """The GDN policy: 16 registers unless ``model`` says otherwise (the tiny preset: 4)."""
+         context_length: int = 64, commit: str = "clean", **_: Any) -> LearnedPolicy:
+    """The GDN policy: 16 registers unless ``model`` says otherwise (the tiny preset: 4).
+    ``commit`` is the state-commit option of :meth:`ltbench.model.PolicyModel.sample`."""
     config = {"registers": DEFAULT_REGISTERS, **(model or {}), "temporal": "gdn"}
     return build_policy("gdn", env, seed=seed, checkpoint=checkpoint, num_envs=num_envs,
-                        config=config, temporal_factory=gdn_layer, context_length=context_length)
+                        config=config, temporal_factory=gdn_layer, context_length=context_length,
+                        commit=commit)
 
 
 # ------------------------------------------------------------------- latency

@@ -159,7 +159,7 @@ def kv_layer(cfg: ModelConfig, max_context: int = DEFAULT_MAX_CONTEXT) -> KVAtte
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
          num_envs: int | None = None, model: dict[str, Any] | None = None,
          context_length: int = 64, max_context: int = DEFAULT_MAX_CONTEXT,
-         **_: Any) -> LearnedPolicy:
+         commit: str = "clean", **_: Any) -> LearnedPolicy:
     """The KV-cache reference policy: 16 registers unless ``model`` says otherwise.
 
     ``max_context`` (timesteps of one episode the cache may hold) must be at
@@ -173,7 +173,7 @@ def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | N
     policy = build_policy("kv_transformer", env, seed=seed, checkpoint=checkpoint,
                           num_envs=num_envs, config=config,
                           temporal_factory=functools.partial(kv_layer, max_context=max_context),
-                          context_length=context_length)
+                          context_length=context_length, commit=commit)
     policy.metadata = dataclasses.replace(policy.metadata, constant_memory=False)
     return policy
 

@@ -280,7 +280,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     args.policy, args.perturb = spec.name, args.perturb
     args.obs_mode = args.obs_mode or spec.obs_mode
     args.control_hz = args.control_hz or spec.control_hz
-    results = _run_and_report(args, spec.name, args.episodes, {"checkpoint": args.checkpoint})
+    kwargs: dict[str, Any] = {"checkpoint": args.checkpoint}
+    if args.commit is not None:
+        kwargs["commit"] = args.commit
+    results = _run_and_report(args, spec.name, args.episodes, kwargs)
     print(_summary(results, f"{spec.name} ({args.checkpoint}) on {args.task}"),
           file=sys.stderr if args.json else sys.stdout)
     return 0
@@ -397,6 +400,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--csv", default=None, metavar="PATH")
     p.add_argument("--num-envs", type=positive_int, default=8,
                    help="environments stepped in one batch (default 8, at most --episodes)")
+    p.add_argument("--commit", choices=("clean", "last"), default=None,
+                   help="sequence policies: commit the temporal state from a pass over the "
+                        "clean chunk (default) or from the last denoising pass")
     p.add_argument("--json", action="store_true")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_eval)
