@@ -22,6 +22,7 @@ from typing import Any, NoReturn
 
 from ltbench.data import EVAL_SEED_START, register_collect, register_merge
 from ltbench.errors import LtbenchError
+from ltbench.probe import register_probe
 from ltbench.report import register_report
 
 Handler = Callable[[argparse.Namespace], int]
@@ -419,6 +420,7 @@ def build_parser() -> ArgumentParser:
     register_collect(sub)
     register_merge(sub)
     register_report(sub)
+    register_probe(sub)
 
     from ltbench.registry import command_entry_points, load_attr
 

@@ -1,0 +1,1156 @@
+"""``ltbench probe``: aliased-decision accuracy, the memory signal at any scale (DESIGN 7).
+
+Closed-loop scores mix motor skill and memory. The probe measures memory
+alone: at each aliased decision point of held-out expert episodes the policy
+is fed the expert's own history (teacher forcing) and its action chunk is
+scored against the expert's choice and the aliased alternative.
+
+Episodes. Noise-free expert episodes on evaluation seeds (``--seed``, from
+:data:`ltbench.data.EVAL_SEED_START`, which collection never uses), recorded
+in ``obs_mode="privileged"`` (the images a camera policy reads are rendered
+beside them). Tasks with several configurations use those of the ``test``
+split, which training never draws: in ``one_shot`` mode every seed is run
+under ``--configs`` evenly spaced test configurations, the same layout under
+different targets (as ``ltbench audit`` does), so the audit's
+cross-configuration pairs appear; in ``language`` mode each seed takes the
+next test configuration in turn. Each episode is also an
+:class:`ltbench.aliasing.Trajectory`, built exactly as
+:func:`ltbench.aliasing.collect_expert_trajectories` builds it (a test checks
+that both agree).
+
+Decisions. The audit's pair finder (:func:`ltbench.aliasing.matched_pairs`,
+its tolerances and its :data:`~ltbench.aliasing.ACTION_THRESHOLD` on
+:func:`~ltbench.aliasing.chunk_difference`) gives every pair of timesteps
+whose observations match while the expert's next chunks differ. A pair is
+kept when the privileged ``hidden`` state differs between its two sides
+(more than :data:`~ltbench.aliasing.HIDDEN_TOLERANCE`: that difference is
+what memory must supply) and when the two sides' expert futures still
+differ by more than the threshold over :data:`BRANCH_SECONDS` (2 s): a
+change of plan, not a turn taken one step earlier. At 5 Hz the audit's
+0.5 s chunk is two steps, and one step of timing at a turn already differs
+by 0.28: Relay's descents onto pad A before and after the tap on B pair up
+that way, and their futures differ by only 0.19 over 2 s, while the aliased
+rise from pad A (to B, or to the button) differs by 0.96 to 1.07. Pairs left
+out are counted (``same_hidden``, ``transient``). The kept pairs are then
+matched greedily, closest observations first (ties: largest action
+difference), so that each timestep is in at most one pair: a timestep that
+matches both the other branch's twin and that twin's neighbour counts once.
+Each matched pair gives two *decisions*, one from each side, each with the
+other side as its *alternative*: both branches are scored equally often.
+
+Scoring. One teacher-forced pass per episode gives the policy's chunk at
+every timestep: the episode's observations are fed step by step through
+``act_chunk`` (the whole chunk that ``act`` takes its first action from:
+the same path as a rollout), or ``act`` for a policy without one (its chunk
+is that one action). The chunk is clipped to [-1, 1] and fitted to the
+audit's chunk length (``chunk_steps``: 0.5 s, at least 2 steps): cut when
+longer, the last action repeated when shorter. The decision is *correct*
+when :func:`~ltbench.aliasing.chunk_difference` (the mean over the chunk's
+steps of the L2 distance of the translation parts, both arms: the audit's
+own measure) to the expert's chunk is strictly smaller than to the
+alternative's; an exact tie counts as wrong. The two references are more
+than the audit threshold (0.25) apart by construction.
+
+Chance is 0.5: every decision is two-way, and the two sides of a pair see
+the same observation, so a policy whose chunk does not depend on the past
+outputs the same chunk on both and gets exactly one of the two right,
+whatever that chunk is (up to its sampling noise and the audit's 5 mm
+tolerance): memoryless policies sit at chance by construction, whatever
+their motor skill. A uniformly random policy is at 0.5 in expectation by the
+same symmetry. Where more than two branches alias (Circuit's one-shot
+start, one branch per target), the matching pairs them up two by two. The
+*expert* reference is 1.0 by construction (its chunk is the expert's chunk,
+at distance 0): ``--policy expert`` scores the recorded expert chunks (with
+``--closed-loop`` the scripted expert drives). Accuracy carries a 95% Wilson
+interval (:func:`ltbench.stats.proportion_interval`), which treats the
+decisions as independent; the two sides of a pair and the neighbouring
+decisions of one episode are not quite, so read its width as a lower bound.
+
+Distance. Each decision's *disambiguation distance* is how far back, in
+timesteps, the expert's history first differs from the alternative's
+history: the smallest ``m >= 1`` at which the observations ``m`` steps before
+the two sides do not match under the audit's matching rule (an offset before
+an episode's first step differs from any real observation: the start is
+itself an event). A policy with context length ``L`` (the current
+observation and ``L - 1`` before it) can tell the two sides apart exactly
+when the distance is below ``L``. Two histories that match back to a common
+start have no distance (``never``). Accuracy is binned by this distance in
+powers of two (1, 2-3, 4-7, 8-15, ...), which line up with the context
+lengths sweeps use (``by_distance``; ``by_exact_distance`` counts each
+distance, and the plot shows each one where a panel has at most
+:data:`EXACT_DISTANCES`). The last change of ``hidden`` would be the natural
+*event*, but it does not say what a policy can see: in Relay the last
+change before both aliased decisions is a tap on pad A, the same-looking
+event on both branches.
+
+Closed loop (``--closed-loop``). For each episode and each stage holding one
+of its decisions, the expert prefix (``options={"prefix": "expert",
+"until_stage": k}``, DESIGN 3.4) drives the same seed to the start of stage
+``k``; the policy is fed the prefix's observations (its memory holds the
+expert's history) and then drives. The trial is *right* when the next stage
+is reached without a broken rule, *wrong* when a rule breaks (Relay: the
+wrong pad or the button out of turn), and a *timeout* after twice the
+expert's steps in that stage (at least 5 s) or at the episode's end.
+
+Results CSV (``--csv``): one row per decision (``probe = teacher_forced``)
+and one per closed-loop trial (``probe = closed_loop``), columns
+:data:`PROBE_COLUMNS`, keyed like the episode results by task, mode,
+configuration, policy, context length and training seed (plus checkpoint,
+control rate, probe kind, evaluation seed and timestep,
+:data:`PROBE_KEY_COLUMNS`); rows already there are skipped, and the rows of
+one run are appended in one atomic write (``O_APPEND`` under ``flock``, as
+:mod:`ltbench.results`). One row per decision keeps everything needed to
+regroup (by distance, stage, training seed) without rerunning.
+:func:`plot_probe` draws accuracy against context length per policy, with
+chance and the expert as reference lines, and the distance-binned view;
+``ltbench probe-plot`` does it from CSVs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import fcntl
+import io
+import json
+import os
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ltbench.errors import ConfigError
+from ltbench.policy import Policy, batch_obs
+from ltbench.stats import Interval, proportion_interval
+from ltbench.types import CAMERAS, OBS_MODES
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from ltbench import aliasing  # imported where used: it pulls in scipy
+
+CHANCE = 0.5
+"""Chance accuracy of a two-way decision (module docstring)."""
+CHUNK_SECONDS = 0.5
+"""The audit's chunk length, in seconds: decisions and scores use it."""
+BRANCH_SECONDS = 2.0
+"""How far ahead the two sides' expert futures must still differ (by more
+than the audit threshold) for a pair to be a decision between branches."""
+MAX_BATCH = 32
+"""Episodes teacher-forced side by side (the policy's ``num_envs``)."""
+DEFAULT_CONFIGS = 4
+"""Held-out configurations per seed in ``one_shot`` mode."""
+CLOSED_LOOP_FACTOR = 2.0
+"""A closed-loop trial may take this many times the expert's steps in its stage..."""
+CLOSED_LOOP_MIN_S = 5.0
+"""... and at least this many seconds."""
+NEVER = "never"
+"""The distance bin of decisions whose histories never differ."""
+PRIVILEGED_KEYS = ("hidden", "stage")
+
+PROBE_COLUMNS = (
+    "task", "mode", "config", "split", "policy", "context_length", "train_seed", "checkpoint",
+    "control_hz", "obs_mode", "probe", "eval_seed", "timestep", "stage", "alt_config",
+    "alt_seed", "alt_timestep", "alt_stage", "distance", "correct", "outcome",
+    "dist_expert", "dist_alternative", "action_difference", "position_deviation_m",
+    "chunk_steps", "ltbench_version", "code_revision", "mujoco_version", "hostname",
+)
+"""The probe CSV: one row per decision or closed-loop trial."""
+PROBE_KEY_COLUMNS = (
+    "task", "mode", "config", "policy", "context_length", "train_seed", "checkpoint",
+    "control_hz", "probe", "eval_seed", "timestep", "stage",
+)
+"""The columns that identify a row: a rerun skips rows whose key exists."""
+
+PolicyBuilder = Callable[[Any, int], Policy]
+"""``build(env, num_envs) -> policy``: the env is the probe's, in the policy's
+observation mode (a learned policy without checkpoint takes its shapes from
+it; the expert drives it in closed loop)."""
+
+
+# ------------------------------------------------------------------ episodes
+@dataclass(frozen=True)
+class ProbeEpisode:
+    """One recorded expert episode: what the audit compares and what a policy sees."""
+
+    trajectory: aliasing.Trajectory
+    obs: dict[str, np.ndarray]
+    """Per observation key but ``instruction``, ``(T, ...)``: privileged keys,
+    and ``rgb_<camera>`` when recorded for a camera policy."""
+    config: int | None
+    """The configuration passed at reset (``None``: the task's own)."""
+
+    @property
+    def seed(self) -> int:
+        return self.trajectory.seed
+
+    def __len__(self) -> int:
+        return len(self.trajectory)
+
+
+def collect_episodes(task: str, runs: Sequence[tuple[int, int | None]], *,
+                     control_hz: float, mode: str = "language", images: bool = False,
+                     chunk_seconds: float = CHUNK_SECONDS) -> list[ProbeEpisode]:
+    """Record the noise-free expert once per ``(seed, config)``.
+
+    The trajectories are those of
+    :func:`~ltbench.aliasing.collect_expert_trajectories`; ``images`` adds
+    the four cameras' frames (``rgb_<camera>``, at the env's ``image_size``).
+    """
+    import ltbench
+    from ltbench import aliasing
+    from ltbench.registry import task_id
+
+    full_id = task_id(task)
+    if chunk_seconds <= 0:
+        raise ConfigError(f"chunk_seconds must be > 0, got {chunk_seconds}")
+    steps = aliasing.chunk_steps_for(control_hz, chunk_seconds)
+    env = ltbench.make(full_id, obs_mode="privileged", control_hz=control_hz, mode=mode)
+    try:
+        return [_record(env, full_id, int(seed), config, steps, images) for seed, config in runs]
+    finally:
+        env.close()
+
+
+def _record(env: Any, task: str, seed: int, config: int | None, chunk_steps: int,
+            images: bool) -> ProbeEpisode:
+    from ltbench import aliasing
+
+    base = env.unwrapped
+    obs, info = env.reset(seed=seed, options=None if config is None else {"config": config})
+    frames: list[dict[str, Any]] = []
+    stages, actions = [], []
+    while True:
+        action = np.asarray(base.expert_action(), dtype=np.float64)
+        if images:
+            size = int(base.image_size)
+            obs = {**obs, **{f"rgb_{c}": base.render_camera(c, size, size) for c in CAMERAS}}
+        frames.append(obs)
+        stages.append(int(info["stage"]))
+        actions.append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    trajectory = aliasing.Trajectory(
+        task=task, seed=seed,
+        features=np.stack([aliasing.flatten_observation(f, with_hidden=False) for f in frames]),
+        hidden=np.stack([np.asarray(f["hidden"], dtype=np.float64).ravel() for f in frames]),
+        stage=np.asarray(stages, dtype=np.int64), actions=np.stack(actions),
+        stage_names=tuple(base.stage_names),
+        instructions=tuple(str(f["instruction"]) for f in frames), chunk_steps=chunk_steps,
+    )
+    arrays = {k: np.stack([np.asarray(f[k]) for f in frames]) for k in frames[0]
+              if k != "instruction"}
+    return ProbeEpisode(trajectory, arrays, config)
+
+
+def probe_runs(task: str, mode: str, seeds: Sequence[int],
+               configs: int = DEFAULT_CONFIGS) -> list[tuple[int, int | None]]:
+    """The ``(seed, config)`` of each held-out episode (module docstring)."""
+    from ltbench.registry import load_attr, task_spec
+
+    if configs < 1:
+        raise ConfigError(f"configs must be >= 1, got {configs}")
+    env_cls = load_attr(task_spec(task).entry_point)
+    if not hasattr(env_cls, "config_ids"):
+        return [(int(s), None) for s in seeds]
+    ids = tuple(env_cls.config_ids("test"))
+    if mode == "one_shot":
+        chosen = ids[:: max(1, len(ids) // configs)][:configs]
+        return [(int(s), int(c)) for s in seeds for c in chosen]
+    return [(int(s), int(ids[i % len(ids)])) for i, s in enumerate(seeds)]
+
+
+# ----------------------------------------------------------------- decisions
+@dataclass(frozen=True)
+class Decision:
+    """One aliased decision: a timestep, its alternative and its distance."""
+
+    episode: int
+    timestep: int
+    stage: int
+    alt_episode: int
+    alt_timestep: int
+    alt_stage: int
+    distance: int | None
+    """Timesteps back to the first observation difference (``None``: never)."""
+    position_deviation_m: float
+    action_difference: float
+
+
+@dataclass(frozen=True)
+class ProbeSet:
+    """Held-out expert episodes and their aliased decisions."""
+
+    task: str
+    mode: str
+    control_hz: float
+    episodes: tuple[ProbeEpisode, ...]
+    decisions: tuple[Decision, ...]
+    left_out: dict[str, int]
+    """Aliased pairs left out: ``same_hidden`` (``hidden`` does not tell them
+    apart), ``transient`` (the two futures come back together)."""
+
+    @property
+    def chunk_steps(self) -> int:
+        return self.episodes[0].trajectory.chunk_steps
+
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        return self.episodes[0].trajectory.stage_names
+
+    @classmethod
+    def collect(cls, task: str, seeds: Sequence[int], *, control_hz: float,
+                mode: str = "language", configs: int = DEFAULT_CONFIGS,
+                images: bool = False,
+                action_threshold: float | None = None) -> ProbeSet:
+        """Record the episodes (:func:`probe_runs`) and find their decisions."""
+        from ltbench.registry import task_id
+
+        full_id = task_id(task)
+        episodes = collect_episodes(full_id, probe_runs(full_id, mode, seeds, configs),
+                                    control_hz=control_hz, mode=mode, images=images)
+        return cls.from_episodes(full_id, mode, control_hz, episodes, action_threshold)
+
+    @classmethod
+    def from_episodes(cls, task: str, mode: str, control_hz: float,
+                      episodes: Sequence[ProbeEpisode],
+                      action_threshold: float | None = None) -> ProbeSet:
+        if not episodes:
+            raise ConfigError("the probe needs at least one episode")
+        branch_steps = max(episodes[0].trajectory.chunk_steps, round(BRANCH_SECONDS * control_hz))
+        decisions, left_out = find_decisions([e.trajectory for e in episodes],
+                                             branch_steps=branch_steps,
+                                             action_threshold=action_threshold)
+        return cls(task, mode, float(control_hz), tuple(episodes), tuple(decisions), left_out)
+
+
+def find_decisions(trajectories: Sequence[aliasing.Trajectory], *, branch_steps: int,
+                   action_threshold: float | None = None,
+                   ) -> tuple[list[Decision], dict[str, int]]:
+    """The aliased decisions of trajectories (module docstring), in episode and
+    time order, and how many aliased pairs were left out and why
+    (``same_hidden``, ``transient``). ``action_threshold`` defaults to the
+    audit's."""
+    from ltbench import aliasing
+
+    if action_threshold is None:
+        action_threshold = aliasing.ACTION_THRESHOLD
+    if action_threshold < 0:
+        raise ConfigError(f"action_threshold must be >= 0, got {action_threshold}")
+    if branch_steps < 1:
+        raise ConfigError(f"branch_steps must be >= 1, got {branch_steps}")
+    pairs = aliasing.matched_pairs(trajectories, with_hidden=False)
+    aliased = pairs.select(pairs.action_difference > action_threshold)
+    sides = list(zip(aliased.trajectory, aliased.timestep, strict=True))
+    hidden_gap = np.array([
+        np.abs(trajectories[a].hidden[ta] - trajectories[b].hidden[tb]).max(initial=0.0)
+        for (a, b), (ta, tb) in sides])
+    future_gap = np.array([
+        _future_difference(trajectories[a], int(ta), trajectories[b], int(tb), branch_steps)
+        for (a, b), (ta, tb) in sides])
+    differs = hidden_gap > aliasing.HIDDEN_TOLERANCE
+    persists = future_gap > action_threshold
+    kept = aliased.select(differs & persists)
+    order = np.lexsort((kept.timestep[:, 1], kept.trajectory[:, 1], kept.timestep[:, 0],
+                        kept.trajectory[:, 0], -kept.action_difference,
+                        kept.max_position_deviation_m))
+    layout = trajectories[0].layout(with_hidden=False)
+    used: set[tuple[int, int]] = set()
+    decisions = []
+    for k in order:  # greedy matching: the closest pairs first, each timestep once
+        ends = [(int(kept.trajectory[k, s]), int(kept.timestep[k, s])) for s in (0, 1)]
+        if ends[0] in used or ends[1] in used:
+            continue
+        used.update(ends)
+        for (ep, t), (alt_ep, alt_t) in (ends, ends[::-1]):
+            a, b = trajectories[ep], trajectories[alt_ep]
+            decisions.append(Decision(
+                episode=ep, timestep=t, stage=int(a.stage[t]), alt_episode=alt_ep,
+                alt_timestep=alt_t, alt_stage=int(b.stage[alt_t]),
+                distance=disambiguation_distance(a, t, b, alt_t, layout),
+                position_deviation_m=float(kept.max_position_deviation_m[k]),
+                action_difference=float(kept.action_difference[k]),
+            ))
+    decisions.sort(key=lambda d: (d.episode, d.timestep))
+    left_out = {"same_hidden": int((~differs).sum()), "transient": int((differs & ~persists).sum())}
+    return decisions, left_out
+
+
+def _future_difference(a: aliasing.Trajectory, ta: int, b: aliasing.Trajectory, tb: int,
+                       steps: int) -> float:
+    """:func:`~ltbench.aliasing.chunk_difference` of the next ``steps`` expert
+    actions of the two sides (each padded with its episode's last action)."""
+    from ltbench import aliasing
+
+    ia = np.minimum(ta + np.arange(steps), len(a) - 1)
+    ib = np.minimum(tb + np.arange(steps), len(b) - 1)
+    return float(aliasing.chunk_difference(a.actions[ia], b.actions[ib]))
+
+
+def disambiguation_distance(a: aliasing.Trajectory, ta: int, b: aliasing.Trajectory, tb: int,
+                            layout: aliasing.FeatureLayout | None = None) -> int | None:
+    """The smallest ``m >= 1`` at which the observations ``m`` steps before
+    ``(a, ta)`` and ``(b, tb)`` differ (audit matching rule, instruction
+    included); an offset before one episode's start but not the other's
+    differs. ``None`` when the two histories match back to a common start."""
+    from ltbench import aliasing
+
+    layout = layout or a.layout(with_hidden=False)
+    common = min(ta, tb)
+    if common > 0:
+        m = np.arange(1, common + 1)
+        match = aliasing.match_features(a.features[ta - m], b.features[tb - m], layout).match
+        same_text = np.array([a.instructions[ta - k] == b.instructions[tb - k] for k in m])
+        differ = np.flatnonzero(~(match & same_text))
+        if differ.size:
+            return int(m[differ[0]])
+    return common + 1 if ta != tb else None
+
+
+def distance_bin(distance: int | None) -> tuple[int, str]:
+    """``(order, label)`` of a distance's power-of-two bin: 1, 2-3, 4-7, ..."""
+    if distance is None:
+        return 1 << 62, NEVER
+    lo = 1 << (max(1, int(distance)).bit_length() - 1)
+    hi = 2 * lo - 1
+    return lo, str(lo) if lo == hi else f"{lo}-{hi}"
+
+
+# ------------------------------------------------------------ teacher forcing
+def check_obs_mode(obs_mode: str) -> None:
+    if obs_mode not in OBS_MODES:
+        raise ConfigError(f"obs_mode must be one of {', '.join(OBS_MODES)}, got {obs_mode!r}")
+
+
+def policy_keys(obs_keys: Iterable[str], obs_mode: str) -> list[str]:
+    """The recorded keys a policy in ``obs_mode`` sees (``instruction`` aside)."""
+    check_obs_mode(obs_mode)
+    keys = [k for k in obs_keys if k != "instruction"]
+    if obs_mode != "privileged":
+        keys = [k for k in keys if k not in PRIVILEGED_KEYS]
+    if obs_mode == "rgb":
+        keys = [k for k in keys if k != "objects"]
+    if "rgb" not in obs_mode:
+        keys = [k for k in keys if not k.startswith("rgb_")]
+    return sorted(keys)
+
+
+def policy_chunk(policy: Policy, obs: Mapping[str, Any]) -> np.ndarray:
+    """``act_chunk(obs)`` (``(num_envs, H, 16)``), or ``act(obs)`` as a chunk of one."""
+    act_chunk = getattr(policy, "act_chunk", None)
+    out = act_chunk(obs) if act_chunk is not None else np.asarray(policy.act(dict(obs)))[:, None]
+    chunk = np.asarray(out, dtype=np.float64)
+    if chunk.ndim != 3 or chunk.shape[0] != policy.num_envs or chunk.shape[2] != 16:
+        raise ConfigError(f"a policy chunk must have shape ({policy.num_envs}, H, 16), "
+                          f"got {chunk.shape}")
+    return chunk
+
+
+def teacher_forced_chunks(policy: Policy, episodes: Sequence[ProbeEpisode], obs_mode: str,
+                          steps: Sequence[int] | None = None) -> list[np.ndarray]:
+    """The policy's chunk at every timestep of each episode, ``(T, H, 16)`` each.
+
+    The episodes run ``policy.num_envs`` at a time, each env reset with its
+    episode's seed; shorter ones are padded with their last observation (the
+    padding is dropped). The policy sees the keys :func:`policy_keys` gives.
+    ``steps`` (one per episode) stops each pass early: the chunks of its first
+    ``steps[i]`` timesteps only (none, and no pass, for 0), as a causal
+    policy's chunk never depends on what comes after it.
+    """
+    lengths = [len(e) if steps is None else min(len(e), int(n))
+               for e, n in zip(episodes, steps or [0] * len(episodes), strict=True)]
+    out: list[np.ndarray] = [np.zeros((0, 0, 16)) for _ in episodes]
+    todo = [i for i, n in enumerate(lengths) if n > 0]
+    if not todo:
+        return out
+    keys = policy_keys(episodes[todo[0]].obs, obs_mode)
+    n = policy.num_envs
+    for k in range(0, len(todo), n):
+        group = todo[k:k + n]
+        eps = [episodes[i] for i in group] + [episodes[group[0]]] * (n - len(group))
+        ends = [lengths[i] for i in group] + [1] * (n - len(group))
+        policy.reset(seeds=[e.seed for e in eps])
+        chunks = []
+        for t in range(max(ends)):
+            rows = [min(t, end - 1) for end in ends]
+            obs: dict[str, Any] = {key: np.stack([e.obs[key][r] for e, r in zip(eps, rows,
+                                                                                strict=True)])
+                                   for key in keys}
+            obs["instruction"] = tuple(e.trajectory.instructions[r]
+                                       for e, r in zip(eps, rows, strict=True))
+            chunks.append(policy_chunk(policy, obs))
+        stacked = np.stack(chunks, axis=1)  # (n, T, H, 16)
+        for j, i in enumerate(group):
+            out[i] = stacked[j, :lengths[i]]
+    return out
+
+
+def expert_chunks(probe_set: ProbeSet) -> list[np.ndarray]:
+    """The expert's own chunks, ``(T, chunk_steps, 16)``: the 1.0 reference."""
+    return [e.trajectory.chunks() for e in probe_set.episodes]
+
+
+def fit_chunk(chunk: np.ndarray, steps: int) -> np.ndarray:
+    """``(H, 16)`` cut to ``steps``, or padded by repeating its last action."""
+    if len(chunk) >= steps:
+        return chunk[:steps]
+    return np.concatenate([chunk, np.repeat(chunk[-1:], steps - len(chunk), axis=0)])
+
+
+@dataclass(frozen=True)
+class DecisionScore:
+    decision: Decision
+    dist_expert: float
+    dist_alternative: float
+
+    @property
+    def correct(self) -> bool:
+        return self.dist_expert < self.dist_alternative
+
+
+def score_decisions(probe_set: ProbeSet, chunks: Sequence[np.ndarray]) -> list[DecisionScore]:
+    """Score each decision from the chunks of :func:`teacher_forced_chunks`."""
+    from ltbench import aliasing
+
+    if len(chunks) != len(probe_set.episodes):
+        raise ConfigError(f"{len(chunks)} chunk arrays for {len(probe_set.episodes)} episodes")
+    steps = probe_set.chunk_steps
+    references = [e.trajectory.chunks() for e in probe_set.episodes]
+    scores = []
+    for d in probe_set.decisions:
+        pred = fit_chunk(np.clip(chunks[d.episode][d.timestep], -1.0, 1.0), steps)
+        own, alt = references[d.episode][d.timestep], references[d.alt_episode][d.alt_timestep]
+        scores.append(DecisionScore(d, float(aliasing.chunk_difference(pred, own)),
+                                    float(aliasing.chunk_difference(pred, alt))))
+    return scores
+
+
+# ---------------------------------------------------------------- closed loop
+@dataclass(frozen=True)
+class ClosedLoopTrial:
+    episode: int
+    stage: int
+    takeover_step: int
+    outcome: str
+    """``right``, ``wrong`` or ``timeout``."""
+    steps: int
+
+    @property
+    def correct(self) -> bool:
+        return self.outcome == "right"
+
+
+def closed_loop(probe_set: ProbeSet, build: PolicyBuilder, *, obs_mode: str,
+                env: Any = None) -> list[ClosedLoopTrial]:
+    """One trial per episode and decision stage (module docstring)."""
+    import ltbench
+
+    trials = sorted({(d.episode, d.stage) for d in probe_set.decisions})
+    own_env = env is None
+    env = env if env is not None else ltbench.make(
+        probe_set.task, obs_mode=obs_mode, control_hz=probe_set.control_hz, mode=probe_set.mode)
+    try:
+        policy = build(env, 1)
+        return [_trial(env, policy, probe_set, ep, stage) for ep, stage in trials]
+    finally:
+        if own_env:
+            env.close()
+
+
+def _trial(env: Any, policy: Policy, probe_set: ProbeSet, ep: int, stage: int,
+           ) -> ClosedLoopTrial:
+    episode = probe_set.episodes[ep]
+    options: dict[str, Any] = {"prefix": "expert", "until_stage": int(stage)}
+    if episode.config is not None:
+        options["config"] = episode.config
+    expert_steps = int((episode.trajectory.stage == stage).sum())
+    budget = max(round(CLOSED_LOOP_FACTOR * expert_steps),
+                 round(CLOSED_LOOP_MIN_S * probe_set.control_hz))
+    obs, info = env.reset(seed=episode.seed, options=options)
+    base = env.unwrapped
+    policy.reset(seeds=[episode.seed])
+    for prefix_obs in base.prefix_trajectory["observations"]:
+        policy.act(batch_obs(prefix_obs))  # the expert's history into the policy's memory
+    takeover, outcome, steps = int(base.step_count), "timeout", 0
+    while steps < budget:
+        obs, _, terminated, truncated, info = env.step(policy.act(batch_obs(obs))[0])
+        steps += 1
+        if info.get("broken") is not None:
+            outcome = "wrong"
+            break
+        if int(info["stage"]) > stage:
+            outcome = "right"
+            break
+        if terminated or truncated:
+            break
+    return ClosedLoopTrial(ep, stage, takeover, outcome, steps)
+
+
+# ------------------------------------------------------------------- summary
+def _rate(k: int, n: int) -> dict[str, Any]:
+    iv = proportion_interval(k, n) if n else None
+    return {"accuracy": None if iv is None else iv.mean,
+            "accuracy_low": None if iv is None else iv.low,
+            "accuracy_high": None if iv is None else iv.high}
+
+
+def summarize(probe_set: ProbeSet, scores: Sequence[DecisionScore],
+              trials: Sequence[ClosedLoopTrial] | None = None) -> dict[str, Any]:
+    """The probe's JSON document (without run metadata): accuracy with its
+    Wilson interval, chance, decisions, by distance bin and by stage, and the
+    closed-loop rates when ``trials`` is given."""
+    n, k = len(scores), sum(s.correct for s in scores)
+    names = probe_set.stage_names
+    bins: dict[tuple[int, str], list[bool]] = defaultdict(list)
+    stages: dict[str, list[bool]] = defaultdict(list)
+    exact: dict[int | None, list[bool]] = defaultdict(list)
+    for s in scores:
+        bins[distance_bin(s.decision.distance)].append(s.correct)
+        exact[s.decision.distance].append(s.correct)
+        stages[names[s.decision.stage]].append(s.correct)
+    doc: dict[str, Any] = {
+        **_rate(k, n), "chance": CHANCE, "decisions": n, "correct": int(k),
+        "by_distance": [{"bin": label, "decisions": len(v), "correct": int(sum(v)),
+                         **_rate(int(sum(v)), len(v))} for (_, label), v in sorted(bins.items())],
+        "by_exact_distance": [
+            {"distance": d, "decisions": len(v), "correct": int(sum(v))}
+            for d, v in sorted(exact.items(), key=lambda kv: (kv[0] is None, kv[0] or 0))],
+        "by_stage": {name: {"decisions": len(v), "correct": int(sum(v)),
+                            **_rate(int(sum(v)), len(v))} for name, v in stages.items()},
+        "episodes": len(probe_set.episodes),
+        "timesteps": int(sum(len(e) for e in probe_set.episodes)),
+        "pairs_left_out": dict(probe_set.left_out),
+        "chunk_steps": probe_set.chunk_steps,
+        "distance_unit": "timesteps back to the first observation difference",
+        "metric": "mean over the chunk of the L2 distance of the translation parts "
+                  "(aliasing.chunk_difference); correct when closer to the expert's chunk",
+    }
+    if trials is not None:
+        doc["closed_loop"] = closed_loop_summary(trials, names)
+    return doc
+
+
+def closed_loop_summary(trials: Sequence[ClosedLoopTrial],
+                        stage_names: Sequence[str]) -> dict[str, Any]:
+    """Right-branch rate (Wilson) of closed-loop trials, and outcomes per stage."""
+    right = sum(t.correct for t in trials)
+    by_stage: dict[str, dict[str, int]] = defaultdict(
+        lambda: {"right": 0, "wrong": 0, "timeout": 0})
+    for t in trials:
+        by_stage[stage_names[t.stage]][t.outcome] += 1
+    rate = _rate(right, len(trials))
+    return {"trials": len(trials), "right": int(right),
+            "wrong": sum(t.outcome == "wrong" for t in trials),
+            "timeout": sum(t.outcome == "timeout" for t in trials),
+            "rate": rate["accuracy"], "rate_low": rate["accuracy_low"],
+            "rate_high": rate["accuracy_high"], "by_stage": dict(by_stage)}
+
+
+# ----------------------------------------------------------------------- run
+@dataclass(frozen=True)
+class RunInfo:
+    """What identifies a probe run in its CSV rows and its document."""
+
+    policy: str
+    obs_mode: str
+    context_length: int | None = None
+    """``None``: read from the policy that is built."""
+    train_seed: int | None = None
+    checkpoint: str = ""
+
+
+@dataclass(frozen=True)
+class ProbeResult:
+    probe_set: ProbeSet
+    info: RunInfo
+    scores: list[DecisionScore]
+    trials: list[ClosedLoopTrial] | None
+    document: dict[str, Any]
+
+    def rows(self) -> list[dict[str, Any]]:
+        """The CSV rows (:data:`PROBE_COLUMNS`): decisions, then closed-loop trials."""
+        ps, info = self.probe_set, self.info
+        names = ps.stage_names
+
+        def common(ep: int) -> dict[str, Any]:
+            e = ps.episodes[ep]
+            return {"task": ps.task, "mode": ps.mode, "config": e.config or 0,
+                    "split": "" if e.config is None else "test",
+                    "policy": info.policy, "context_length": info.context_length,
+                    "train_seed": "" if info.train_seed is None else info.train_seed,
+                    "checkpoint": info.checkpoint, "control_hz": ps.control_hz,
+                    "obs_mode": info.obs_mode, "eval_seed": e.seed,
+                    "chunk_steps": ps.chunk_steps}
+
+        rows = []
+        for s in self.scores:
+            d, alt = s.decision, ps.episodes[s.decision.alt_episode]
+            rows.append({**common(d.episode), "probe": "teacher_forced", "timestep": d.timestep,
+                         "stage": names[d.stage], "alt_config": alt.config or 0,
+                         "alt_seed": alt.seed, "alt_timestep": d.alt_timestep,
+                         "alt_stage": names[d.alt_stage],
+                         "distance": "" if d.distance is None else d.distance,
+                         "correct": s.correct, "outcome": "right" if s.correct else "wrong",
+                         "dist_expert": round(s.dist_expert, 6),
+                         "dist_alternative": round(s.dist_alternative, 6),
+                         "action_difference": round(d.action_difference, 6),
+                         "position_deviation_m": round(d.position_deviation_m, 7)})
+        for t in self.trials or []:
+            rows.append({**common(t.episode), "probe": "closed_loop",
+                         "timestep": t.takeover_step, "stage": names[t.stage],
+                         "correct": t.correct, "outcome": t.outcome})
+        return rows
+
+
+def probe_policy(probe_set: ProbeSet, build: PolicyBuilder, info: RunInfo, *,
+                 closed: bool = False, replay_expert: bool = False,
+                 env: Any = None) -> ProbeResult:
+    """Teacher-force one policy at every decision (and with ``closed`` run the
+    closed-loop trials).
+
+    ``build(env, num_envs)`` makes the policy; ``env`` (in ``info.obs_mode``,
+    made here when ``None`` and needed) is handed to it. ``replay_expert``
+    scores the recorded expert chunks instead of a teacher-forced pass (the
+    1.0 reference); ``build`` then serves the closed loop only.
+    """
+    import ltbench
+
+    own_env = env is None and (closed or not replay_expert)
+    if own_env:
+        env = ltbench.make(probe_set.task, obs_mode=info.obs_mode,
+                           control_hz=probe_set.control_hz, mode=probe_set.mode)
+    try:
+        t0 = time.perf_counter()
+        context = info.context_length
+        if replay_expert or not probe_set.decisions:  # nothing to teacher-force for
+            chunks = expert_chunks(probe_set)
+        else:
+            needed = [0] * len(probe_set.episodes)  # up to each episode's last decision
+            for d in probe_set.decisions:
+                needed[d.episode] = max(needed[d.episode], d.timestep + 1)
+            policy = build(env, max(1, min(MAX_BATCH, sum(n > 0 for n in needed))))
+            context = context if context is not None else int(policy.context_length)
+            chunks = teacher_forced_chunks(policy, probe_set.episodes, info.obs_mode, needed)
+        scores = score_decisions(probe_set, chunks)
+        t1 = time.perf_counter()
+        trials = closed_loop(probe_set, build, obs_mode=info.obs_mode, env=env) if closed \
+            else None
+        t2 = time.perf_counter()
+    finally:
+        if own_env:
+            env.close()
+    doc = summarize(probe_set, scores, trials)
+    doc["teacher_forced_s"] = round(t1 - t0, 3)
+    if closed:
+        doc["closed_loop_s"] = round(t2 - t1, 3)
+    info = RunInfo(info.policy, info.obs_mode, 1 if context is None else context,
+                   info.train_seed, info.checkpoint)
+    return ProbeResult(probe_set, info, scores, trials, doc)
+
+
+def registered_builder(name: str, checkpoint: str | None = None,
+                       seed: int | None = None) -> PolicyBuilder:
+    """``build(env, num_envs)`` for a registered policy (``make_policy``)."""
+    from ltbench.policy import make_policy
+
+    def build(env: Any, num_envs: int) -> Policy:
+        kwargs: dict[str, Any] = {"seed": seed}
+        if checkpoint is not None:
+            kwargs["checkpoint"] = checkpoint
+        if name != "expert":  # the expert takes its env's size
+            kwargs["num_envs"] = num_envs
+        return make_policy(name, env, **kwargs)
+
+    return build
+
+
+def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = None,
+              mode: str = "language", obs_mode: str | None = None,
+              control_hz: float | None = None, episodes: int = 20, seed: int | None = None,
+              configs: int = DEFAULT_CONFIGS, closed: bool = False,
+              train_seed: int | None = None) -> ProbeResult:
+    """The whole ``ltbench probe`` run: held-out episodes, decisions, scores.
+
+    Exactly one of ``policy`` (a registered name) and ``checkpoint`` (a
+    directory; its record gives the policy, obs mode, control rate and
+    context length). ``seed`` (default
+    :data:`~ltbench.data.EVAL_SEED_START`) is the first evaluation seed.
+    """
+    from ltbench.data import EVAL_SEED_START, check_eval_seeds
+    from ltbench.errors import UnknownNameError
+    from ltbench.learned import read_spec
+    from ltbench.registry import policy_entry_points, task_id, task_spec
+
+    start = time.perf_counter()
+    full_id = task_id(task)
+    spec_modes = task_spec(full_id).modes
+    if mode not in spec_modes:
+        raise UnknownNameError("mode", mode, spec_modes, where=full_id)
+    if (policy is None) == (checkpoint is None):
+        raise ConfigError("give exactly one of --checkpoint DIR and --policy NAME")
+    if episodes < 1:
+        raise ConfigError(f"episodes must be >= 1, got {episodes}")
+    seed = EVAL_SEED_START if seed is None else int(seed)
+    check_eval_seeds(seed, episodes)
+    context_length: int | None = None
+    if checkpoint is not None:
+        spec = read_spec(checkpoint)
+        if obs_mode is not None and obs_mode != spec.obs_mode:
+            raise ConfigError(f"checkpoint {checkpoint} was trained on obs_mode "
+                              f"{spec.obs_mode!r}; got obs_mode {obs_mode!r}")
+        name, obs_mode, context_length = spec.name, spec.obs_mode, spec.context_length
+        control_hz = control_hz or spec.control_hz
+    else:
+        assert policy is not None
+        if policy not in policy_entry_points():
+            raise UnknownNameError("policy", policy, policy_entry_points())
+        name, obs_mode = policy, obs_mode or "state"
+    check_obs_mode(obs_mode)
+    hz = float(control_hz or task_spec(full_id).default_control_hz)
+    if hz <= 0:
+        raise ConfigError(f"control_hz must be > 0, got {hz}")
+    probe_set = ProbeSet.collect(full_id, range(seed, seed + episodes), control_hz=hz,
+                                 mode=mode, configs=configs, images="rgb" in obs_mode)
+    collected = time.perf_counter()
+    result = probe_policy(probe_set, registered_builder(name, checkpoint, seed),
+                          RunInfo(name, obs_mode, context_length, train_seed, checkpoint or ""),
+                          closed=closed, replay_expert=name == "expert")
+    doc = {"task": full_id, "mode": mode, "policy": name, "checkpoint": checkpoint,
+           "context_length": result.info.context_length, "train_seed": train_seed,
+           "obs_mode": obs_mode, "control_hz": hz, "seeds": [seed, seed + episodes - 1],
+           "configs": sorted({e.config for e in probe_set.episodes if e.config is not None}),
+           **result.document, "collect_s": round(collected - start, 3),
+           "wall_s": round(time.perf_counter() - start, 3)}
+    if name == "expert":
+        doc["note"] = "teacher-forced chunks are the expert's own: 1.0 by construction"
+    return ProbeResult(probe_set, result.info, result.scores, result.trials, doc)
+
+
+# ----------------------------------------------------------------------- CSV
+def _cell(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(int(value))
+    if isinstance(value, float):
+        return repr(value)
+    return "" if value is None else str(value)
+
+
+def _key(row: Mapping[str, Any]) -> tuple[str, ...]:
+    return tuple(_cell(row.get(c)) for c in PROBE_KEY_COLUMNS)
+
+
+def read_probe_rows(path: str | os.PathLike[str]) -> list[dict[str, str]]:
+    """Every complete row of a probe CSV (a torn last line is skipped)."""
+    p = Path(path)
+    if not p.exists():
+        return []
+    text = p.read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    reader = csv.DictReader(io.StringIO(text))
+    if reader.fieldnames is not None and tuple(reader.fieldnames) != PROBE_COLUMNS:
+        raise ConfigError(f"{p} is not a probe CSV (its header is not ltbench.probe's "
+                          f"PROBE_COLUMNS)")
+    return [r for r in reader if None not in r and len(r) == len(PROBE_COLUMNS)]
+
+
+def append_probe_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]]) -> int:
+    """Append the rows whose key is not there yet, in one atomic write (header
+    first if the file is new); returns how many were written."""
+    from ltbench.results import provenance
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    prov = {k: v for k, v in provenance().items() if k in PROBE_COLUMNS}
+    fd = os.open(p, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        seen = {_key(r) for r in read_probe_rows(p)}
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        if os.fstat(fd).st_size == 0:
+            writer.writerow(PROBE_COLUMNS)
+        written = 0
+        for row in rows:
+            unknown = set(row) - set(PROBE_COLUMNS)
+            if unknown:
+                raise ConfigError(f"unknown probe columns {sorted(unknown)}")
+            if _key(row) in seen:
+                continue
+            seen.add(_key(row))
+            full = {**prov, **row}
+            writer.writerow([_cell(full.get(c)) for c in PROBE_COLUMNS])
+            written += 1
+        os.write(fd, buf.getvalue().encode())
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return written
+
+
+# ---------------------------------------------------------------------- plot
+@dataclass(frozen=True)
+class ProbeGroup:
+    """The teacher-forced rows of one (task, mode, policy, context length)."""
+
+    task: str
+    mode: str
+    policy: str
+    context_length: int
+    outcomes: tuple[tuple[int | None, bool], ...]
+    """``(distance, correct)`` of each decision."""
+
+    @property
+    def accuracy(self) -> Interval:
+        return proportion_interval(sum(c for _, c in self.outcomes), len(self.outcomes))
+
+    def by_distance(self, exact: bool = False) -> list[tuple[int, str, Interval]]:
+        """``(order, label, accuracy)`` per distance bin (:func:`distance_bin`),
+        or per distance with ``exact``."""
+        bins: dict[tuple[int, str], list[bool]] = defaultdict(list)
+        for distance, correct in self.outcomes:
+            key = (distance, str(distance)) if exact and distance is not None \
+                else distance_bin(distance)
+            bins[key].append(correct)
+        return [(order, label, proportion_interval(sum(v), len(v)))
+                for (order, label), v in sorted(bins.items())]
+
+
+def group_rows(rows: Iterable[Mapping[str, Any]]) -> list[ProbeGroup]:
+    """The teacher-forced rows per task, mode, policy and context length,
+    pooled over training seeds and checkpoints."""
+    cells: dict[tuple[str, str, str, int], list[tuple[int | None, bool]]] = defaultdict(list)
+    for r in rows:
+        if str(r.get("probe")) != "teacher_forced":
+            continue
+        text = str(r.get("distance") or "")
+        correct = str(r.get("correct")) in ("1", "True", "true")
+        cells[(str(r["task"]), str(r["mode"]), str(r["policy"]), int(r["context_length"]))
+              ].append((int(text) if text else None, correct))
+    return [ProbeGroup(task, mode, policy, context, tuple(items))
+            for (task, mode, policy, context), items in sorted(cells.items())]
+
+
+EXACT_DISTANCES = 12
+"""The distance view shows each distance when a panel has at most this many
+distinct ones, else power-of-two bins."""
+
+
+REFERENCES = {
+    "random": ("random", "tab:gray", "--"),
+    "single_step": ("memoryless (single_step)", "tab:red", "--"),
+    "expert": ("expert", "dimgray", "-"),
+    "oracle_stage": ("oracle (oracle_stage)", "tab:green", "-."),
+    "history": ("history", "tab:purple", "--"),
+}
+"""Policies drawn as reference lines (when run at one context length): label, colour, style."""
+
+
+def _is_reference(policy: str, groups: Sequence[ProbeGroup]) -> bool:
+    return policy in REFERENCES and len({g.context_length for g in groups}) == 1
+
+
+def _scaling_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
+    ax.axhline(CHANCE, color="black", linestyle=":", linewidth=1.0, label="chance (0.5)")
+    if "expert" not in policies:
+        ax.axhline(1.0, color="dimgray", linestyle="-", linewidth=1.2,
+                   label="expert (1.0 by construction)")
+    ticks: set[int] = set()
+    for policy, groups in sorted(policies.items()):
+        groups = sorted(groups, key=lambda g: g.context_length)
+        if _is_reference(policy, groups):
+            label, color, style = REFERENCES[policy]
+            acc = groups[0].accuracy
+            ax.axhline(acc.mean, color=color, linestyle=style, linewidth=1.2,
+                       label=f"{label} ({acc.mean:.2f})")
+            ax.axhspan(acc.low, acc.high, color=color, alpha=0.1, linewidth=0)
+            continue
+        ivs = [g.accuracy for g in groups]
+        ticks |= {g.context_length for g in groups}
+        ax.errorbar([g.context_length for g in groups], [i.mean for i in ivs],
+                    yerr=_yerr(ivs), marker="o", capsize=3, label=policy)
+    ax.set_xscale("log", base=2)
+    shown = sorted(ticks) or [1]
+    ax.set_xticks(shown, labels=[str(t) for t in shown])
+    ax.minorticks_off()
+    if len(shown) == 1:
+        ax.set_xlim(shown[0] / 2, shown[0] * 2)
+    ax.set_xlabel("context length (timesteps, log2 axis)")
+    ax.set_ylabel("aliased-decision accuracy (95% Wilson)")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend(fontsize="small")
+
+
+def _distance_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
+    shown = [g for p, groups in sorted(policies.items()) if p != "expert"  # expert: the line
+             for g in sorted(groups, key=lambda g: g.context_length)]
+    exact = len({d for g in shown for d, _ in g.outcomes}) <= EXACT_DISTANCES
+    labels = {order: label for g in shown for order, label, _ in g.by_distance(exact)}
+    position = {order: i for i, order in enumerate(sorted(labels))}
+    ax.axhline(CHANCE, color="black", linestyle=":", linewidth=1.0, label="chance (0.5)")
+    ax.axhline(1.0, color="dimgray", linestyle="-", linewidth=1.0, label="expert")
+    for i, g in enumerate(shown):
+        dodge = 0.3 * ((i + 0.5) / len(shown) - 0.5)  # side by side within a bin
+        binned = g.by_distance(exact)
+        ivs = [iv for _, _, iv in binned]
+        ax.errorbar([position[o] + dodge for o, _, _ in binned], [iv.mean for iv in ivs],
+                    yerr=_yerr(ivs), marker="o", capsize=3,
+                    label=f"{g.policy} (L={g.context_length})")
+    ax.set_xticks(range(len(position)), labels=[labels[o] for o in sorted(labels)])
+    ax.set_xlabel("distance back to the first observation difference (timesteps"
+                  + ("" if exact else ", power-of-two bins") + ")")
+    ax.set_ylabel("accuracy (95% Wilson)")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend(fontsize="small")
+
+
+def _yerr(intervals: Sequence[Interval]) -> list[list[float]]:
+    return [[max(0.0, i.mean - i.low) for i in intervals],
+            [max(0.0, i.high - i.mean) for i in intervals]]
+
+
+def probe_figure(rows: Iterable[Mapping[str, Any]]) -> Figure:
+    """One row of two panels per task and mode: accuracy against context
+    length (sequence policies as curves, reference policies, chance and the
+    expert as lines), and accuracy per distance bin."""
+    from matplotlib.figure import Figure
+
+    conditions: dict[tuple[str, str], dict[str, list[ProbeGroup]]] = defaultdict(
+        lambda: defaultdict(list))
+    for g in group_rows(rows):
+        conditions[(g.task, g.mode)][g.policy].append(g)
+    if not conditions:
+        raise ConfigError("no teacher-forced probe rows to plot")
+    fig = Figure(figsize=(12.0, 4.2 * len(conditions) + 0.6), layout="constrained")
+    axes = fig.subplots(len(conditions), 2, squeeze=False)
+    for (left, right), ((task, mode), policies) in zip(axes, sorted(conditions.items()),
+                                                       strict=True):
+        _scaling_panel(left, policies)
+        _distance_panel(right, policies)
+        left.set_title(f"{task} · {mode}: accuracy vs context length", fontsize="medium")
+        right.set_title(f"{task} · {mode}: by disambiguation distance", fontsize="medium")
+    fig.suptitle("Memory probe: aliased-decision accuracy (teacher forcing)")
+    return fig
+
+
+def plot_probe(rows: Iterable[Mapping[str, Any]], out: str | os.PathLike[str]
+               ) -> tuple[Path, Path]:
+    """Write ``out.png`` and ``out.svg`` (:func:`probe_figure`); returns both paths."""
+    from ltbench.report import save_figure
+
+    stem = Path(out)
+    if stem.suffix.lower() in (".png", ".svg"):
+        stem = stem.with_suffix("")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    return save_figure(probe_figure(rows), stem)
+
+
+# ----------------------------------------------------------------------- CLI
+def register_probe(subparsers: Any) -> None:
+    """Add ``ltbench probe`` and ``ltbench probe-plot`` (the ``ltbench.commands``
+    entry-point signature)."""
+    from ltbench.cli import positive_int
+    from ltbench.data import EVAL_SEED_START
+
+    p = subparsers.add_parser("probe", help="aliased-decision accuracy: teacher-forced "
+                                            "memory probe at the audit's decision points")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", default=None, metavar="DIR", help="a trained policy")
+    who.add_argument("--policy", default=None,
+                     help="a registered policy without a checkpoint (random, expert, ...)")
+    p.add_argument("--task", required=True, help="task id, e.g. Relay-v0")
+    p.add_argument("--mode", default="language", help="language (default) or one_shot")
+    p.add_argument("--obs-mode", default=None,
+                   help="default: the checkpoint's, else state (oracle_stage: privileged)")
+    p.add_argument("--control-hz", type=float, default=None,
+                   help="default: the checkpoint's, else the task's")
+    p.add_argument("--episodes", type=positive_int, default=20, help="evaluation seeds")
+    p.add_argument("--seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")
+    p.add_argument("--configs", type=positive_int, default=DEFAULT_CONFIGS,
+                   help="one_shot: held-out configurations per seed")
+    p.add_argument("--train-seed", type=int, default=None, help="recorded in the CSV rows")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="also run the expert-prefix closed-loop trials")
+    p.add_argument("--csv", default=None, metavar="PATH",
+                   help="append one row per decision (and closed-loop trial)")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.set_defaults(func=cmd_probe)
+
+    p = subparsers.add_parser("probe-plot", help="plot probe CSVs: accuracy vs context "
+                                                 "length and vs disambiguation distance")
+    p.add_argument("results", nargs="+", metavar="PROBE.csv")
+    p.add_argument("--out", required=True, metavar="STEM", help="writes STEM.png and STEM.svg")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_probe_plot)
+
+
+def _fmt(doc: Mapping[str, Any], key: str = "accuracy") -> str:
+    """``0.500 [0.393, 0.607]`` from ``key``, ``key_low`` and ``key_high``."""
+    value, low, high = doc.get(key), doc.get(f"{key}_low"), doc.get(f"{key}_high")
+    return "-" if value is None else f"{value:.3f} [{low:.3f}, {high:.3f}]"
+
+
+def human_summary(doc: Mapping[str, Any]) -> str:
+    """The probe document as a few lines of text."""
+    who = doc["policy"] + (f" ({doc['checkpoint']})" if doc.get("checkpoint") else "")
+    lines = [f"probe {who} on {doc['task']} [{doc['mode']}], L={doc['context_length']}: "
+             + (f"aliased-decision accuracy {_fmt(doc)} (95% Wilson) over "
+                f"{doc['decisions']} decisions in {doc['episodes']} episodes; chance "
+                f"{doc['chance']}" if doc["decisions"] else
+                f"no aliased decision points in {doc['episodes']} episodes")]
+    if doc["decisions"]:
+        lines.append("  by distance (timesteps back to the first observation difference):")
+        lines += [f"    {b['bin']:>7}  {_fmt(b)}  n={b['decisions']}" for b in doc["by_distance"]]
+        lines.append("  by stage: " + ", ".join(f"{k} {v['accuracy']:.3f} (n={v['decisions']})"
+                                              for k, v in doc["by_stage"].items()))
+    cl = doc.get("closed_loop")
+    if cl is not None:
+        lines.append(f"  closed loop: right branch {cl['right']}/{cl['trials']} "
+                     f"{_fmt(cl, 'rate')}, wrong {cl['wrong']}, timeout {cl['timeout']}")
+    lines.append(f"  wall {doc['wall_s']:.1f} s (collect {doc['collect_s']:.1f} s, teacher "
+                 f"forcing {doc['teacher_forced_s']:.1f} s)")
+    return "\n".join(lines)
+
+
+def cmd_probe(args: argparse.Namespace) -> int:
+    result = run_probe(args.task, policy=args.policy, checkpoint=args.checkpoint,
+                       mode=args.mode, obs_mode=args.obs_mode, control_hz=args.control_hz,
+                       episodes=args.episodes, seed=args.seed, configs=args.configs,
+                       closed=args.closed_loop, train_seed=args.train_seed)
+    doc = dict(result.document)
+    text = human_summary(doc)
+    if args.csv:
+        doc["csv_rows_written"] = append_probe_rows(args.csv, result.rows())
+        text += f"\n  {doc['csv_rows_written']} rows appended to {args.csv}"
+    print(json.dumps(doc) if args.json else text)
+    return 0
+
+
+def cmd_probe_plot(args: argparse.Namespace) -> int:
+    rows = [r for path in args.results for r in _existing_rows(path)]
+    png, svg = plot_probe(rows, args.out)
+    groups = [{"task": g.task, "mode": g.mode, "policy": g.policy,
+               "context_length": g.context_length, "decisions": g.accuracy.n,
+               "accuracy": g.accuracy.mean, "accuracy_low": g.accuracy.low,
+               "accuracy_high": g.accuracy.high} for g in group_rows(rows)]
+    if args.json:
+        print(json.dumps({"png": str(png), "svg": str(svg), "groups": groups}))
+    else:
+        for g in groups:
+            print(f"{g['task']:<22} {g['mode']:<9} {g['policy']:<14} L={g['context_length']:<5}"
+                  f" accuracy {g['accuracy']:.3f} [{g['accuracy_low']:.3f}, "
+                  f"{g['accuracy_high']:.3f}] n={g['decisions']}")
+        print(f"plots: {png}, {svg}")
+    return 0
+
+
+def _existing_rows(path: str) -> list[dict[str, str]]:
+    if not Path(path).exists():
+        raise ConfigError(f"no probe CSV at {path}")
+    return read_probe_rows(path)
+
