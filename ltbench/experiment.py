@@ -50,7 +50,8 @@ class TrainPlan:
     lr: float
     """Peak learning rate. At ``tiny`` the held-out error of a single-step
     model after 800 steps was 0.70 of the mean action's at 1e-3 and 0.29
-    at 3e-3."""
+    at 3e-3. At 1,600 steps (the tiny plan) it is 0.20, and the oracle
+    completes 20 of 20 Relay episodes (15 of 20 after 800)."""
     noise: float
     """Expert action noise. Per-second drift grows as ``noise / sqrt(control_hz)``,
     so 0.03 at 5 Hz drifts like 0.07 at 30 Hz. With 0.1 at 5 Hz the Relay
@@ -63,7 +64,7 @@ class TrainPlan:
 
 
 PLANS = {
-    "tiny": TrainPlan(episodes=60, steps=800, timesteps=256, lr=3e-3, noise=0.03, heldout=6),
+    "tiny": TrainPlan(episodes=60, steps=1600, timesteps=256, lr=3e-3, noise=0.03, heldout=6),
     "small": TrainPlan(episodes=150, steps=3000, timesteps=512, lr=2e-3, noise=0.05,
                        heldout=10),
     "paper": TrainPlan(episodes=1000, steps=20_000, timesteps=16_384, lr=5e-5, noise=0.1,
