@@ -113,8 +113,22 @@ sub-micrometre creep (a screw's reaction torque, contact drift) would
 otherwise tell elapsed time, and so the stage, to a linear probe."""
 
 # ------------------------------------------------------------------ expert
-FAST, SLOW, FINE = 0.12, 0.05, 0.025
-"""The expert's speeds in m/s: travelling, within 4 cm, within 1 cm of a goal."""
+FAST = 0.12
+"""The expert's travelling speed in m/s."""
+START_SPEED = 0.015
+"""The speed (m/s) at which a motion from rest starts."""
+ACCEL = 0.135
+"""How fast the expert speeds up at most (m/s^2; 0.03 action units a step at 30 Hz)."""
+DECEL = 0.36
+"""How fast the expert slows down and turns at most (m/s^2). It brakes on the
+curve ``sqrt(2 * DECEL * distance)``, so it arrives at a goal at rest."""
+CORNER_SPEED = 0.045
+"""The speed (m/s) at which the expert's route turns a corner (up, across, down).
+
+With these, two observations within the audit's 5 mm are never followed by
+expert chunks that differ by more than its 0.25 unless the hidden state
+differs (DESIGN 3.2): a slow approach followed at once by a fast departure,
+or a wait with nothing observable changing, would be."""
 GRASP_DEPTH = PALM_HALF[2] + 0.03
 """The grasp site's depth below the palm's centre."""
 XY_READY = 0.003
@@ -137,6 +151,9 @@ class PupGoCarState:
     """Wheel-assembly attempts that ended with the tire let go, not inserted."""
     tire_held: bool = False
     broken: str | None = None
+    last_action: np.ndarray = field(default_factory=lambda: np.zeros(16))
+    """The last action applied (clipped), whoever chose it: the expert reads the
+    arms' velocities from it, so it speeds up and slows down smoothly."""
 
 
 @dataclass
@@ -153,8 +170,6 @@ class ArmPlan:
     route: bool = True
     """Go up to ``cruise``, across, then straight down (else straight to the goal)."""
     cruise: float = CRUISE_Z
-    start: np.ndarray | None = None
-    """Where a motion that waited on the other arm starts: the speed ramps up from it."""
 
 
 class PupGoCarEnv(LtbenchEnv):
@@ -221,14 +236,37 @@ class PupGoCarEnv(LtbenchEnv):
     expert keeps the trigger pressed and stays (not yet tight) or lifts away
     (tight), and on the way down to the screw and up from it the observations
     match (within the audit's 5 mm) while the motions are opposite; ``hidden``
-    (the tightnesses and tight flags) removes them all. The stage probe's
-    aliased stage pairs are (``tighten_roof_screw``, ``hand_drill_right``)
-    and (``tighten_wheel_screw``, ``hand_drill_left``): the drill resting on
-    the screw before and after it is tight. The way down and the way up are
-    not declared probe pairs: the held drill lags the palm by about a
-    millimetre, on opposite sides going down and up, which a probe on a
-    single observation can read as the direction of motion. The
-    planted-leak control offsets the car's z.
+    (the tightnesses and tight flags) removes them all. Nothing else is
+    aliased because the expert moves smoothly: a motion from rest starts at
+    1.5 cm/s and speeds up by at most 0.135 m/s^2, it brakes (at most
+    0.36 m/s^2) so as to arrive at rest, its route turns its corners at
+    4.5 cm/s, and it never waits while nothing observable changes (a grasp
+    or a release flips a holding flag and moves the fingers). An expert that
+    crept over its last centimetre and then left at full speed made one
+    observation precede a slow and a fast chunk at every pick, place and
+    hand-off (507 points with ``hidden`` over ten episodes). Measured by
+    ``ltbench audit`` at 30 Hz over seeds 0-9: 7958 aliased decision points
+    without ``hidden``, all at the two screws (stage pairs
+    ``tighten_roof_screw|hand_drill_right`` 2568,
+    ``drill_on_roof_screw|hand_drill_right`` 938,
+    ``tighten_roof_screw|tighten_roof_screw`` 392, and for the wheel screw
+    2752, 828 and 480), and none with it. At ``control_hz=10`` (chunks of
+    five steps) 17 remain with ``hidden`` over seeds 0-4 (37 for the old
+    expert), most at the drill pick, where a first grasp can slip and be
+    retried.
+
+    The stage probe's aliased stage pairs are (``tighten_roof_screw``,
+    ``hand_drill_right``) and (``tighten_wheel_screw``, ``hand_drill_left``):
+    the drill resting on the screw before it is tight and its first
+    centimetre up after. The lift starts slowly, so those first steps look
+    like the rest (a lift at full speed was readable from one observation,
+    83%, and hid the planted leak, 83%). Measured by ``ltbench
+    probe-stage`` at 30 Hz (12 training, 6 test episodes): 0.56 plain, 1.00
+    with ``hidden``, 1.00 with the planted leak (the car's z lowered 2 mm)
+    for the roof pair; 0.50, 1.00, 1.00 for the wheel pair. The way down and
+    the way up are not declared probe pairs: the held drill lags the palm by
+    about a millimetre, on opposite sides going down and up, which a probe
+    on a single observation can read as the direction of motion.
 
     ## Starting State
     From ``np_random``: the car, roof, tire and drill dock each within 2 cm
@@ -240,7 +278,7 @@ class PupGoCarEnv(LtbenchEnv):
     Success after ``hand_drill_left``, or a broken rule (a second failed
     wheel attempt). The time limit (180 s, registered in control steps at
     30 Hz; ``ltbench.make`` rescales it to ``control_hz``) truncates. The
-    expert needs about 75 s.
+    expert needs about 90 s (2650 to 2710 control steps at 30 Hz).
 
     ## Perturbations
     - ``remove_roof``: a hand unscrews the installed roof (tightness 0) and
@@ -395,6 +433,10 @@ class PupGoCarEnv(LtbenchEnv):
             part == "tire" and self.tire_installed())
         return super()._grasp_allowed(side, part) and not installed
 
+    def _apply_action(self, a: np.ndarray) -> None:
+        self.task_state.last_action = a.copy()
+        super()._apply_action(a)
+
     def _after_control_step(self) -> None:
         self.roof_snap.update(self)
         self.tire_snap.update(self)
@@ -466,10 +508,12 @@ class PupGoCarEnv(LtbenchEnv):
 
     # ----------------------------------------------------------------- expert
     def expert_action(self) -> np.ndarray:
-        """The scripted expert: a function of the state (the physics and the
-        milestones reached), so it takes over from anywhere. Each arm gets a
+        """The scripted expert: a function of the state (the physics, the
+        milestones reached and the last action applied, which carries the
+        arms' velocities), so it takes over from anywhere. Each arm gets a
         plan (a mocap goal, grip, trigger, orientation) from the next
-        milestone and what it holds; the plans become actions here."""
+        milestone and what it holds; the plans become actions here, with
+        the speed changing gradually (:meth:`_velocity`)."""
         action = np.zeros(16, dtype=np.float32)
         if self.task_state.broken is not None or self.task_state.reached >= len(MILESTONES):
             return action
@@ -482,19 +526,12 @@ class PupGoCarEnv(LtbenchEnv):
     def _plan_action(self, side: str, plan: ArmPlan) -> np.ndarray:
         out = np.zeros(8)
         p = self.mocap_pos(side)
-        dist = float(np.linalg.norm(plan.goal - p))
-        if plan.start is not None:  # ramp up from a wait
-            dist = min(dist, 0.005 + float(np.linalg.norm(p - plan.start)))
-        if self.holding(side) is None:  # and away from a part just let go
-            dist = min(dist, 0.005 + self._nearest_part(side))
-        speed = FAST if dist > 0.04 else SLOW if dist > 0.01 else FINE
-        waypoint = self._travel(side, plan.goal, plan.cruise) if plan.route else plan.goal
-        delta = waypoint - p
-        dist = float(np.linalg.norm(delta))
-        step = speed / self.control_hz
-        if dist > step:
-            delta *= step / dist
-        out[0:3] = np.clip(delta / (MAX_SPEED / self.control_hz), -1.0, 1.0)
+        if plan.route:
+            waypoint, end_speed = self._travel(side, plan.goal, plan.cruise)
+        else:
+            waypoint, end_speed = plan.goal, 0.0
+        out[0:3] = np.clip(self._velocity(side, waypoint - p, end_speed)
+                           / (MAX_SPEED / self.control_hz), -1.0, 1.0)
         if plan.turn is not None:
             out[3:6] = plan.turn
         else:
@@ -503,9 +540,39 @@ class PupGoCarEnv(LtbenchEnv):
         out[7] = 1.0 if plan.trigger else 0.0
         return out
 
-    def _nearest_part(self, side: str) -> float:
-        site = self.mocap_pos(side) - np.array([0.0, 0.0, GRASP_DEPTH])
-        return float(min(np.linalg.norm(self.body_pos(part) - site) for part in self.graspable))
+    def _velocity(self, side: str, delta: np.ndarray, end_speed: float) -> np.ndarray:
+        """This step's mocap displacement towards a waypoint ``delta`` away.
+
+        The speed towards it follows the braking curve (``FAST`` at most,
+        ``end_speed`` at the waypoint, exact landing on a final goal);
+        from the last step's velocity it grows by ``ACCEL`` (a motion from
+        rest starts at ``START_SPEED``) and shrinks by ``DECEL``, and any
+        sideways velocity dies out at ``DECEL``. So the speed never jumps:
+        a slow approach is never followed at once by a fast departure."""
+        hz = self.control_hz
+        k = ARM_NAMES.index(side)
+        v = self.task_state.last_action[8 * k: 8 * k + 3] * (MAX_SPEED / hz)  # m a step
+        acc, dec = ACCEL / hz**2, DECEL / hz**2
+        dist = float(np.linalg.norm(delta))
+        if dist < 1e-9:
+            along, unit = 0.0, np.zeros(3)
+        else:
+            unit = delta / dist
+            along = float(v @ unit)
+        side_v = v - along * unit
+        side_speed = float(np.linalg.norm(side_v))
+        if side_speed > 0:
+            side_v *= max(0.0, side_speed - dec) / side_speed
+        wanted = min(FAST / hz, float(np.sqrt((end_speed / hz) ** 2 + 2 * dec * dist)))
+        if along < -acc:  # moving away: brake that first
+            along = min(wanted, along + 2 * dec)
+        elif wanted > along:
+            along = min(wanted, max(along + acc, START_SPEED / hz))
+        else:
+            along = max(wanted, along - 2 * dec)
+        if end_speed == 0.0 and along >= dist:  # land on the goal
+            return delta + side_v
+        return along * unit + side_v
 
     def _mocap_quat(self, side: str) -> np.ndarray:
         return self.data.mocap_quat[self.model.body(f"{side}_mocap").mocapid[0]].copy()
@@ -523,17 +590,22 @@ class PupGoCarEnv(LtbenchEnv):
         return quat_angle(self._mocap_quat(side), NOMINAL_QUAT) < ANGLE_READY
 
     # --------------------------------------------------------- expert motions
-    def _travel(self, side: str, goal: np.ndarray, cruise: float = CRUISE_Z) -> np.ndarray:
-        """The next mocap goal on the way to ``goal``: up to cruise height,
-        across, then straight down (a goal close by is approached directly)."""
+    def _travel(self, side: str, goal: np.ndarray,
+                cruise: float = CRUISE_Z) -> tuple[np.ndarray, float]:
+        """The next waypoint on the way to ``goal`` and the speed to pass it
+        at: up to cruise height, across, then straight down (a goal close by
+        is approached directly); corners are taken at ``CORNER_SPEED``."""
         p = self.mocap_pos(side)
         xy = float(np.linalg.norm(goal[:2] - p[:2]))
         low = p[2] < cruise - 0.005
-        if (xy <= XY_READY or (low and xy <= XY_CORRECT)) and self._upright_or_turning(side):
-            return goal
+        ready = self._upright_or_turning(side)
+        if (xy <= XY_READY or (p[2] < cruise - 0.001 and xy <= XY_CORRECT)) and ready:
+            return goal, 0.0
         if low and xy > XY_CORRECT:
-            return np.array([p[0], p[1], cruise])
-        return np.array([goal[0], goal[1], max(cruise, goal[2])])
+            return np.array([p[0], p[1], cruise]), CORNER_SPEED
+        above = np.array([goal[0], goal[1], max(cruise, goal[2])])
+        down = ready and goal[2] < above[2] - 0.005
+        return above, CORNER_SPEED if down else 0.0
 
     def _upright_or_turning(self, side: str) -> bool:
         return self._upright(side) or self.holding(side) == "car_handle"
@@ -564,13 +636,9 @@ class PupGoCarEnv(LtbenchEnv):
         goal = self.mocap_pos(side) + point - self.body_pos("drill")
         return ArmPlan(goal, grip=1.0)
 
-    def _drive(self, side: str, head_site: str, tight: bool) -> ArmPlan:
-        """Tip onto the screw head, trigger until tight; once tight, straight up."""
-        head = self.site_pos(head_site)
-        if tight:
-            p = self.mocap_pos(side)
-            return ArmPlan(np.array([p[0], p[1], CRUISE_Z]), grip=1.0)
-        target = head + np.array([0.0, 0.0, 0.001])
+    def _drive(self, side: str, head_site: str) -> ArmPlan:
+        """Tip onto the screw head, trigger until tight."""
+        target = self.site_pos(head_site) + np.array([0.0, 0.0, 0.001])
         plan = self._place(side, "drill_tip", target, release=False)
         plan.trigger = float(np.linalg.norm(self.site_pos("drill_tip") - target)) < 0.004
         return plan
@@ -596,7 +664,7 @@ class PupGoCarEnv(LtbenchEnv):
             return self._left_roof(held)
         if n <= M["tighten_roof_screw"]:
             if held == "drill":
-                return self._drive("left", "roof_screw_head", tight=False)
+                return self._drive("left", "roof_screw_head")
             if held is not None:
                 return ArmPlan(self.mocap_pos("left"), grip=-1.0)
             if self.drill_holders():
@@ -617,21 +685,13 @@ class PupGoCarEnv(LtbenchEnv):
             if held == "drill":
                 if self.drill_holders() == {"left", "right"}:
                     return ArmPlan(self.mocap_pos("left"), grip=-1.0)
-                if self._drill_above("left", "roof_screw_head"):
-                    return self._drive("left", "roof_screw_head", tight=True)
-                return self._drill_at("left", HANDOFF)
+                return self._drill_at("left", HANDOFF)  # straight up off the screw first
             return self._park("left")
         if n == M["flip_car"]:
             return self._flip()
         if n == M["hand_drill_left"]:
             return self._receive("left")
         return self._retreat_from_car()
-
-    def _drill_above(self, side: str, head_site: str) -> bool:
-        """The drill is still over a screw it has tightened, below cruise height."""
-        tip, head = self.site_pos("drill_tip"), self.site_pos(head_site)
-        return float(np.linalg.norm(tip[:2] - head[:2])) < 0.01 and (
-            self.mocap_pos(side)[2] < CRUISE_Z - 0.002)
 
     def _right_plan(self, n: int) -> ArmPlan:
         held = self.holding("right")
@@ -659,15 +719,13 @@ class PupGoCarEnv(LtbenchEnv):
     def _right_wheel(self, n: int, held: str | None) -> ArmPlan:
         if n <= M["tighten_wheel_screw"]:
             if held == "drill":
-                return self._drive("right", "wheel_screw_head", tight=False)
+                return self._drive("right", "wheel_screw_head")
             if held is not None:
                 return ArmPlan(self.mocap_pos("right"), grip=-1.0)
             return self._pick("right", self._drill_grip_point("right"))
         if held == "drill":
             if self.drill_holders() == {"left", "right"}:
                 return ArmPlan(self.mocap_pos("right"), grip=-1.0)
-            if self._drill_above("right", "wheel_screw_head"):
-                return self._drive("right", "wheel_screw_head", tight=True)
             return self._drill_at("right", HANDOFF)
         return self._park("right")
 
@@ -680,9 +738,7 @@ class PupGoCarEnv(LtbenchEnv):
                  and float(np.linalg.norm(self.body_pos("drill") - HANDOFF)) < 0.004)
         if not ready:
             return self._park(side)
-        plan = self._pick(side, self._drill_grip_point(side))
-        plan.start = np.array([*PARK[side], CRUISE_Z])
-        return plan
+        return self._pick(side, self._drill_grip_point(side))
 
     def _mount_tire(self, n: int) -> ArmPlan:
         """Carry the tire to the axle seat once the car is flipped, and let go there."""
@@ -690,9 +746,7 @@ class PupGoCarEnv(LtbenchEnv):
         if n < M["insert_tire"] or self.holding("left") is not None or (
                 self.mocap_pos("left")[0] > PARK["left"][0] + 0.1):
             return ArmPlan(wait, grip=1.0)
-        plan = self._place("right", "tire_site", self.site_pos("tire_seat"))
-        plan.start = wait
-        return plan
+        return self._place("right", "tire_site", self.site_pos("tire_seat"))
 
     def _flip(self) -> ArmPlan:
         """Grasp the handle, lift, pitch the car over by half a turn, set it down."""

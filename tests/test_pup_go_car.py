@@ -1,5 +1,6 @@
 """PupGoCar-v0: milestones from saved states, tolerances, rubric rules,
-perturbations, the expert prefix and the hidden screw tightness.
+perturbations, the expert prefix, the hidden screw tightness, the audit of
+the aliased points and the expert's gradual speed-ups.
 
 One noise-free expert episode (seed 0) is run once per module; the state
 about a second before each milestone is saved from it (``get_state``), and
@@ -19,18 +20,22 @@ import numpy as np
 import pytest
 
 import ltbench  # noqa: F401  (registers the other tasks)
-from envs.base import grasp_weld
+from envs.base import MAX_SPEED, grasp_weld
 from envs.mechanics import DRILL_TOLERANCE, SNAP_TOLERANCE
 from envs.parts import set_free_pose, set_site_pose
 from envs.pup_go_car import (
+    ACCEL,
+    FAST,
     MILESTONES,
     PLACE_TOLERANCE,
+    START_SPEED,
     M,
     PupGoCarEnv,
     remove_roof,
     remove_tire,
 )
 from envs.specs import PUP_GO_CAR
+from ltbench.aliasing import Trajectory, audit, chunk_steps_for, flatten_observation
 
 NAMES = [name for name, _ in MILESTONES]
 VALUES = dict(MILESTONES)
@@ -77,12 +82,13 @@ def episode() -> Iterator[dict[str, Any]]:
     obs, info = env.reset(seed=0)
     recent: deque[dict[str, Any]] = deque(maxlen=LEAD_STEPS + 1)
     saved: dict[str, dict[str, Any]] = {}
-    infos, rewards, obs_log = [info], [0.0], [obs]
+    infos, rewards, obs_log, actions = [info], [0.0], [obs], []
     since = u.get_state()
     while True:
         recent.append(u.get_state())
         before = u.task_state.reached
-        obs, reward, terminated, truncated, info = env.step(u.expert_action())
+        actions.append(u.expert_action())
+        obs, reward, terminated, truncated, info = env.step(actions[-1])
         infos.append(info)
         rewards.append(float(reward))
         obs_log.append(obs)
@@ -95,7 +101,7 @@ def episode() -> Iterator[dict[str, Any]]:
         if terminated or truncated:
             break
     yield {"env": env, "saved": saved, "infos": infos, "rewards": rewards, "obs": obs_log,
-           "warnings": _warnings(u)}
+           "actions": actions, "warnings": _warnings(u)}
     env.close()
 
 
@@ -319,6 +325,45 @@ def test_hooks_do_nothing_when_nothing_is_installed() -> None:
 
 
 # ----------------------------------------------------- aliasing and prefix
+def _trajectory(episode: dict[str, Any]) -> Trajectory:
+    """The fixture's episode as the audit sees it: one row per decision."""
+    obs, infos, actions = episode["obs"][:-1], episode["infos"][:-1], episode["actions"]
+    return Trajectory(
+        task=PUP_GO_CAR.id, seed=0,
+        features=np.stack([flatten_observation(o, with_hidden=False) for o in obs]),
+        hidden=np.stack([np.asarray(o["hidden"], dtype=np.float64) for o in obs]),
+        stage=np.array([i["stage"] for i in infos], dtype=np.int64),
+        actions=np.stack(actions).astype(np.float64), stage_names=PupGoCarEnv.stage_names,
+        instructions=tuple(str(o["instruction"]) for o in obs),
+        chunk_steps=chunk_steps_for(30, 0.5),
+    )
+
+
+def test_audit_finds_both_screws_and_nothing_the_hidden_state_explains(
+        episode: dict[str, Any]) -> None:
+    """Without ``hidden`` the aliased points are the rest on each screw
+    against the lift after it is tight; with it there are none: the
+    expert's smooth motions alias nothing else."""
+    trajectory = _trajectory(episode)
+    plain = audit([trajectory], with_hidden=False)
+    assert {"tighten_roof_screw|hand_drill_right",
+            "tighten_wheel_screw|hand_drill_left"} <= set(plain["stage_pairs"])
+    screws = {"drill_on_roof_screw", "tighten_roof_screw", "hand_drill_right",
+              "drill_on_wheel_screw", "tighten_wheel_screw", "hand_drill_left"}
+    assert all(set(key.split("|")) <= screws for key in plain["stage_pairs"])
+    assert audit([trajectory], with_hidden=True)["aliased_decision_points"] == 0
+
+
+def test_expert_speeds_up_gradually(episode: dict[str, Any]) -> None:
+    """No jump to full speed (the old stop-and-go expert went from 2.5 cm/s
+    to 12 cm/s in one step): an arm's speed grows by at most a start from
+    rest plus one step of acceleration, and the expert does reach ``FAST``."""
+    moves = np.stack(episode["actions"])[:, [[0, 1, 2], [8, 9, 10]]]  # (T, arm, 3)
+    speed = np.linalg.norm(moves, axis=-1) * MAX_SPEED  # (T, arm) m/s
+    assert np.diff(speed, axis=0).max() <= START_SPEED + ACCEL / 30 + 1e-9
+    assert speed.max() == pytest.approx(FAST, abs=1e-6)
+
+
 def test_tightened_screw_looks_like_an_inserted_one(episode: dict[str, Any]) -> None:
     u = _car(episode["env"])
     u.set_state(episode["saved"]["tighten_roof_screw"])
