@@ -24,6 +24,8 @@ from ltbench.data import EVAL_SEED_START, register_collect, register_merge
 from ltbench.errors import LtbenchError
 from ltbench.probe import register_probe
 from ltbench.report import register_report
+from ltbench.reproduce import register_reproduce
+from ltbench.sweep import register_sweep
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -421,6 +423,8 @@ def build_parser() -> ArgumentParser:
     register_merge(sub)
     register_report(sub)
     register_probe(sub)
+    register_sweep(sub)
+    register_reproduce(sub)
 
     from ltbench.registry import command_entry_points, load_attr
 

@@ -1,0 +1,696 @@
+"""``ltbench reproduce``: the paper's experiments as sweeps, scaled by a preset.
+
+``ltbench reproduce EXPERIMENT --preset tiny|small|paper --out DIR`` runs the
+experiment's sweeps (:mod:`ltbench.sweep`) into ``DIR/results.csv``, writes
+the report (:func:`ltbench.report.make_report`) into ``DIR/report``, and
+prints the paper's numbers (``ltbench/paper_numbers.json``, each with the
+line of ``robottt.tex`` it comes from) beside ours, also written to
+``DIR/paper_comparison.md``. A rerun resumes: finished episodes are kept,
+cached checkpoints reused.
+
+Experiments (policies x contexts x ..., scaled by the preset; ``--tasks``
+narrows any of them):
+
+- ``scaling``: RoboTTT and GDN at each of the preset's context lengths;
+  single_step and history as references, oracle_stage and expert as upper
+  references, random as chance.
+- ``main``: RoboTTT and GDN at the preset's post-training context against
+  single_step and history trained to a matched compute budget (the same
+  timesteps per batch, ``ltbench.experiment.TrainPlan.timesteps``), with
+  the expert and random as references.
+- ``one_shot``: RoboTTT and GDN trained on one-shot episodes (the
+  demonstration phase is context, its loss masked) of the training
+  configurations, scored on the test configurations in ``one_shot`` mode.
+- ``perturbation``: the four policies co-trained on expert episodes pooled
+  with perturbed ones, scored with each of the task's perturbations
+  (recoveries in the report).
+- ``dagger``: base policies, a DAgger pool collected with two of them
+  (RoboTTT and single_step as the drivers, the expert correcting), then
+  each policy fine-tuned on the pool as standard DAgger (corrections
+  only), on full trajectories, and (sequence policies) by DAgger
+  Distillation.
+- ``ablations``: RoboTTT without sequence action forcing, with a linear
+  fast model, with state tokens only and with action tokens (no
+  registers), and single_step with registers, beside RoboTTT and
+  single_step.
+
+What the training code cannot express yet is left out and said so: every
+run prints its gaps and ``paper_comparison.md`` lists them (arms that need
+``train_policy`` options it does not take are named there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from ltbench.errors import ConfigError
+from ltbench.sweep import (
+    DataSpec,
+    SweepResult,
+    SweepSpec,
+    Variant,
+    add_run_flags,
+    code_version,
+    probe_available,
+    run_sweep,
+    train_policy_options,
+)
+
+EXPERIMENTS = ("main", "scaling", "one_shot", "perturbation", "dagger", "ablations")
+PAPER_NUMBERS = Path(__file__).with_name("paper_numbers.json")
+PAPER_TASK = "PupGoCar-v0"
+"""The task of the paper's perturbation, DAgger and ablation experiments."""
+SEQUENCE = ("robottt", "gdn")
+BASELINES = ("single_step", "history")
+DAGGER_DRIVERS = ("robottt", "single_step")
+"""The paper's two DAgger base policies (RoboTTT and GR00T N1.7)."""
+
+
+@dataclass(frozen=True)
+class Overrides:
+    """Shrinks an experiment (tests, smoke runs): each ``None`` keeps the preset's."""
+
+    steps: int | None = None
+    episodes: int | None = None
+    demo_episodes: int | None = None
+    context_lengths: tuple[int, ...] | None = None
+    train_seeds: tuple[int, ...] | None = None
+    probe: bool | None = None
+    """Run the memory probe on every checkpoint (default: when ``ltbench.probe`` is there)."""
+    probe_episodes: int | None = None
+    """Held-out expert episodes per memory probe (default: the probe's)."""
+    dagger_episodes: int | None = None
+    """DAgger episodes per driving policy (default: a sixth of the preset's
+    demonstrations, 10 at tiny; the paper collected 50 each)."""
+
+
+@dataclass
+class Setup:
+    """What an experiment builder gets: the preset, tasks, overrides, and a
+    ``run`` that runs one sweep into the experiment's folder."""
+
+    experiment: str
+    preset: str
+    tasks: tuple[str, ...] | None
+    overrides: Overrides
+    run: Callable[[SweepSpec], SweepResult]
+    cache: Path
+    gaps: list[str] = field(default_factory=list)
+
+    def spec(self, policies: Sequence[str], tasks: Sequence[str], **kwargs: Any) -> SweepSpec:
+        """A sweep with the overrides applied."""
+        o = self.overrides
+        data = kwargs.pop("data", DataSpec())
+        if o.demo_episodes is not None:
+            data = replace(data, episodes=o.demo_episodes,
+                           perturbed=o.demo_episodes if data.hooks else None)
+        if o.context_lengths is not None and "context_lengths" not in kwargs:
+            kwargs["context_lengths"] = o.context_lengths
+        if o.train_seeds is not None:
+            kwargs["train_seeds"] = o.train_seeds
+        return SweepSpec(policies=tuple(policies), tasks=tuple(tasks), preset=self.preset,
+                         steps=o.steps, episodes=o.episodes, data=data,
+                         probe=probe_available() if o.probe is None else o.probe,
+                         probe_episodes=o.probe_episodes, **kwargs)
+
+    def post_context(self) -> int:
+        from ltbench.presets import preset
+
+        post = preset(self.preset).post_training_context
+        lengths = self.overrides.context_lengths
+        return post if lengths is None or post in lengths else max(lengths)
+
+    def default_tasks(self, *, paper_task: bool = False, mode: str | None = None,
+                      hooks: bool = False) -> tuple[str, ...]:
+        """The preset's tasks (``tiny``: Relay only), or ``--tasks``; for one
+        experiment of the paper's ``PupGoCar-v0`` alone, where registered."""
+        from ltbench.presets import preset
+        from ltbench.registry import task_specs
+
+        registered = {s.id.removeprefix("ltbench/"): s for s in task_specs().values()}
+        if self.tasks is not None:
+            chosen = list(self.tasks)
+        elif self.preset == "tiny":
+            chosen = ["Relay-v0"]
+        elif paper_task and PAPER_TASK in registered:
+            chosen = [PAPER_TASK]
+        else:
+            keys = [k.partition("/")[0] for k in preset(self.preset).eval_episodes]
+            chosen = list(dict.fromkeys(k for k in keys if k in registered))
+            missing = sorted({k for k in keys if k not in registered})
+            if missing:
+                self.gaps.append(f"tasks {missing} are not registered yet; not run")
+        if mode is not None:
+            chosen = self._with_mode(chosen, registered, mode)
+        if hooks:
+            chosen = [t for t in chosen if registered[_short(t)].hooks]
+        if not chosen:
+            raise ConfigError(f"{self.experiment}: none of the tasks "
+                              f"{list(self.tasks or registered)} fit this experiment")
+        return tuple(chosen)
+
+    def _with_mode(self, chosen: list[str], registered: Mapping[str, Any],
+                   mode: str) -> list[str]:
+        fit = [t for t in chosen if mode in registered[_short(t)].modes]
+        if not fit and self.tasks is None:
+            fit = sorted(k for k, s in registered.items() if mode in s.modes)
+            self.gaps.append(f"{mode}: {chosen} have no {mode} mode; run on {fit} instead")
+        return fit
+
+    def supported(self, variants: Sequence[Variant]) -> list[Variant]:
+        """The variants ``train_policy`` can train here; the rest become gaps."""
+        have = train_policy_options()
+        keep = []
+        for v in variants:
+            missing = sorted(set(v.training_options()) - have)
+            if missing:
+                self.gaps.append(f"{v.name}: not run; needs ltbench.experiment.train_policy to "
+                                 f"take {missing} ({_describe(v)})")
+            else:
+                keep.append(v)
+        return keep
+
+
+def _short(task: str) -> str:
+    return task.removeprefix("ltbench/")
+
+
+def _describe(v: Variant) -> str:
+    return ", ".join(f"{k}={dict(d)}" for k, d in v.training_options().items())
+
+
+# ------------------------------------------------------------ experiments
+TRAINING_GAPS = (
+    "pretraining and post-training are one stage per task: train_policy trains every "
+    "parameter with a cosine schedule, so neither the task mixture, the temporal-only "
+    "pretraining with warmup-stable-decay nor the context curriculum is run",
+)
+
+
+def _scaling(s: Setup) -> None:
+    tasks = s.default_tasks()
+    s.gaps.extend(TRAINING_GAPS)
+    post = None
+    if s.preset != "tiny":
+        from ltbench.presets import preset
+
+        post = preset(s.preset).post_training_context
+    else:
+        s.gaps.append("tiny: each sequence policy is trained at its context length and "
+                      "scored as trained (no post-training stage), so the curve's axis is "
+                      "the training context")
+    policies = [*SEQUENCE, *BASELINES, "oracle_stage", "expert", "random"]
+    s.run(s.spec(policies, tasks, post_training_context=post))
+
+
+def _main(s: Setup) -> None:
+    tasks = s.default_tasks()
+    s.gaps.extend(TRAINING_GAPS)
+    policies = [*SEQUENCE, *BASELINES, "expert", "random"]
+    s.run(s.spec(policies, tasks, context_lengths=(s.post_context(),)))
+
+
+def _one_shot(s: Setup) -> None:
+    from ltbench.presets import preset
+
+    tasks = s.default_tasks(mode="one_shot")
+    s.gaps.extend(TRAINING_GAPS)
+    p = preset(s.preset)
+    longest = max(s.overrides.context_lengths or p.context_lengths)
+    s.gaps.append("one_shot: trained on one-shot episodes (the scripted hand's demonstration, "
+                  "then the expert's assembly, in one episode, the demonstration's loss "
+                  "masked), not on separately recorded videos paired with robot episodes "
+                  "(SequenceLoader pair_video is not reachable through train_policy)")
+    s.gaps.append("one_shot: the demonstrations are noise-free (with the preset's noise the "
+                  "5 Hz Circuit expert timed out in 2 of 2 one-shot episodes)")
+    s.run(s.spec(SEQUENCE, tasks, modes=("one_shot",), context_lengths=(longest,),
+                 data=DataSpec(kind="one_shot"), split="test"))
+
+
+def _perturbation(s: Setup) -> None:
+    from ltbench.registry import task_spec
+
+    tasks = s.default_tasks(paper_task=True, hooks=True)
+    s.gaps.extend(TRAINING_GAPS)
+    s.gaps.append("perturbation: perturbed expert episodes are a quarter of the "
+                  "demonstrations (the paper: 30 minutes of perturbation data); a recovery "
+                  "counts only where the perturbation fired, i.e. where the policy reached "
+                  "the stage the hook waits for")
+    if PAPER_TASK not in map(_short, tasks):
+        s.gaps.append(f"perturbation: run on {[_short(t) for t in tasks]} with their hooks, "
+                      f"not {PAPER_TASK}'s roof and tire removal")
+    for task in tasks:
+        hooks = task_spec(task).hooks
+        s.run(s.spec([*SEQUENCE, *BASELINES, "expert"], [task], perturbations=hooks,
+                     context_lengths=(s.post_context(),),
+                     data=DataSpec(kind="expert+perturbations", hooks=tuple(hooks))))
+
+
+def _ablations(s: Setup) -> None:
+    from ltbench.presets import preset
+
+    tasks = s.default_tasks(paper_task=True)
+    s.gaps.extend(TRAINING_GAPS)
+    registers = preset(s.preset).registers
+    variants = s.supported([
+        Variant("robottt/no_seq_action_forcing", "robottt", train_options={"shared_tau": True}),
+        Variant("robottt/ttt_linear", "robottt", model={"temporal": "ttt-linear-all"}),
+        Variant("robottt/state_tokens", "robottt",
+                model={"temporal": "ttt-mlp-state", "registers": 0}),
+        Variant("robottt/+action_tokens", "robottt",
+                model={"temporal": "ttt-mlp-state+action", "registers": 0}),
+        Variant("single_step+registers", "single_step", model={"registers": registers}),
+    ])
+    labels = ["robottt", "single_step", *(v.name for v in variants)]
+    s.run(s.spec(labels, tasks, context_lengths=(s.post_context(),),
+                 variants={v.name: v for v in variants}))
+
+
+def _dagger(s: Setup) -> None:
+    from ltbench.experiment import PLANS
+
+    tasks = s.default_tasks(paper_task=True)
+    s.gaps.extend(TRAINING_GAPS)
+    post = s.post_context()
+    base = s.spec([*SEQUENCE, *BASELINES], tasks, context_lengths=(post,))
+    s.run(base)
+    n = s.overrides.dagger_episodes or max(2, PLANS[s.preset].episodes // 6)
+    arms: list[Variant] = []
+    for task in tasks:
+        pool = dagger_pool(base, task, n, s.cache)
+        for policy in (*SEQUENCE, *BASELINES):
+            data = DataSpec(kind="path", path=str(pool))
+            arms += [
+                Variant(f"{policy}+dagger", policy, init=policy, data=data,
+                        loader_options={"mode": "dagger_standard"}),
+                Variant(f"{policy}+full_trajectories", policy, init=policy, data=data),
+            ]
+            if policy in SEQUENCE:
+                arms.append(Variant(f"{policy}+dagger_distillation", policy, init=policy,
+                                    data=data, loader_options={"mode": "distillation"}))
+        arms = s.supported(arms)
+        variants = {v.name: v for v in arms}
+        s.run(replace(base, tasks=(task,), policies=(*base.policies, *variants),
+                      variants=variants))
+    s.gaps.append(f"dagger: {n} DAgger episodes per driving policy (the paper: 50), "
+                  "corrections by the scripted expert under the default intervention rule")
+
+
+def dagger_pool(base: SweepSpec, task: str, episodes: int, cache: Path) -> Path:
+    """The DAgger pool of ``task``: ``episodes`` driven by each of
+    :data:`DAGGER_DRIVERS` (their checkpoints from ``base``), merged."""
+    from ltbench.data import CollectConfig, collect, merge_datasets
+    from ltbench.experiment import DATA_OBS_MODE
+    from ltbench.presets import preset
+    from ltbench.registry import task_id
+    from ltbench.sweep import FIXED_CONTEXT, ensure_trained
+
+    p = preset(base.preset)
+    full = task_id(task)
+    parts, keys = [], []
+    for policy in DAGGER_DRIVERS:
+        v = base.variant(policy)
+        length = FIXED_CONTEXT.get(policy) or base.context_lengths[0]
+        training = base.training(v, full, length, (base.train_seeds or (0,))[0])
+        checkpoint, _ = ensure_trained(training, cache / "checkpoints")
+        keys.append(training.key())
+        report = collect(CollectConfig(
+            task=full, episodes=episodes, out=str(cache / "datasets" / f"dagger-{training.key()}"
+                                                  f"-n{episodes}"),
+            kind="dagger", seed=500_000, obs_mode=DATA_OBS_MODE, control_hz=p.control_hz,
+            policy=policy, checkpoint=str(checkpoint)))
+        parts.append(Path(report.path))
+    root = cache / "datasets" / f"dagger-pool-{'-'.join(keys)}-n{episodes}"
+    existing = sorted(root.glob("ltbench/*/dagger-pool-*"))
+    return existing[0] if existing else merge_datasets(parts, root, name="dagger-pool")
+
+
+BUILDERS: dict[str, Callable[[Setup], None]] = {
+    "main": _main, "scaling": _scaling, "one_shot": _one_shot,
+    "perturbation": _perturbation, "dagger": _dagger, "ablations": _ablations,
+}
+
+
+# ------------------------------------------------------- the paper's numbers
+@cache
+def paper_numbers() -> dict[str, Any]:
+    """``paper_numbers.json``: per experiment, the paper's values with their lines."""
+    doc: dict[str, Any] = json.loads(PAPER_NUMBERS.read_text())
+    return doc
+
+
+@dataclass(frozen=True)
+class Comparison:
+    what: str
+    policy: str
+    task: str
+    paper: str
+    line: int
+    ours: str
+    where: str
+
+    def markdown(self) -> str:
+        cells = [self.what, self.policy, self.task, self.paper, str(self.line), self.ours,
+                 self.where]
+        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+
+
+def _paper_value(entry: Mapping[str, Any]) -> str:
+    if "score" in entry:
+        return f"{entry['score']:.3f}"
+    if "relative" in entry:
+        return f"{entry['relative']:+.0%}"
+    return f"{entry['k']}/{entry['n']}"
+
+
+def _our_context(entry: Mapping[str, Any], lengths: set[int], post: int) -> int | None:
+    """Ours beside a paper value at a context length: the same length, else by
+    role (the paper's longest: ours; its post-training context: ours)."""
+    want = entry.get("context_length")
+    if want is None or not lengths:
+        return None
+    if want in lengths:
+        return int(want)
+    role = entry.get("context_role")
+    if role == "longest":
+        return max(lengths)
+    if role == "post_training":
+        return post if post in lengths else min(lengths, key=lambda x: abs(x - post))
+    return None
+
+
+def _groups(summaries: Sequence[Any], entry: Mapping[str, Any], post: int) -> list[Any]:
+    """Our groups matching a paper entry (policy, mode, perturbation, task, context)."""
+    mode = entry.get("mode", "language")
+    pert = entry.get("perturbation", "")
+    mine = [s for s in summaries if s.key.policy == entry["policy"] and s.key.mode == mode]
+    chosen = [s for s in mine if s.key.perturbation == pert]
+    if not chosen and pert:  # the paper's hook is another task's: ours, whichever fired
+        chosen = [s for s in mine if s.key.perturbation]
+    task = entry.get("task")
+    if task not in (None, "mean"):
+        same = [s for s in chosen if _short(s.key.task) == task]
+        chosen = same or chosen
+    length = _our_context(entry, {s.key.context_length for s in chosen}, post)
+    if length is not None:
+        chosen = [s for s in chosen if s.key.context_length == length]
+    elif len({s.key.context_length for s in chosen}) > 1:
+        longest = max(s.key.context_length for s in chosen)
+        chosen = [s for s in chosen if s.key.context_length == longest]
+    return chosen
+
+
+def _mean_score(groups: Sequence[Any]) -> float | None:
+    return sum(g.score.mean for g in groups) / len(groups) if groups else None
+
+
+def _ours(summaries: Sequence[Any], entry: Mapping[str, Any], post: int) -> tuple[str, str]:
+    groups = _groups(summaries, entry, post)
+    if not groups:
+        return "not run", ""
+    where = ", ".join(sorted({f"{_short(g.key.task)} L={g.key.context_length}"
+                              + (f" {g.key.perturbation}" if g.key.perturbation else "")
+                              for g in groups}))
+    if "relative" in entry:
+        against = {**entry, "policy": entry["baseline"]}
+        if "baseline_context_length" in entry:
+            against.update(context_length=entry["baseline_context_length"],
+                           context_role=entry.get("baseline_context_role"))
+        base = _mean_score(_groups(summaries, against, post))
+        mine = _mean_score(groups)
+        if base is None or mine is None:
+            return f"{entry['baseline']} not run", where
+        if base == 0:
+            return f"{entry['baseline']} scored 0", where
+        return f"{mine / base - 1:+.0%}", where + f" vs {entry['baseline']}"
+    if "score" in entry:
+        value = _mean_score(groups)
+        return ("nan" if value is None or math.isnan(value) else f"{value:.3f}"), where
+    if entry.get("metric") == "recoveries":
+        return f"{sum(g.recovered for g in groups)}/{sum(g.fired for g in groups)}", where
+    return f"{sum(g.successes for g in groups)}/{sum(g.episodes for g in groups)}", where
+
+
+def compare(experiment: str, summaries: Sequence[Any], preset_name: str) -> list[Comparison]:
+    """The paper's values of ``experiment`` beside ours (ours ``not run`` where
+    we have no group of that policy)."""
+    from ltbench.presets import preset
+
+    post = preset(preset_name).post_training_context
+    rows = []
+    for entry in paper_numbers()["experiments"].get(experiment, []):
+        ours, where = _ours(summaries, entry, post)
+        rows.append(Comparison(entry["what"], entry["policy"], str(entry.get("task", "")),
+                               _paper_value(entry), int(entry["line"]), ours, where))
+    return rows
+
+
+def render_comparison(experiment: str, preset_name: str, rows: Sequence[Comparison],
+                      gaps: Sequence[str]) -> str:
+    lines = [f"# {experiment}: the paper beside ltbench ({preset_name} preset)", "",
+             f"Paper values from `{paper_numbers()['source']}` (line numbers); ours from "
+             "`results.csv` (mean score, or k/n).", "",
+             "| what | policy | task | paper | line | ours | ours from |",
+             "|---|---|---|---|---|---|---|", *(r.markdown() for r in rows)]
+    if gaps:
+        lines += ["", "Differences from the paper's protocol:", *(f"- {g}" for g in gaps)]
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------ the probes
+@dataclass(frozen=True)
+class ProbeRow:
+    """One checkpoint's memory probe: aliased-decision accuracy with its interval."""
+
+    policy: str
+    task: str
+    context_length: int
+    train_seed: str
+    accuracy: float
+    low: float
+    high: float
+    decisions: int
+    chance: float
+
+
+def probe_rows(out: Path) -> list[ProbeRow]:
+    """The probes of ``out`` (``probes/*.json``), labelled by the cells that ran them."""
+    path = out / "cells.jsonl"
+    if not path.exists():
+        return []
+    seen: dict[str, ProbeRow] = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        file = out / str(r.get("probe") or "")
+        if not r.get("probe") or r["probe"] in seen or not file.is_file():
+            continue
+        doc = json.loads(file.read_text())
+        if "accuracy" not in doc:
+            continue
+        seen[r["probe"]] = ProbeRow(
+            r["policy"], _short(r["task"]), int(r["context_length"]), str(r["train_seed"]),
+            float(doc["accuracy"]), float(doc.get("accuracy_low", math.nan)),
+            float(doc.get("accuracy_high", math.nan)), int(doc.get("decisions", 0)),
+            float(doc.get("chance", 0.5)))
+    return sorted(seen.values(), key=lambda p: (p.task, p.policy, p.context_length))
+
+
+def render_probes(rows: Sequence[ProbeRow]) -> str:
+    lines = ["## Memory probe: aliased-decision accuracy (teacher-forced)", "",
+             "| task | policy | context | train seed | accuracy [95% CI] | decisions | chance |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {p.task} | {p.policy} | {p.context_length} | {p.train_seed} | "
+              f"{p.accuracy:.3f} [{p.low:.3f}, {p.high:.3f}] | {p.decisions} | {p.chance:g} |"
+              for p in rows]
+    return "\n".join(lines) + "\n"
+
+
+_PROBE_REFERENCE_STYLE = {"single_step": ("tab:red", "--"), "history": ("tab:purple", "--"),
+                         "oracle_stage": ("tab:green", "-."), "expert": ("dimgray", "-")}
+
+
+def plot_probes(rows: Sequence[ProbeRow], preset_name: str, stem: Path) -> tuple[Path, Path]:
+    """Probe accuracy against context length per policy and task, chance dotted."""
+    from matplotlib.figure import Figure
+
+    from ltbench.report import preset_label, save_figure
+    from ltbench.sweep import FIXED_CONTEXT
+
+    tasks = sorted({p.task for p in rows})
+    fig = Figure(figsize=(5.0 * len(tasks), 3.8), layout="constrained")
+    for ax, task in zip(fig.subplots(1, len(tasks), squeeze=False)[0], tasks, strict=True):
+        mine = [p for p in rows if p.task == task]
+        for policy in sorted({p.policy for p in mine}):
+            pts = sorted((p for p in mine if p.policy == policy), key=lambda p: p.context_length)
+            if policy in FIXED_CONTEXT:  # one context length: a reference line
+                color, style = _PROBE_REFERENCE_STYLE.get(policy, ("black", "--"))
+                ax.axhline(pts[0].accuracy, color=color, linestyle=style, linewidth=1.2,
+                           label=f"{policy} (L={pts[0].context_length})")
+                continue
+            ax.errorbar([p.context_length for p in pts], [p.accuracy for p in pts],
+                        yerr=[[max(0.0, p.accuracy - p.low) for p in pts],
+                              [max(0.0, p.high - p.accuracy) for p in pts]],
+                        marker="o", capsize=3, label=policy)
+        ax.axhline(mine[0].chance, color="tab:gray", linestyle=":", label="chance")
+        ticks = sorted({p.context_length for p in mine if p.policy not in FIXED_CONTEXT})
+        ax.set_xscale("log", base=2)
+        if ticks:
+            ax.set_xticks(ticks, labels=[str(t) for t in ticks])
+            ax.minorticks_off()
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("context length (timesteps, log2 axis)")
+        ax.set_ylabel("aliased-decision accuracy (95% CI)")
+        ax.set_title(task, fontsize="medium")
+        ax.legend(fontsize="small")
+    fig.suptitle(f"Memory probe{preset_label(preset_name)}")
+    return save_figure(fig, stem)
+
+
+# ------------------------------------------------------------------ driver
+@dataclass(frozen=True)
+class ReproduceResult:
+    out: Path
+    results: Path
+    report: Path
+    files: dict[str, Path]
+    comparison: list[Comparison]
+    gaps: list[str]
+    failed: list[str]
+
+
+def reproduce(experiment: str, preset_name: str, out: str | Path, *,
+              tasks: Sequence[str] | None = None, overrides: Overrides | None = None,
+              backend: str = "local", workers: int = 2, address: str | None = None,
+              cache: str | None = None, progress: bool = True,
+              log: Callable[[str], None] | None = None) -> ReproduceResult:
+    """Run ``experiment`` at ``preset_name`` into ``out``; report and compare."""
+    from ltbench.experiment import cache_root
+    from ltbench.presets import preset
+    from ltbench.report import make_report
+
+    if experiment not in BUILDERS:
+        from ltbench.errors import UnknownNameError
+
+        raise UnknownNameError("experiment", experiment, BUILDERS)
+    preset(preset_name)
+    folder = Path(out)
+    root = Path(cache).resolve() if cache else cache_root().resolve()
+    failed: list[str] = []
+
+    def run(spec: SweepSpec) -> SweepResult:
+        result = run_sweep(spec, folder, backend=backend, workers=workers, address=address,
+                           cache=str(root), progress=progress, log=log)
+        failed.extend(result.failed)
+        return result
+
+    setup = Setup(experiment, preset_name, None if tasks is None else tuple(tasks),
+                  overrides or Overrides(), run, root)
+    BUILDERS[experiment](setup)
+    if not probe_available():
+        setup.gaps.append("the memory probe (ltbench.probe) is not available: no probe "
+                          "accuracies")
+    results = folder / "results.csv"
+    report = make_report([results], folder / "report", preset=preset_name)
+    rows = compare(experiment, report.summaries, preset_name)
+    gaps = list(dict.fromkeys(setup.gaps))
+    probes = probe_rows(folder)
+    text = render_comparison(experiment, preset_name, rows, gaps)
+    files = {**report.files, "comparison": folder / "paper_comparison.md",
+             "results": results}
+    if probes:
+        text += "\n" + render_probes(probes)
+        files["probe_scaling_png"], files["probe_scaling_svg"] = plot_probes(
+            probes, preset_name, folder / "report" / "probe_scaling")
+    files["comparison"].write_text(text)
+    (folder / "reproduce.json").write_text(json.dumps(
+        {"experiment": experiment, "preset": preset_name, "code_version": code_version(),
+         "gaps": gaps, "failed": failed, "files": {k: str(v) for k, v in files.items()}},
+        indent=1))
+    return ReproduceResult(folder, results, folder / "report", files, rows, gaps, failed)
+
+
+# --------------------------------------------------------------------- CLI
+def register_reproduce(subparsers: Any) -> None:
+    """Add ``ltbench reproduce`` (the ``ltbench.commands`` entry-point signature)."""
+    from ltbench.cli import positive_int
+    from ltbench.presets import PRESETS
+    from ltbench.sweep import csv_list
+
+    p = subparsers.add_parser("reproduce", help="one of the paper's experiments, scaled by a "
+                                                "preset: results, report, the paper's numbers")
+    p.add_argument("experiment", choices=EXPERIMENTS)
+    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    p.add_argument("--tasks", type=csv_list(str), default=None, metavar="A,B",
+                   help="narrow the experiment to these tasks")
+    add_run_flags(p)
+    g = p.add_argument_group("shrinking (smoke runs; each keeps the preset's by default)")
+    g.add_argument("--steps", type=positive_int, default=None, help="training steps")
+    g.add_argument("--episodes", type=positive_int, default=None, help="per cell")
+    g.add_argument("--demo-episodes", type=positive_int, default=None,
+                   help="expert demonstrations per training (at least 2)")
+    g.add_argument("--context-lengths", type=csv_list(int), default=None, metavar="4,16")
+    g.add_argument("--train-seeds", type=csv_list(int), default=None, metavar="0,1,2")
+    g.add_argument("--no-probe", dest="probe", action="store_false", default=None,
+                   help="skip the memory probe")
+    g.add_argument("--probe-episodes", type=positive_int, default=None,
+                   help="held-out expert episodes per memory probe")
+    g.add_argument("--dagger-episodes", type=positive_int, default=None,
+                   help="DAgger episodes per driving policy")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON document")
+    p.set_defaults(func=cmd_reproduce)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    overrides = Overrides(steps=args.steps, episodes=args.episodes,
+                          demo_episodes=args.demo_episodes, context_lengths=args.context_lengths,
+                          train_seeds=args.train_seeds, probe=args.probe,
+                          probe_episodes=args.probe_episodes,
+                          dagger_episodes=args.dagger_episodes)
+    out = args.out or f"reproduce_{args.experiment}_{args.preset}"
+    result = reproduce(args.experiment, args.preset, out, tasks=args.tasks, overrides=overrides,
+                       backend=args.backend or "local", workers=args.workers or 2,
+                       address=args.address, cache=args.cache,
+                       progress=not (args.json or args.no_progress),
+                       log=None if args.json else lambda m: print(m, file=sys.stderr))
+    if args.json:
+        print(json.dumps({"files": {k: str(v) for k, v in result.files.items()},
+                          "gaps": result.gaps, "failed": result.failed,
+                          "comparison": [c.__dict__ for c in result.comparison]}))
+        return 1 if result.failed else 0
+    print(result.files["comparison"].read_text())
+    for line in result.failed:
+        print(f"failed: {line}", file=sys.stderr)
+    where = {"results": result.results, "report": result.files["report"],
+             "plot": result.files["context_scaling_png"],
+             "probe plot": result.files.get("probe_scaling_png"),
+             "paper comparison": result.files["comparison"]}
+    print("\n".join(f"{k + ':':<18}{v}" for k, v in where.items() if v is not None))
+    return 1 if result.failed else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m ltbench.reproduce EXPERIMENT ...`` (the same as ``ltbench reproduce``)."""
+    from ltbench.cli import ArgumentParser
+    from ltbench.errors import LtbenchError
+
+    parser = ArgumentParser(prog="ltbench")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
+    register_reproduce(sub)
+    args = parser.parse_args(["reproduce", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return int(args.func(args))
+    except LtbenchError as err:
+        print(f"ltbench reproduce: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""ltbench reproduce: each experiment, shrunk, writes results, a report, plots and
+the paper's numbers beside ours; the paper's numbers cite their lines."""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from ltbench.reproduce import (
+    EXPERIMENTS,
+    PAPER_NUMBERS,
+    Overrides,
+    compare,
+    paper_numbers,
+    reproduce,
+)
+from ltbench.results import read_rows
+
+ROOT = Path(__file__).resolve().parents[1]
+TEX = ROOT.parent / "shared" / "paper" / "robottt.tex"
+SHRUNK = Overrides(steps=1, episodes=1, demo_episodes=2, context_lengths=(4,),
+                   probe_episodes=2, dagger_episodes=1)
+
+
+@pytest.fixture(scope="session")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.getbasetemp() / "ltbench-cache"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+def test_paper_numbers_cite_lines_that_hold_them() -> None:
+    doc = paper_numbers()
+    assert set(doc["experiments"]) == set(EXPERIMENTS)
+    if not TEX.exists():
+        pytest.skip(f"{TEX} is not here")
+    lines = TEX.read_text().splitlines()
+    for experiment, entries in doc["experiments"].items():
+        assert entries, experiment
+        for e in entries:
+            text = lines[e["line"] - 1]
+            if "score" in e:
+                assert re.search(rf"\b{e['score'] * 100:g}\\%", text), (experiment, e)
+            elif "relative" in e:
+                assert f"{abs(e['relative']) * 100:g}\\%" in text, (experiment, e)
+            else:
+                assert re.search(rf"\b{e['k']} / {e['n']}\b", text), (experiment, e)
+    assert json.loads(PAPER_NUMBERS.read_text()) == doc
+
+
+def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
+        tmp_path: Path, cache: Path) -> None:
+    out = tmp_path / "scaling"
+    result = reproduce("scaling", "tiny", out, overrides=replace(SHRUNK, probe=False),
+                       cache=str(cache), progress=False)
+    assert not result.failed
+    rows = read_rows(out / "results.csv")
+    assert Counter(r["policy"] for r in rows) == {
+        p: 1 for p in ("robottt", "gdn", "single_step", "history", "oracle_stage", "expert",
+                       "random")}
+    assert {r["task"] for r in rows} == {"ltbench/Relay-v0"}
+    assert all(int(r["eval_seed"]) >= 1_000_000 for r in rows)
+    assert {r["context_length"] for r in rows if r["policy"] in ("robottt", "gdn")} == {"4"}
+    for name in ("context_scaling_png", "context_scaling_svg", "task_bars_png", "report",
+                 "summary", "comparison"):
+        assert result.files[name].stat().st_size > 0, name
+    assert "smoke test (tiny preset)" in result.files["context_scaling_svg"].read_text()
+    comparison = result.files["comparison"].read_text()
+    assert "| 328 |" in comparison and "Differences from the paper" in comparison
+    robottt = next(c for c in compare("main", result_summaries(out), "tiny")
+                   if c.policy == "robottt" and c.what == "mean score")
+    assert robottt.ours != "not run" and "Relay-v0" in robottt.where
+
+
+def result_summaries(out: Path) -> list[Any]:
+    from ltbench.report import load_episodes, summarise
+
+    episodes, _ = load_episodes([out / "results.csv"])
+    return summarise(episodes, n_resamples=200)
+
+
+@pytest.mark.parametrize("experiment", ["ablations", "dagger", "perturbation", "one_shot"])
+def test_every_other_experiment_runs_at_a_shrunk_tiny(experiment: str, tmp_path: Path,
+                                                      cache: Path) -> None:
+    out = tmp_path / experiment
+    result = reproduce(experiment, "tiny", out, overrides=SHRUNK, cache=str(cache),
+                       progress=False)
+    assert not result.failed
+    rows = read_rows(out / "results.csv")
+    assert rows and result.files["report"].stat().st_size > 0
+    assert result.gaps, "every experiment says how it differs from the paper's"
+    policies = {r["policy"] for r in rows}
+    if experiment == "ablations":
+        assert {"robottt", "single_step"} <= policies
+        probes = [json.loads(p.read_text()) for p in (out / "probes").glob("robottt-*.json")]
+        assert probes and all("error" not in p for p in probes), probes
+        assert "aliased-decision accuracy" in result.files["comparison"].read_text()
+        assert result.files["probe_scaling_png"].stat().st_size > 0
+    elif experiment == "dagger":
+        assert {"robottt", "robottt+full_trajectories", "single_step+full_trajectories"} \
+            <= policies
+    elif experiment == "perturbation":
+        assert {r["perturbation"] for r in rows} == {"push_gripper"}
+    else:
+        assert {(r["task"], r["mode"], r["split"]) for r in rows} == {
+            ("ltbench/Circuit-v0", "one_shot", "test")}

@@ -1,0 +1,271 @@
+"""ltbench sweep: cells, the checkpoint cache, resume after SIGKILL, local vs Ray."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from ltbench.errors import ConfigError, UnknownNameError
+from ltbench.results import read_rows
+from ltbench.sweep import (
+    DataSpec,
+    SweepSpec,
+    Variant,
+    ensure_trained,
+    load_config,
+    register_sweep,
+    resume_key,
+    run_probe,
+    run_sweep,
+    spec_from_args,
+    spec_from_mapping,
+)
+
+TIMING = ("wall_s", "latency_ms_mean", "latency_ms_p95")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One checkpoint and dataset cache for the session (shared by the test files)."""
+    path = tmp_path_factory.getbasetemp() / "ltbench-cache"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+def _keys(rows: list[dict[str, str]]) -> Counter[tuple[str, ...]]:
+    return Counter(resume_key(r) for r in rows)
+
+
+# ------------------------------------------------------------------ cells
+def test_cells_sweep_sequence_policies_over_contexts_and_train_only_learned_ones() -> None:
+    spec = SweepSpec(policies=("robottt", "single_step", "history", "random"),
+                     context_lengths=(4, 16), train_seeds=(0, 1), episodes=3)
+    cells = spec.cells()
+    by = Counter(c.label for c in cells)
+    assert by == {"robottt": 4, "single_step": 2, "history": 2, "random": 1}
+    assert {c.context_length for c in cells if c.label == "history"} == {5}
+    random = next(c for c in cells if c.label == "random")
+    assert random.training is None and random.train_seed is None
+    assert all(c.eval_seeds == (1_000_000, 1_000_001, 1_000_002) for c in cells)
+    assert {c.obs_mode for c in SweepSpec(policies=("oracle_stage",)).cells()} == {"privileged"}
+    # every cell of the tiny preset: Relay at 5 Hz, 20 episodes by default
+    assert all(c.control_hz == 5 and len(c.eval_seeds) == 20 for c in
+               SweepSpec(policies=("expert",)).cells())
+
+
+def test_bad_specs_name_the_field_and_the_valid_values(tmp_path: Path) -> None:
+    with pytest.raises(UnknownNameError, match="robotttt"):
+        SweepSpec(policies=("robotttt",))
+    with pytest.raises(UnknownNameError, match="push_gripper"):
+        SweepSpec(policies=("random",), perturbations=("remove_roof",))
+    with pytest.raises(ConfigError, match="evaluation seeds start at 1000000"):
+        SweepSpec(policies=("random",), eval_seed=5)
+    with pytest.raises(ConfigError, match="context_lengths"):
+        SweepSpec(policies=("robottt",), context_lengths=(0,))
+    with pytest.raises(ConfigError, match=r"unknown sweep keys.*'polices'"):
+        spec_from_mapping({"polices": ["random"]})
+    with pytest.raises(ConfigError, match="not trained"):
+        SweepSpec(policies=("x",), variants={"x": Variant("x", "random", model={"d": 1})})
+
+
+def test_toml_config_and_flags_give_one_spec(tmp_path: Path) -> None:
+    config = tmp_path / "sweep.toml"
+    config.write_text('preset = "tiny"\npolicies = ["robottt", "expert"]\n'
+                      'perturbations = ["none", "push_gripper"]\ncontext_lengths = [4, 16]\n'
+                      'episodes = 3\nworkers = 1\n'
+                      '[variants.linear]\npolicy = "robottt"\n'
+                      'model = { temporal = "ttt-linear-all" }\n')
+    parser = argparse.ArgumentParser()
+    register_sweep(parser.add_subparsers())
+    args = parser.parse_args(["sweep", str(config), "--context-lengths", "64",
+                              "--out", str(tmp_path / "o"), "--backend", "ray"])
+    spec, run = spec_from_args(args)
+    assert spec.context_lengths == (64,) and spec.perturbations == ("", "push_gripper")
+    assert spec.variants["linear"].model == {"temporal": "ttt-linear-all"}
+    assert (run.backend, run.workers, run.out) == ("ray", 1, str(tmp_path / "o"))
+    assert load_config(config)["episodes"] == 3
+    for example in sorted((ROOT / "sweeps").glob("*.toml")):
+        spec, _ = spec_from_mapping(load_config(example))
+        assert spec.cells(), example
+
+
+# ------------------------------------------------------------------ cache
+def test_cache_key_changes_with_every_input_and_reuses_otherwise(cache: Path) -> None:
+    spec = SweepSpec(policies=("single_step", "robottt"), steps=2,
+                     data=DataSpec(episodes=3))
+    v = spec.variant("single_step")
+    base = spec.training(v, "ltbench/Relay-v0", 1, 0)
+    assert base.key() == spec.training(v, "ltbench/Relay-v0", 1, 0).key()
+    assert base.key() == SweepSpec(policies=("single_step",), steps=2, episodes=7,
+                                   data=DataSpec(episodes=3)).training(
+        v, "ltbench/Relay-v0", 1, 0).key(), "evaluation settings must not change the key"
+    changed = {
+        "policy": spec.training(spec.variant("robottt"), "ltbench/Relay-v0", 1, 0),
+        "task": spec.training(v, "ltbench/Circuit-v0", 1, 0),
+        "preset": replace(spec, preset="small").training(v, "ltbench/Relay-v0", 1, 0),
+        "context length": replace(base, context_length=16),
+        "train seed": spec.training(v, "ltbench/Relay-v0", 1, 1),
+        "obs mode": replace(base, obs_mode="privileged"),
+        "steps": replace(spec, steps=3).training(v, "ltbench/Relay-v0", 1, 0),
+        "code version": replace(base, code_version="0.0.0+other"),
+        "data": replace(base, data=DataSpec(episodes=4)),
+        "options": spec.training(Variant("r", "single_step", model={"registers": 4}),
+                                 "ltbench/Relay-v0", 1, 0),
+    }
+    keys = {name: t.key() for name, t in changed.items()}
+    assert base.key() not in keys.values()
+    assert len(set(keys.values())) == len(keys), keys
+
+    folder, trained = ensure_trained(base, cache / "checkpoints")
+    assert trained and (folder / "model.safetensors").exists()
+    stamp = (folder / "model.safetensors").stat().st_mtime_ns
+    again, trained_again = ensure_trained(spec.training(v, "ltbench/Relay-v0", 1, 0),
+                                          cache / "checkpoints")
+    assert (again, trained_again) == (folder, False)
+    assert (folder / "model.safetensors").stat().st_mtime_ns == stamp
+    marker = json.loads((folder / "sweep_training.json").read_text())
+    assert marker["key"] == base.key() and marker["steps"] == 2
+
+
+# ---------------------------------------------------------- resume, orphans
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+def _rows_on_disk(path: Path) -> int:
+    return max(0, path.read_bytes().count(b"\n") - 1) if path.exists() else 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigkilled_sweep_leaves_no_orphan_and_resumes_exactly_once(tmp_path: Path,
+                                                                    cache: Path) -> None:
+    out = tmp_path / "sweep"
+    results = out / "results.csv"
+    argv = ["--policies", "random,expert", "--episodes", "16", "--out", str(out),
+            "--workers", "2", "--cache", str(cache), "--no-progress"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "ltbench.sweep", *argv], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while _rows_on_disk(results) < 6 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    workers = _children(proc.pid)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert _rows_on_disk(results) < 32, "the sweep finished before the kill"
+    assert workers, "the sweep ran no worker processes"
+    time.sleep(1.5)
+    assert not [w for w in workers if _alive(w)], "a worker outlived its killed parent"
+    before = results.read_bytes()
+    time.sleep(1.5)
+    assert results.read_bytes() == before, "something kept writing after the kill"
+
+    spec = SweepSpec(policies=("random", "expert"), episodes=16)
+    result = run_sweep(spec, out, workers=2, cache=str(cache), progress=False)
+    assert not result.failed and result.episodes == 32 - len(read_rows_bytes(before))
+    after = results.read_bytes()
+    assert after.startswith(before), "rows written before the kill changed"
+    keys = _keys(read_rows(results))
+    expected = {resume_key(c.row_identity(s)) for c in spec.cells() for s in c.eval_seeds}
+    assert set(keys) == expected and set(keys.values()) == {1}
+
+    rerun = run_sweep(spec, out, workers=2, cache=str(cache), progress=False)
+    assert (rerun.episodes, rerun.skipped) == (0, 2)
+    assert results.read_bytes() == after
+
+
+def read_rows_bytes(data: bytes) -> list[dict[str, str]]:
+    text = data.decode()
+    return list(csv.DictReader(text[: text.rfind("\n") + 1].splitlines()))
+
+
+# -------------------------------------------------------------- local vs Ray
+@pytest.fixture()
+def local_ray() -> object:
+    """A Ray instance on loopback, started and stopped here."""
+    ray = pytest.importorskip("ray")
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    ray.init(num_cpus=2, _node_ip_address="127.0.0.1", include_dashboard=False,
+             log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def _comparable(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return sorted(({k: v for k, v in r.items() if k not in TIMING} for r in rows),
+                  key=resume_key)
+
+
+def test_local_and_ray_backends_give_the_same_rows(tmp_path: Path, cache: Path,
+                                                   local_ray: object) -> None:
+    spec = SweepSpec(policies=("random", "expert", "single_step"), episodes=2, steps=2,
+                     data=DataSpec(episodes=3))
+    local = run_sweep(spec, tmp_path / "local", workers=2, cache=str(cache), progress=False)
+    ray_run = run_sweep(spec, tmp_path / "ray", backend="ray", cache=str(cache),
+                        progress=False)
+    assert not local.failed and not ray_run.failed
+    a, b = read_rows(local.results), read_rows(ray_run.results)
+    assert len(a) == 6 and _comparable(a) == _comparable(b)
+
+    records = [json.loads(line) for line in (tmp_path / "ray" / "cells.jsonl").open()]
+    local_pids = {json.loads(line)["pid"] for line in (tmp_path / "local" / "cells.jsonl").open()}
+    assert len(records) == 3
+    for r in records:
+        assert r["backend"] == "ray" and r["ray_worker_process"] is True, r
+        assert r["ray_worker_id"] and r["pid"] != os.getpid() and r["pid"] not in local_pids
+    ran = {(r["policy"], s) for r in records for s in r["eval_seeds"]}
+    assert ran == {(row["policy"], int(row["eval_seed"])) for row in b}
+
+
+def test_a_failing_cell_is_recorded_and_the_sweep_goes_on(tmp_path: Path, cache: Path) -> None:
+    spec = SweepSpec(policies=("random", "bad"), episodes=2,
+                     variants={"bad": Variant("bad", "expert", eval_options={"noise": -1.0})})
+    result = run_sweep(spec, tmp_path, workers=1, cache=str(cache), progress=False)
+    assert len(result.failed) == 1 and "noise must be >= 0" in result.failed[0]
+    assert {r["policy"] for r in read_rows(result.results)} == {"random"}
+    records = {json.loads(line)["policy"]: json.loads(line)
+               for line in (tmp_path / "cells.jsonl").open()}
+    assert records["bad"]["status"] == "error" and records["random"]["status"] == "ok"
+
+
+# ------------------------------------------------------------------ probes
+def fake_probe(task: str, *, checkpoint: str, seed: int, train_seed: int) -> dict[str, object]:
+    """A probe entry that declares a few of the offered arguments."""
+    return {"task": task, "checkpoint": checkpoint, "seed": seed, "train_seed": train_seed}
+
+
+def test_the_probe_seam_passes_the_arguments_the_entry_declares(tmp_path: Path) -> None:
+    spec = SweepSpec(policies=("robottt",), context_lengths=(16,), train_seeds=(2,))
+    cell = spec.cells()[0]
+    assert cell.training is not None
+    doc = run_probe(cell, tmp_path, cell.training, entry=f"{__name__}:fake_probe")
+    assert doc == {"task": "ltbench/Relay-v0", "checkpoint": str(tmp_path),
+                   "seed": 1_000_000, "train_seed": 2}
