@@ -46,7 +46,20 @@ Two forms of the rule, which agree (tests: 1e-5 in float32, 1e-10 in float64):
   ``(I + A) U = diag(beta) (V - diag(exp G) K S0)``,
   ``A_ij = beta_i exp(G_i - G_j) k_i.k_j`` for j < i in the same episode; each
   query reads the state at the end of its timestep; the state is carried to
-  the next chunk with the chunk-end decay.
+  the next chunk with the chunk-end decay. Everything but the incoming
+  state ``S0`` is solved for all chunks at once; the outputs and the next
+  state are linear in ``S0``, so the loop over chunks is one
+  ``(d_k x d_k) @ (d_k x d_v)`` product each.
+
+Chunk size: work within a chunk grows with its square, the loop with the
+number of chunks. One training step of the GDN policy at tiny (2 blocks,
+B 4 x T 64 timesteps of 9 tokens) took 218 ms with chunks of 7 timesteps
+(63 tokens) and the loop doing the products, 130 ms with the loop reduced
+as above, 3 timesteps (27 tokens) a chunk and the input projections as one
+product (53 ms without temporal layers; one run, interleaved). One layer's
+forward and backward there: 27 to 31 ms at 9 to 36 tokens a chunk, 40 at
+63, 98 at 126 (62 ms before, at 63). ``ltbench train`` at tiny (1,600
+steps) took 4.3 minutes.
 
 Parameter matching: :func:`ttt_layer_parameter_count` is the size of the
 RoboTTT layer of one block; :func:`gdn_layer`, the policy's factory, picks the
@@ -70,7 +83,7 @@ from ltbench.learned import LearnedPolicy, build_policy
 from ltbench.model import ModelConfig
 
 CONV_SIZE = 4
-CHUNK_TOKENS = 64
+CHUNK_TOKENS = 32
 """Tokens per chunk of the chunked form, rounded down to whole timesteps."""
 FORMS = ("chunk", "recurrent")
 DEFAULT_REGISTERS = 16
@@ -164,7 +177,13 @@ def gated_delta_recurrent(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tens
 def gated_delta_chunked(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor,
                         episode_start: Tensor, s: Tensor, chunk: int,
                         ) -> tuple[Tensor, Tensor]:
-    """The same rule over chunks of ``chunk`` timesteps (same arguments and result)."""
+    """The same rule over chunks of ``chunk`` timesteps (same arguments and result).
+
+    Within a chunk everything but the incoming state is solved at once; the
+    state's part is linear in it, so the loop over chunks only carries the
+    state, one ``(d_k x d_k) @ (d_k x d_v)`` product per chunk, and the
+    outputs read it afterwards, all chunks at once.
+    """
     b, t, tok, h, dk = q.shape
     dv = v.shape[-1]
     n = -(-t // chunk)
@@ -176,44 +195,51 @@ def gated_delta_chunked(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor
     m = chunk * tok
 
     def blocks(z: Tensor) -> Tensor:  # (B, n*chunk, L, H, ...) -> (B, H, n, M, ...)
-        return z.reshape(b, n, m, h, *z.shape[4:]).movedim(3, 1)
+        return z.reshape(b, n, m, h, *z.shape[4:]).movedim(3, 1).contiguous()
 
     qc, kc, vc, gc, bc = (blocks(z) for z in (q, k, v, g, beta))
     idx = torch.arange(m, device=q.device)
     step = idx // tok  # timestep of each token within its chunk
-    end = (step + 1) * tok - 1  # the token after which a timestep's queries read
-    # episode segment of each token within its chunk, (B, 1, n, M)
-    seg = episode_start.reshape(b, n, chunk).long().cumsum(-1)[:, None][..., step]
-    same = seg[..., :, None] == seg[..., None, :]  # (B, 1, n, M, M)
+    ends = torch.arange(chunk, device=q.device) * tok + tok - 1  # each timestep's last token
+    # episode segment of each timestep and token within its chunk, (B, 1, n, C | M)
+    seg_t = episode_start.reshape(b, n, chunk).long().cumsum(-1)[:, None]
+    seg = seg_t[..., step]
     big_g = gc.cumsum(-1)  # (B, H, n, M) cumulative log-decay
     first = (seg == 0).to(q.dtype)  # tokens still in the episode of the incoming state
-
-    def decay(rows: Tensor, allowed: Tensor) -> Tensor:  # exp(rows_i - G_j) where allowed
-        return (rows[..., :, None] - big_g[..., None, :]).masked_fill(~allowed, -math.inf).exp()
-
-    # the writes: (I + A) [U | W] = [beta V | beta exp(G) K], u = U - W S0
-    a = bc[..., :, None] * (kc @ kc.transpose(-1, -2)) * decay(
-        big_g, same & (idx[:, None] > idx[None, :]))
+    # the writes: (I + A) [U | W] = [beta V | beta exp(G) K], u = U - W S0, with
+    # A_ij = beta_i k_i.k_j exp(G_i - G_j) for j < i in the same episode
+    apart = (seg[..., :, None] != seg[..., None, :]) | (idx[:, None] <= idx[None, :])
+    a = ((bc[..., None] * kc) @ kc.transpose(-1, -2)) * (
+        big_g[..., :, None] - big_g[..., None, :]).masked_fill(apart, -math.inf).exp()
     rhs = torch.cat([bc[..., None] * vc, (bc * big_g.exp() * first)[..., None] * kc], -1)
-    eye = torch.eye(m, dtype=q.dtype, device=q.device)
-    u_v, w_k = torch.linalg.solve_triangular(eye + a, rhs, upper=False,
-                                             unitriangular=True).split([dv, dk], -1)
-    # the reads: each query sees the state after its timestep's last write
-    g_end = big_g[..., end]  # (B, H, n, M)
-    read = (qc @ kc.transpose(-1, -2)) * decay(g_end, same & (idx[None, :] <= end[:, None]))
-    q_state = (first * g_end.exp())[..., None] * qc  # (B, H, n, M, dk)
-    # the carry to the next chunk
+    # unitriangular: the solve reads only A's strict lower part, so I + A is I implied
+    sol = torch.linalg.solve_triangular(a, rhs, upper=False, unitriangular=True)
+    # the reads: each timestep's queries see the state after its last write,
+    # the decay from there back to each write (B, H, n, C, M)
+    g_end = big_g[..., ends]
+    unseen = (seg_t[..., :, None] != seg[..., None, :]) | (idx[None, :] > ends[:, None])
+    decay = (g_end[..., :, None] - big_g[..., None, :]).masked_fill(unseen, -math.inf).exp()
+    read = ((qc @ kc.transpose(-1, -2)).view(b, h, n, chunk, tok, m)
+            * decay[..., :, None, :]).view(b, h, n, m, m)
+    # o = read @ u + q_state @ S0 = read @ U + (q_state - read @ W) @ S0
+    o_intra, read_w = (read @ sol).split([dv, dk], -1)
+    q_eff = (first * g_end[..., step].exp())[..., None] * qc - read_w  # (B, H, n, M, dk)
+    # the carry to the next chunk: S1 = s_decay S0 + K_carry u = T S0 + K_carry U
     g_last, seg_last = big_g[..., -1:], seg[..., -1:]
     k_carry = ((g_last - big_g).masked_fill(seg != seg_last, -math.inf).exp()[..., None]
                * kc).transpose(-1, -2)  # (B, H, n, dk, M)
+    carry_u, carry_w = (k_carry @ sol).split([dv, dk], -1)
     s_decay = ((seg_last == 0) * g_last.exp())[..., None]  # (B, H, n, 1, 1)
-    outs = []
-    for i in range(n):
-        u = u_v[:, :, i] - w_k[:, :, i] @ s  # (B, H, M, dv)
-        outs.append(read[:, :, i] @ u + q_state[:, :, i] @ s)
-        s = s_decay[:, :, i] * s + k_carry[:, :, i] @ u
-    o = torch.stack(outs, 2).movedim(1, 3).reshape(b, n * chunk, tok, h, dv)
-    return o[:, :t], s
+    trans = s_decay * torch.eye(dk, dtype=q.dtype, device=q.device) - carry_w
+    flat_s = s.reshape(b * h, dk, dv)
+    before = []
+    for tr, cu in zip(trans.flatten(0, 1).unbind(1), carry_u.flatten(0, 1).unbind(1),
+                      strict=True):
+        before.append(flat_s)
+        flat_s = torch.baddbmm(cu, tr, flat_s)
+    s_in = torch.stack(before, 1).view(b, h, n, dk, dv)  # the state entering each chunk
+    o = (o_intra + q_eff @ s_in).movedim(1, 3).reshape(b, n * chunk, tok, h, dv)
+    return o[:, :t], flat_s.view(b, h, dk, dv)
 
 
 def causal_time_conv(x: Tensor, state: Tensor, weight: Tensor, episode_start: Tensor,
@@ -223,10 +249,20 @@ def causal_time_conv(x: Tensor, state: Tensor, weight: Tensor, episode_start: Te
     x (B, T, L, C); state (B, K-1, L, C), the previous timesteps' inputs;
     weight (C, K), the last tap on the current timestep. Taps reaching back
     across an episode start read zeros. Returns (B, T, L, C) and the new state.
+    Without a reset after the first timestep (every training batch), the
+    taps need no masks: a reset at the first one only zeroes the state.
     """
     size = weight.shape[1]
     b, t = x.shape[:2]
-    padded = torch.cat([state, x], 1)  # (B, K-1+T, L, C)
+    if not bool(episode_start[:, 1:].any()):
+        keep0 = (~episode_start[:, 0]).to(x.dtype)[:, None, None, None]
+        padded = torch.cat([state * keep0, x], 1)  # (B, K-1+T, L, C)
+        out = x * weight[:, -1]
+        for lag in range(1, size):
+            lo = size - 1 - lag
+            out = torch.addcmul(out, padded[:, lo:lo + t], weight[:, lo])
+        return out, padded[:, t:]
+    padded = torch.cat([state, x], 1)
     ids = torch.cat([torch.zeros(b, size - 1, dtype=torch.long, device=x.device),
                      episode_start.long().cumsum(1)], 1)  # (B, K-1+T) episode index
     out = x * weight[:, -1]
@@ -236,6 +272,11 @@ def causal_time_conv(x: Tensor, state: Tensor, weight: Tensor, episode_start: Te
         out = out + padded[:, lo:lo + t] * same * weight[:, lo]
     keep = (ids[:, t:] == ids[:, -1:]).to(x.dtype)[..., None, None]
     return out, padded[:, t:] * keep
+
+
+def l2_normalise(x: Tensor, scale: float = 1.0, eps: float = 1e-12) -> Tensor:
+    """``scale * F.normalize(x, dim=-1, eps=eps)``, the scale on the norms."""
+    return x * (x * x).sum(-1, keepdim=True).clamp_min(eps * eps).rsqrt().mul(scale)
 
 
 # ------------------------------------------------------------------ the layer
@@ -301,21 +342,25 @@ class GatedDeltaNet(nn.Module):
                               f"got {tok}")
         h, dk, dv = self.n_heads, self.head_k_dim, self.head_v_dim
         z = self.norm(x)
-        qkv = torch.cat([self.q_proj(z), self.k_proj(z), self.v_proj(z)], -1)  # (B, T, L, C)
+        # the six input projections as one product (B, T, L, C + dv h + 2 h)
+        weight = torch.cat([self.q_proj.weight, self.k_proj.weight, self.v_proj.weight,
+                            self.g_proj.weight, self.a_proj.weight, self.b_proj.weight])
+        qkv, gate, a_in, b_in = F.linear(z, weight).split([2 * h * dk + h * dv, h * dv, h, h],
+                                                          -1)
         qkv, conv = causal_time_conv(qkv, state["conv"], self.conv_weight, episode_start)
         q, k, v = F.silu(qkv).split([h * dk, h * dk, h * dv], -1)
-        q = F.normalize(q.reshape(b, t, tok, h, dk), dim=-1) / math.sqrt(dk)
-        k = F.normalize(k.reshape(b, t, tok, h, dk), dim=-1)
+        q = l2_normalise(q.reshape(b, t, tok, h, dk), 1.0 / math.sqrt(dk))
+        k = l2_normalise(k.reshape(b, t, tok, h, dk))
         v = v.reshape(b, t, tok, h, dv)
-        beta = torch.sigmoid(self.b_proj(z))  # (B, T, L, H)
-        g = -self.A_log.exp() * F.softplus(self.a_proj(z) + self.dt_bias)  # (B, T, L, H)
+        beta = torch.sigmoid(b_in)  # (B, T, L, H)
+        g = -self.A_log.exp() * F.softplus(a_in + self.dt_bias)  # (B, T, L, H)
         if self.form == "chunk":
             o, s = gated_delta_chunked(q, k, v, g, beta, episode_start, state["S"],
                                        min(self.chunk, t))
         else:
             o, s = gated_delta_recurrent(q, k, v, g, beta, episode_start, state["S"])
         o = o * torch.rsqrt(o.pow(2).mean(-1, keepdim=True) + NORM_EPS) * self.o_norm
-        o = o * F.silu(self.g_proj(z).reshape(b, t, tok, h, dv))  # (B, T, L, H, dv)
+        o = o * F.silu(gate.reshape(b, t, tok, h, dv))  # (B, T, L, H, dv)
         return self.o_proj(o.reshape(b, t, tok, h * dv)), {"S": s, "conv": conv}
 
 

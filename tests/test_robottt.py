@@ -371,3 +371,19 @@ def test_make_starts_from_a_single_step_checkpoint(tmp_path: Path) -> None:
     assert "single_step" in policy.spec.trained_on
     _drive(policy, env, 2)
     env.close()
+
+
+def test_the_scan_keeps_no_reference_to_the_weights_it_returns() -> None:
+    """A saved tensor that is also an output is a cycle autograd never frees."""
+    import gc
+    import weakref
+
+    net = layer()
+    out, state = net(torch.randn(2, 5, 4, 8, requires_grad=True), net.initial_state(2),
+                     starts(2, 5))
+    w1 = state["w1"]
+    ref = weakref.ref(w1 if w1._base is None else w1._base)
+    out.sum().backward()
+    del out, state, w1
+    gc.collect()
+    assert ref() is None
