@@ -101,8 +101,17 @@ def model_overrides(p: Preset, name: str) -> dict[str, Any]:
 def train_policy(policy: str, task: str, *, context_length: int, preset_name: str = "tiny",
                  obs_mode: str = "state", data: str | None = None, init: str | None = None,
                  seed: int = 0, out: str, steps: int | None = None, workers: int = 1,
-                 progress: bool = True) -> tuple[Path, list[float]]:
-    """Train one policy on one task's demonstrations; returns the checkpoint and losses."""
+                 progress: bool = True, model: dict[str, Any] | None = None,
+                 policy_options: dict[str, Any] | None = None,
+                 train_options: dict[str, Any] | None = None,
+                 loader_options: dict[str, Any] | None = None) -> tuple[Path, list[float]]:
+    """Train one policy on one task's demonstrations; returns the checkpoint and losses.
+
+    ``model`` overrides the preset's model config (:func:`model_overrides`),
+    ``policy_options`` go to the policy factory, ``train_options`` to
+    :class:`TrainConfig` and ``loader_options`` (``mode``, ``pair_video``) to
+    the :class:`~ltbench.loader.SequenceLoader`: the ablations and DAgger
+    arms of ``ltbench reproduce``."""
     import ltbench
     from ltbench import distributed
     from ltbench.loader import SequenceLoader, read_episodes
@@ -118,8 +127,9 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
             task, p, seed, obs_mode, workers, progress=progress and distributed.is_main())
     env = ltbench.make(task, obs_mode=obs_mode, control_hz=p.control_hz)
     try:
-        learned = make_policy(policy, env, seed=seed, model=model_overrides(p, policy),
-                              **_init_kwargs(init, policy))
+        learned = make_policy(policy, env, seed=seed,
+                              model={**model_overrides(p, policy), **(model or {})},
+                              **_init_kwargs(init, policy), **(policy_options or {}))
     finally:
         env.close()
     if not isinstance(learned, LearnedPolicy):
@@ -137,9 +147,9 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
         fit_normalization(learned.model, train_eps)
     loader = SequenceLoader(train_eps, context_length=seq_len, chunk_size=spec.model.chunk,
                             batch_size=max(1, plan.timesteps // seq_len),
-                            seed=seed + distributed.rank())
+                            seed=seed + distributed.rank(), **(loader_options or {}))
     cfg = TrainConfig(steps=steps or plan.steps, lr=plan.lr, seed=seed,
-                      warmup=min(50, (steps or plan.steps) // 10))
+                      warmup=min(50, (steps or plan.steps) // 10), **(train_options or {}))
     losses = train(learned.model, _forever(loader), cfg, spec, out=out, progress=progress)
     if heldout and distributed.is_main():
         probe = LearnedPolicy(learned.model, spec, num_envs=len(heldout), seed=seed)
