@@ -109,9 +109,6 @@ chance and the expert as reference lines, and the distance-binned view;
 from __future__ import annotations
 
 import argparse
-import csv
-import fcntl
-import io
 import json
 import os
 import time
@@ -125,6 +122,7 @@ import numpy as np
 
 from ltbench.errors import ConfigError
 from ltbench.policy import Policy, batch_obs
+from ltbench.results import append_rows, read_rows
 from ltbench.stats import Interval, proportion_interval
 from ltbench.types import CAMERAS, OBS_MODES
 
@@ -832,65 +830,26 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
 
 
 # ----------------------------------------------------------------------- CSV
-def _cell(value: Any) -> str:
-    if isinstance(value, bool):
-        return str(int(value))
-    if isinstance(value, float):
-        return repr(value)
-    return "" if value is None else str(value)
-
-
-def _key(row: Mapping[str, Any]) -> tuple[str, ...]:
-    return tuple(_cell(row.get(c)) for c in PROBE_KEY_COLUMNS)
-
-
 def read_probe_rows(path: str | os.PathLike[str]) -> list[dict[str, str]]:
     """Every complete row of a probe CSV (a torn last line is skipped)."""
     p = Path(path)
-    if not p.exists():
-        return []
-    text = p.read_text()
-    if text and not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]
-    reader = csv.DictReader(io.StringIO(text))
-    if reader.fieldnames is not None and tuple(reader.fieldnames) != PROBE_COLUMNS:
-        raise ConfigError(f"{p} is not a probe CSV (its header is not ltbench.probe's "
-                          f"PROBE_COLUMNS)")
-    return [r for r in reader if None not in r and len(r) == len(PROBE_COLUMNS)]
+    if p.exists() and p.stat().st_size:
+        with p.open() as f:
+            header = f.readline().rstrip("\n")
+        if header != ",".join(PROBE_COLUMNS):
+            raise ConfigError(f"{p} is not a probe CSV (its header is not ltbench.probe's "
+                              f"PROBE_COLUMNS)")
+    return read_rows(p, PROBE_COLUMNS)
 
 
 def append_probe_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]]) -> int:
     """Append the rows whose key is not there yet, in one atomic write (header
     first if the file is new); returns how many were written."""
-    from ltbench.results import provenance
-
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    prov = {k: v for k, v in provenance().items() if k in PROBE_COLUMNS}
-    fd = os.open(p, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        seen = {_key(r) for r in read_probe_rows(p)}
-        buf = io.StringIO()
-        writer = csv.writer(buf, lineterminator="\n")
-        if os.fstat(fd).st_size == 0:
-            writer.writerow(PROBE_COLUMNS)
-        written = 0
-        for row in rows:
-            unknown = set(row) - set(PROBE_COLUMNS)
-            if unknown:
-                raise ConfigError(f"unknown probe columns {sorted(unknown)}")
-            if _key(row) in seen:
-                continue
-            seen.add(_key(row))
-            full = {**prov, **row}
-            writer.writerow([_cell(full.get(c)) for c in PROBE_COLUMNS])
-            written += 1
-        os.write(fd, buf.getvalue().encode())
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    return written
+    rows = list(rows)
+    unknown = {c for r in rows for c in r} - set(PROBE_COLUMNS)
+    if unknown:
+        raise ConfigError(f"unknown probe columns {sorted(unknown)}")
+    return append_rows(path, rows, PROBE_COLUMNS, key_columns=PROBE_KEY_COLUMNS)
 
 
 # ---------------------------------------------------------------------- plot

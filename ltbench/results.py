@@ -65,26 +65,43 @@ def _cell(value: Any) -> str:
     return "" if value is None else str(value)
 
 
-def format_row(row: Mapping[str, Any]) -> str:
-    unknown = set(row) - set(COLUMNS)
+def format_row(row: Mapping[str, Any], columns: tuple[str, ...] = COLUMNS) -> str:
+    unknown = set(row) - set(columns)
     if unknown:
-        raise ValueError(f"unknown result columns {sorted(unknown)}; valid: {list(COLUMNS)}")
-    full = {**provenance(), **row}
+        raise ValueError(f"unknown result columns {sorted(unknown)}; valid: {list(columns)}")
+    full = {**{k: v for k, v in provenance().items() if k in columns}, **row}
     buf = io.StringIO()
-    csv.writer(buf, lineterminator="\n").writerow([_cell(full.get(c)) for c in COLUMNS])
+    csv.writer(buf, lineterminator="\n").writerow([_cell(full.get(c)) for c in columns])
     return buf.getvalue()
 
 
-def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]]) -> int:
-    """Append rows atomically (header first if the file is new); returns the count."""
+def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]],
+                columns: tuple[str, ...] = COLUMNS,
+                key_columns: tuple[str, ...] | None = None) -> int:
+    """Append rows atomically (header first if the file is new); returns the count.
+
+    ``columns`` is the file's schema (another table, such as the probe's,
+    passes its own). With ``key_columns``, a row whose key is already in the
+    file, or earlier in ``rows``, is skipped, decided under the same lock.
+    """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    lines = [format_row(r) for r in rows]
+    rows = list(rows)
+    lines = [format_row(r, columns) for r in rows]
     fd = os.open(p, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
+        if key_columns is not None:
+            seen = {row_key(r, key_columns) for r in read_rows(p, columns)}
+            kept = []
+            for row, line in zip(rows, lines, strict=True):
+                key = row_key(row, key_columns)
+                if key not in seen:
+                    seen.add(key)
+                    kept.append(line)
+            lines = kept
         if os.fstat(fd).st_size == 0:
-            os.write(fd, (",".join(COLUMNS) + "\n").encode())
+            os.write(fd, (",".join(columns) + "\n").encode())
         for line in lines:
             os.write(fd, line.encode())
         os.fsync(fd)
@@ -93,7 +110,8 @@ def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]])
     return len(lines)
 
 
-def read_rows(path: str | os.PathLike[str]) -> list[dict[str, str]]:
+def read_rows(path: str | os.PathLike[str],
+              columns: tuple[str, ...] = COLUMNS) -> list[dict[str, str]]:
     """Every complete row of a results CSV (a torn last line is skipped)."""
     p = Path(path)
     if not p.exists():
@@ -102,8 +120,9 @@ def read_rows(path: str | os.PathLike[str]) -> list[dict[str, str]]:
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
     rows = list(csv.DictReader(io.StringIO(text)))
-    return [r for r in rows if None not in r and len(r) == len(COLUMNS)]
+    return [r for r in rows if None not in r and len(r) == len(columns)]
 
 
-def row_key(row: Mapping[str, Any]) -> tuple[str, ...]:
-    return tuple(_cell(row.get(c)) for c in KEY_COLUMNS)
+def row_key(row: Mapping[str, Any],
+            key_columns: tuple[str, ...] = KEY_COLUMNS) -> tuple[str, ...]:
+    return tuple(_cell(row.get(c)) for c in key_columns)
