@@ -1,0 +1,117 @@
+"""``ltbench submit`` and ``ltbench leaderboard build``, added to the ltbench CLI
+through the ``ltbench.commands`` entry-point group (the core never imports
+``leaderboard``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+DEFAULT_BOARD = "leaderboard/entries"
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positions(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"positions must be >= 1, got {text!r}")
+    return values
+
+
+def register(subparsers: Any) -> None:
+    from leaderboard.evaluate import EVAL_SEED_START, OFFICIAL_LATENCY_POSITIONS
+    from leaderboard.sandbox import SandboxLimits
+    from ltbench.cli import ArgumentParser
+
+    limits = SandboxLimits()
+    p = subparsers.add_parser(
+        "submit", help="validate submissions, evaluate each in a sandbox, write board entries")
+    p.add_argument("folders", nargs="+", metavar="DIR", help="submission folders")
+    p.add_argument("--board", default=DEFAULT_BOARD, help=f"entries folder ({DEFAULT_BOARD})")
+    p.add_argument("--split", choices=["test", "train"], default="test",
+                   help="configurations to evaluate on; only test-split entries are official")
+    p.add_argument("--episodes", type=_positive_int, default=20, help="episodes per task")
+    p.add_argument("--tasks", default=None,
+                   help="comma-separated task ids (default: every registered task; "
+                        "a subset is not official)")
+    p.add_argument("--seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")
+    p.add_argument("--probe-episodes", type=int, default=20,
+                   help="held-out expert episodes for the memory probe (0: none)")
+    p.add_argument("--latency-positions", type=_positions,
+                   default=OFFICIAL_LATENCY_POSITIONS,
+                   help="context positions to time (default 16,1024,8192)")
+    p.add_argument("--step-timeout", type=float, default=limits.step_s, help="seconds per step")
+    p.add_argument("--episode-timeout", type=float, default=limits.episode_s,
+                   help="seconds of policy time per episode")
+    p.add_argument("--load-timeout", type=float, default=limits.load_s,
+                   help="seconds to start the sandbox and build the policy")
+    p.add_argument("--memory-mib", type=_positive_int, default=limits.memory_mib,
+                   help="address-space limit of the policy process")
+    p.add_argument("--json", action="store_true", help="one JSON line per submission")
+    p.set_defaults(func=cmd_submit)
+
+    board = subparsers.add_parser("leaderboard", help="the leaderboard's pages")
+    sub = board.add_subparsers(dest="leaderboard_command", required=True,
+                               parser_class=ArgumentParser)
+    b = sub.add_parser("build", help="render Markdown and a static HTML page from the entries")
+    b.add_argument("--board", default=DEFAULT_BOARD, help=f"entries folder ({DEFAULT_BOARD})")
+    b.add_argument("--out", required=True, metavar="DIR")
+    b.set_defaults(func=cmd_build)
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    """Each folder in turn; a refused or failing one never stops the others."""
+    from leaderboard.evaluate import EvalPlan, evaluate
+    from leaderboard.sandbox import SandboxLimits
+    from leaderboard.submission import SubmissionError, validate
+
+    base = SandboxLimits()
+    plan = EvalPlan(
+        tasks=tuple(args.tasks.split(",")) if args.tasks else None, episodes=args.episodes,
+        seed=args.seed, split=args.split, probe_episodes=args.probe_episodes,
+        latency_positions=args.latency_positions,
+        limits=SandboxLimits(step_s=args.step_timeout, episode_s=args.episode_timeout,
+                             load_s=args.load_timeout, memory_mib=args.memory_mib,
+                             cpu_s=base.cpu_s, file_mib=base.file_mib))
+    plan.task_ids()  # unknown task names fail here, before any evaluation
+    refused = 0
+    for folder in args.folders:
+        try:
+            submission = validate(folder)
+        except SubmissionError as err:
+            refused += 1
+            print(f"ltbench submit: refused: {err}", file=sys.stderr)
+            if args.json:
+                print(json.dumps({"folder": folder, "refused": err.problems}))
+            continue
+        path = evaluate(submission, plan, args.board)
+        doc = json.loads((path / "entry.json").read_text())
+        if args.json:
+            print(json.dumps({"folder": folder, "entry": str(path), "failures": doc["failures"],
+                              "mean_score": doc["mean_score"]}))
+        else:
+            print(f"{submission.name}: entry {path} (mean score {doc['mean_score']:.3f}, "
+                  f"{doc['failures']} failed episodes, "
+                  f"{'official' if doc['evaluation']['official'] else 'unofficial'})")
+    return 2 if refused else 0
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from leaderboard.build import build
+
+    pages = build(args.board, args.out)
+    for label, path in pages.items():
+        print(f"{label}: {path}")
+    return 0

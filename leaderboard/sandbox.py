@@ -1,0 +1,363 @@
+"""Run a submission's policy in a sandboxed subprocess and talk to it over a pipe.
+
+The sandbox (Linux, util-linux's ``unshare`` and ``setpriv``):
+
+- **no network**: the process gets a network namespace of its own
+  (``unshare --net``), whose only interface, loopback, is down: every
+  connection fails with ``Network is unreachable``, to 127.0.0.1 as to
+  anywhere else;
+- **a read-only filesystem**: in a mount namespace of its own every mount is
+  remounted read-only, but for an empty ``tmpfs`` scratch folder (``HOME``
+  and ``TMPDIR``), so a policy cannot touch the board, the other entries or
+  the evaluator's code;
+- **no privileges**: all capabilities are dropped (bounding set emptied,
+  ``no_new_privs``) before Python starts, so the read-only mounts cannot be
+  undone;
+- **its own code only**: ``python -I`` (no ``PYTHON*`` variables, no user
+  site, no current folder on ``sys.path``) with the staged copy of the
+  submission folder first on ``sys.path``; the installed packages (numpy,
+  torch, ltbench) are importable as libraries;
+- **resource limits** (``setrlimit`` before the sandbox starts, inherited and
+  not raisable without privileges): address space (``RLIMIT_AS``, the memory
+  limit), CPU seconds (``RLIMIT_CPU``, a backstop) and file size;
+- **time limits**, kept by the evaluator: every answer must arrive within
+  the per-step limit (the load limit for building the policy), and an
+  episode's answers together within the per-episode limit.
+
+The evaluator keeps the environment; the policy sees only observations, and
+the seeds it is given are derived from (not equal to) the evaluation seeds,
+so it cannot replay an episode in a simulator of its own. Any failure (an
+exception, a crash, a hang, a bad action, a limit) raises
+:class:`PolicyFailure` naming it, and the process is killed; the caller
+records the failure and starts a fresh process for the next episode.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from leaderboard.protocol import ProtocolError, encode, read_message, space_to_json
+from ltbench.errors import ConfigError, LtbenchError
+from ltbench.policy import Policy
+from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+
+STDERR_TAIL_BYTES = 16 * 1024
+"""How much of a policy's standard error is kept for failure messages."""
+
+# In the new mount namespace: every mount read-only, a tmpfs scratch folder,
+# then all capabilities dropped before the command runs. "$1" is the scratch
+# folder, the rest is the command.
+_SANDBOX_SCRIPT = r"""
+set -u
+scratch="$1"; shift
+awk '{print $5}' /proc/self/mountinfo | while read -r mp; do
+  mount -o remount,bind,ro "$(printf '%b' "$mp")" 2>/dev/null || true
+done
+mount -t tmpfs -o size=64m,mode=1777 ltbench-scratch "$scratch" || exit 97
+exec setpriv --bounding-set=-all --inh-caps=-all --no-new-privs -- "$@"
+"""
+
+
+class PolicyFailure(LtbenchError):
+    """A sandboxed policy failed; ``kind`` says how, the message what happened."""
+
+    KINDS = ("raised", "crashed", "timeout", "memory", "bad_action", "protocol", "sandbox")
+
+    def __init__(self, kind: str, message: str) -> None:
+        assert kind in self.KINDS, kind
+        super().__init__(message)
+        self.kind = kind
+
+
+@dataclass(frozen=True)
+class SandboxLimits:
+    """The limits one sandboxed policy process runs under."""
+
+    step_s: float = 10.0
+    """Seconds an answer to one request (``act``, ``reset``) may take."""
+    episode_s: float = 900.0
+    """Seconds of policy time (all its answers) one episode may take."""
+    load_s: float = 180.0
+    """Seconds to start the process and build the policy."""
+    memory_mib: int = 8192
+    """Address-space limit (``RLIMIT_AS``) in MiB."""
+    cpu_s: int = 7200
+    """CPU seconds of one process (``RLIMIT_CPU``): a backstop behind the time limits."""
+    file_mib: int = 64
+    """Largest file the process may write (``RLIMIT_FSIZE``), in MiB."""
+
+    def __post_init__(self) -> None:
+        for name in ("step_s", "episode_s", "load_s", "memory_mib", "cpu_s", "file_mib"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ConfigError(f"sandbox limit {name} must be > 0, got {value}")
+
+
+def derived_seed(seed: int | None) -> int | None:
+    """The seed a sandboxed policy is given for evaluation seed ``seed``."""
+    if seed is None:
+        return None
+    digest = hashlib.sha256(f"ltbench-policy-seed:{int(seed)}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def check_sandbox_tools() -> None:
+    """Raise :class:`ConfigError` unless the sandbox can be built here."""
+    missing = [t for t in ("unshare", "setpriv", "mount", "awk") if shutil.which(t) is None]
+    if missing:
+        raise ConfigError(f"the sandbox needs {', '.join(missing)} (util-linux, mount, awk)")
+    if os.geteuid() != 0:
+        raise ConfigError("the sandbox needs root (network and mount namespaces, "
+                          "read-only remounts); run ltbench submit as root or in a container")
+
+
+class PolicyProcess:
+    """One sandboxed ``leaderboard.child`` process and its pipes."""
+
+    def __init__(self, folder: Path, entry_point: str, limits: SandboxLimits) -> None:
+        check_sandbox_tools()
+        self.limits = limits
+        self._scratch = Path(tempfile.mkdtemp(prefix="ltbench-sandbox-"))
+        command = [
+            "unshare", "--net", "--mount", "--propagation", "private", "--",
+            "sh", "-c", _SANDBOX_SCRIPT, "sandbox", str(self._scratch),
+            sys.executable, "-I", "-m", "leaderboard.child", str(folder), entry_point,
+        ]
+        env = {"PATH": "/usr/local/bin:/usr/bin:/bin", "HOME": str(self._scratch),
+               "TMPDIR": str(self._scratch), "LANG": "C.UTF-8", "OMP_NUM_THREADS": "1",
+               "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+               "PYTHONDONTWRITEBYTECODE": "1"}
+        self.proc = subprocess.Popen(
+            command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            env=env, cwd=str(folder), start_new_session=True, preexec_fn=self._set_limits,
+        )
+        self._stderr: collections.deque[bytes] = collections.deque()
+        self._stderr_size = 0
+        self._drain = threading.Thread(target=self._drain_stderr, daemon=True)
+        self._drain.start()
+
+    def _set_limits(self) -> None:
+        """Runs in the child between fork and exec (``preexec_fn``)."""
+        mib = 1024 * 1024
+        resource.setrlimit(resource.RLIMIT_AS, (self.limits.memory_mib * mib,) * 2)
+        resource.setrlimit(resource.RLIMIT_CPU, (self.limits.cpu_s, self.limits.cpu_s + 5))
+        resource.setrlimit(resource.RLIMIT_FSIZE, (self.limits.file_mib * mib,) * 2)
+        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+
+    def _drain_stderr(self) -> None:
+        """Keep the last :data:`STDERR_TAIL_BYTES` of the process's stderr."""
+        assert self.proc.stderr is not None
+        fd = self.proc.stderr.fileno()
+        for line in iter(lambda: os.read(fd, 4096), b""):
+            self._stderr.append(line)
+            self._stderr_size += len(line)
+            while self._stderr_size > STDERR_TAIL_BYTES and len(self._stderr) > 1:
+                self._stderr_size -= len(self._stderr.popleft())
+
+    def stderr_tail(self, lines: int = 5) -> str:
+        text = b"".join(self._stderr).decode(errors="replace").strip().splitlines()
+        return " | ".join(text[-lines:])
+
+    def request(self, header: dict[str, Any], arrays: dict[str, np.ndarray] | None,
+                timeout_s: float) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """Send one request and wait at most ``timeout_s`` for its answer."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        try:
+            self.proc.stdin.write(encode(header, arrays))
+            self.proc.stdin.flush()
+            answer, out = read_message(self.proc.stdout.fileno(), time.monotonic() + timeout_s)
+        except (BrokenPipeError, ProtocolError) as err:
+            raise self._failure(err, timeout_s) from None
+        if answer["op"] == "error":
+            self.kill()
+            kind = "memory" if answer.get("kind") == "memory" else "raised"
+            text = str(answer.get("message", "unknown error"))
+            if kind == "memory":
+                text = (f"exceeded the memory limit ({self.limits.memory_mib} MiB): {text}")
+            else:
+                text = f"the policy raised {text}"
+            raise PolicyFailure(kind, text)
+        return answer, out
+
+    def _failure(self, err: Exception, timeout_s: float) -> PolicyFailure:
+        kind = getattr(err, "kind", "closed")
+        if kind == "timeout":
+            self.kill()
+            return PolicyFailure("timeout", f"no answer within {timeout_s:g} s (timed out)")
+        if kind == "malformed":
+            self.kill()
+            return PolicyFailure("protocol", f"the policy process sent a bad message: {err}")
+        code = self._wait_exit()
+        tail = self.stderr_tail()
+        if code == 97:
+            return PolicyFailure("sandbox", f"the sandbox could not be set up: {tail}")
+        if code is not None and code < 0:
+            sig = signal.Signals(-code).name
+            what = {"SIGXCPU": f"exceeded the CPU limit ({self.limits.cpu_s} s)",
+                    "SIGKILL": "was killed (SIGKILL; out of memory?)",
+                    "SIGSEGV": "crashed with a segmentation fault"}.get(sig, f"died of {sig}")
+            return PolicyFailure("crashed", f"the policy process {what}" +
+                                 (f"; stderr: {tail}" if tail else ""))
+        return PolicyFailure("crashed", f"the policy process exited (code {code})" +
+                             (f"; stderr: {tail}" if tail else ""))
+
+    def _wait_exit(self) -> int | None:
+        try:
+            return self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        self.proc.wait()
+        self._drain.join(timeout=5)
+
+    def close(self) -> None:
+        """Ask the process to stop, then make sure it has."""
+        if self.proc.poll() is None:
+            try:
+                assert self.proc.stdin is not None
+                self.proc.stdin.write(encode({"op": "close"}))
+                self.proc.stdin.flush()
+                self.proc.wait(timeout=5)
+            except (BrokenPipeError, subprocess.TimeoutExpired, OSError):
+                pass
+        self.kill()
+        for stream in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()
+        shutil.rmtree(self._scratch, ignore_errors=True)
+
+
+class SandboxedPolicy(Policy):
+    """The evaluator's handle on a policy that runs in a sandbox.
+
+    It is a :class:`~ltbench.policy.Policy` like any other (the runner and
+    the probe drive it unchanged), but every call crosses the pipe, every
+    action is checked (shape ``(num_envs, 16)``, finite) and every failure
+    raises :class:`PolicyFailure`. ``episode_limit`` (default the limits'
+    ``episode_s``, ``None`` for none) caps the policy time between two
+    resets.
+    """
+
+    def __init__(self, folder: Path, entry_point: str, weights: Sequence[str], *, task: str,
+                 observation_space: Any, num_envs: int, seed: int | None, control_hz: float,
+                 obs_mode: str, limits: SandboxLimits) -> None:
+        super().__init__(num_envs)
+        self.limits = limits
+        self.episode_limit: float | None = limits.episode_s
+        self.spent_s = 0.0
+        self.process = PolicyProcess(folder, entry_point, limits)
+        try:
+            built, _ = self.process.request({
+                "op": "build", "task": task, "num_envs": num_envs, "seed": derived_seed(seed),
+                "weights": list(weights), "observation_space": space_to_json(observation_space),
+                "control_hz": control_hz, "obs_mode": obs_mode,
+            }, None, limits.load_s)
+        except PolicyFailure:
+            self.process.close()
+            raise
+        self.context_length = int(built["context_length"])
+        self.metadata = PolicyMetadata(name=str(built["name"]),
+                                       parameter_count=int(built["parameter_count"]))
+
+    def _timeout(self) -> tuple[float, str]:
+        if self.episode_limit is None:
+            return self.limits.step_s, "step"
+        left = self.episode_limit - self.spent_s
+        if left <= 0:
+            raise self._episode_over()
+        return (self.limits.step_s, "step") if self.limits.step_s <= left else (left, "episode")
+
+    def _episode_over(self) -> PolicyFailure:
+        self.process.kill()
+        return PolicyFailure("timeout", f"the episode's policy time passed its limit of "
+                                        f"{self.episode_limit:g} s (timed out)")
+
+    def _call(self, header: dict[str, Any], arrays: dict[str, np.ndarray] | None,
+              ) -> dict[str, np.ndarray]:
+        timeout, which = self._timeout()
+        start = time.perf_counter()
+        try:
+            _, out = self.process.request(header, arrays, timeout)
+        except PolicyFailure as failure:
+            if failure.kind == "timeout" and which == "episode":
+                raise self._episode_over() from None
+            if failure.kind == "timeout":
+                raise PolicyFailure("timeout", f"one step took more than the per-step limit of "
+                                               f"{timeout:g} s (timed out)") from None
+            raise
+        finally:
+            self.spent_s += time.perf_counter() - start
+        return out
+
+    def _reset(self, mask: BoolMask, seeds: Sequence[int | None] | None) -> None:
+        self.spent_s = 0.0
+        derived = [derived_seed(s) for s in seeds] if seeds is not None else None
+        self._call({"op": "reset", "mask": [bool(m) for m in mask], "seeds": derived}, None)
+
+    def _send_obs(self, obs: ObsBatch, chunk: bool) -> np.ndarray:
+        arrays = {k: np.asarray(v) for k, v in obs.items() if k != "instruction"}
+        header = {"op": "act", "chunk": chunk,
+                  "instruction": [str(s) for s in obs.get("instruction", ())]}
+        out = self._call(header, arrays)
+        if "action" not in out:
+            raise PolicyFailure("protocol", "the policy's answer holds no action")
+        return out["action"]
+
+    def act(self, obs: ObsBatch) -> ActionBatch:
+        action = self._send_obs(obs, chunk=False)
+        check_actions(action, (self.num_envs, ACTION_DIM), self.process)
+        return action.astype(np.float32)
+
+    def act_chunk(self, obs: ObsBatch) -> np.ndarray:
+        """The policy's action chunk ``(num_envs, H, 16)`` (its single action as
+        a chunk of one when it has no ``act_chunk``), as the probe reads it."""
+        chunk = self._send_obs(obs, chunk=True)
+        if chunk.ndim != 3:
+            self.process.kill()
+            raise PolicyFailure("bad_action", f"an action chunk must have shape "
+                                              f"({self.num_envs}, H, {ACTION_DIM}), got "
+                                              f"{chunk.shape}")
+        check_actions(chunk, (self.num_envs, chunk.shape[1], ACTION_DIM), self.process)
+        return chunk.astype(np.float64)
+
+    def close(self) -> None:
+        self.process.close()
+
+
+def check_actions(action: np.ndarray, shape: tuple[int, ...], process: PolicyProcess) -> None:
+    """Raise :class:`PolicyFailure` (``bad_action``) unless ``action`` is a finite
+    float array of ``shape``."""
+    problem = ""
+    if action.shape != shape:
+        problem = f"an action batch must have shape {shape}, got {action.shape}"
+    elif not np.issubdtype(action.dtype, np.floating):
+        problem = f"actions must be floats, got dtype {action.dtype}"
+    elif not np.all(np.isfinite(action)):
+        bad = np.argwhere(~np.isfinite(action))[:5].tolist()
+        problem = f"actions must be finite; NaN or inf at indices {bad}"
+    if problem:
+        process.kill()
+        raise PolicyFailure("bad_action", problem)
