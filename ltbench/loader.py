@@ -25,9 +25,12 @@ Masks (every array is padding-safe: padded entries are zeros / ``False``):
   for DAgger episodes (kind ``dagger``) the ``mode`` decides:
   ``"full"`` keeps every step, ``"distillation"`` (DAgger Distillation)
   keeps the robot's steps in the sequence as context but masks their loss,
-  and ``"dagger_standard"`` (standard DAgger) drops the robot's steps: each
+  ``"dagger_standard"`` (standard DAgger) drops the robot's steps: each
   maximal run of correction steps becomes its own sequence source, starting
-  a fresh context. Expert episodes keep their loss in every mode.
+  a fresh context, and ``"relabel"`` (DAgger as Ross et al. define it)
+  keeps every step with the expert's action there as its target (the
+  recorded ``expert_action``), the robot's own actions only as context.
+  Expert episodes keep their loss in every mode.
 - ``episode_start[b, t]``: a temporal layer resets its state here: the first
   step of each sequence. A paired video and robot episode form one context
   (as in a one-shot episode), so the robot part does not start a new one;
@@ -59,7 +62,7 @@ import numpy.typing as npt
 from ltbench.errors import ConfigError, UnknownNameError
 from ltbench.types import ACTION_DIM
 
-MODES = ("full", "distillation", "dagger_standard")
+MODES = ("full", "distillation", "dagger_standard", "relabel")
 
 BoolArray = npt.NDArray[np.bool_]
 IntArray = npt.NDArray[np.int64]
@@ -80,6 +83,9 @@ class Episode:
     is_correction: BoolArray
     kind: str = "expert"
     """``expert``, ``video`` or ``dagger`` (from the dataset)."""
+    labels: FloatArray | None = None
+    """``(L, 16)``: the expert's action at every step, where the dataset
+    recorded it (DAgger rollouts, noisy demonstrations)."""
     config: int = 0
     seed: int = -1
     source: str = ""
@@ -154,15 +160,17 @@ def read_episodes(path: str | os.PathLike[str]) -> list[Episode]:
         config = meta.get("options", {}).get("config", meta.get("config", 0))
         kind = str(meta.get("kind", "expert"))
         actions = raw.actions
-        if kind == "expert" and "expert_action" in infos:
-            actions = infos["expert_action"][:n]
+        labels = (np.asarray(infos["expert_action"][:n], np.float32)
+                  if "expert_action" in infos else None)
+        if kind == "expert" and labels is not None:
+            actions = labels
         episodes.append(Episode(
             obs=obs, instruction=str(instructions[0]),
             actions=np.asarray(actions, np.float32),
             stage=np.asarray(infos["stage"][:n], np.int64),
             phase=np.asarray(infos["phase"][:n], np.int64),
             is_correction=np.asarray(infos["is_correction"][:n], bool),
-            kind=kind, config=int(config),
+            kind=kind, config=int(config), labels=labels,
             seed=int(meta.get("seed", -1)), source=str(meta.get("source", source)), meta=meta,
         ))
     return episodes
@@ -235,6 +243,7 @@ class SequenceLoader:
         self.mode, self.pair_video = mode, pair_video
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
+        self._actions = [self._target_actions(e) for e in self.episodes]
         self._target_ok = [self._targets(e) for e in self.episodes]
         self._loss_ok = [self._target_ok[i] & (e.phase == 0) for i, e in enumerate(self.episodes)]
         robots = [i for i, e in enumerate(self.episodes) if not e.is_video]
@@ -263,6 +272,15 @@ class SequenceLoader:
     # ----------------------------------------------------------- masks
     def _is_dagger_masked(self, e: Episode) -> bool:
         return e.kind == "dagger" and self.mode in ("distillation", "dagger_standard")
+
+    def _target_actions(self, e: Episode) -> FloatArray:
+        """Per step, the action a chunk target takes there."""
+        if e.kind != "dagger" or self.mode != "relabel":
+            return e.actions
+        if e.labels is None:
+            raise ConfigError(f"{e.source} (seed {e.seed}) records no expert actions; "
+                              "mode 'relabel' needs a DAgger collection")
+        return e.labels
 
     def _targets(self, e: Episode) -> BoolArray:
         """Per step: its action is a real training target."""
@@ -347,7 +365,8 @@ class SequenceLoader:
                 inside = ix < src.hi
                 ix = np.minimum(ix, src.hi - 1)
                 mask = inside & self._target_ok[src.episode][ix]
-                actions[b, window] = np.where(mask[..., None], e.actions[ix], 0.0)
+                targets = self._actions[src.episode]
+                actions[b, window] = np.where(mask[..., None], targets[ix], 0.0)
                 action_mask[b, window] = mask
                 loss_mask[b, window] = self._loss_ok[src.episode][steps]
                 stage[b, window] = e.stage[steps]

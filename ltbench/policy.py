@@ -125,6 +125,73 @@ class ExpertPolicy(_PerEnvRandom):
         return np.clip(actions, -1, 1)
 
 
+class PredictPolicy(Policy):
+    """Anything with stable-baselines3's ``predict`` as an ltbench policy.
+
+    ``model.predict(observation, state, episode_start, deterministic)``
+    returns ``(actions, state)``, as every stable-baselines3 algorithm (and
+    sb3-contrib's recurrent ones) does. The observation batch passes through
+    with only ``keys`` (default: those of ``model.observation_space`` when it
+    is a Dict space, else every array key; the instruction is text, which
+    stable-baselines3 cannot take). A recurrent model's ``state`` is kept
+    between steps and ``episode_start`` tells it where episodes begin, so
+    ``reset`` clears it as it does any policy's memory.
+    """
+
+    def __init__(self, model: Any, num_envs: int, *, name: str = "predict",
+                 keys: Sequence[str] | None = None, deterministic: bool = True,
+                 context_length: int = 1) -> None:
+        super().__init__(num_envs)
+        if not callable(getattr(model, "predict", None)):
+            raise ConfigError(f"{type(model).__name__} has no predict method to wrap")
+        space = getattr(model, "observation_space", None)
+        if keys is None and space is not None and hasattr(space, "spaces"):
+            keys = list(space.spaces)
+        self.model, self.keys, self.deterministic = model, keys, deterministic
+        self.context_length = context_length
+        count = sum(p.numel() for p in model.policy.parameters()) \
+            if hasattr(getattr(model, "policy", None), "parameters") else 0
+        self.metadata = PolicyMetadata(name=name, parameter_count=int(count),
+                                       trained_on="wrapped by PredictPolicy")
+        self._state: Any = None
+        self._start = np.ones(num_envs, dtype=bool)
+
+    def _reset(self, mask: BoolMask, seeds: Sequence[int | None] | None) -> None:
+        self._start |= mask
+
+    def act(self, obs: ObsBatch) -> ActionBatch:
+        keys = self.keys if self.keys is not None else [
+            k for k, v in obs.items() if not isinstance(v, tuple | list)]
+        missing = [k for k in keys if k not in obs]
+        if missing:
+            raise ConfigError(f"the wrapped model reads {missing}, which the observation lacks "
+                              f"(it has {sorted(obs)})")
+        batch = {k: np.asarray(obs[k]) for k in keys}
+        actions, self._state = self.model.predict(batch, state=self._state,
+                                                  episode_start=self._start.copy(),
+                                                  deterministic=self.deterministic)
+        self._start[:] = False
+        out = np.asarray(actions, np.float32).reshape(self.num_envs, -1)
+        if out.shape[1] != ACTION_DIM:
+            raise ConfigError(f"the wrapped model returned actions of shape "
+                              f"{np.shape(actions)}; need ({self.num_envs}, {ACTION_DIM})")
+        return np.clip(out, -1.0, 1.0)
+
+
+def load_sb3(env: Any = None, *, checkpoint: str, algo: str = "PPO", seed: int | None = None,
+             num_envs: int | None = None, **kwargs: Any) -> PredictPolicy:
+    """The ``sb3`` policy: a saved stable-baselines3 model (``ALGO.save`` zip)."""
+    import stable_baselines3
+
+    cls = getattr(stable_baselines3, algo, None)
+    if cls is None:
+        raise ConfigError(f"stable-baselines3 has no algorithm {algo!r}")
+    model = cls.load(checkpoint, device="cpu")
+    if seed is not None:
+        model.set_random_seed(seed)
+    return PredictPolicy(model, num_envs or _num_envs(env), name=f"sb3-{algo}", **kwargs)
+
+
 def _num_envs(env: Any) -> int:
     if env is None:
         return 1

@@ -113,6 +113,23 @@ def test_standard_dagger_keeps_only_correction_steps() -> None:
         _loader([_episode(5, kind="dagger", correction="RRRRR")], mode="dagger_standard")
 
 
+def test_relabel_targets_the_experts_action_at_every_robot_step() -> None:
+    dagger = _episode(10, kind="dagger", correction=CORRECTIONS)
+    dagger.labels = -np.repeat(np.arange(10)[:, None], 16, axis=1).astype(np.float32)
+    (batch,) = list(_loader([dagger, _episode(10, tag=1.0)], batch_size=2,
+                            mode="relabel").epoch())
+    b = int(np.flatnonzero(batch.obs["tag"][:, 0] == 0)[0])
+    assert batch.loss_mask[b, :10].all()  # every step, the robot's own included
+    t = np.arange(10)
+    for h in range(4):  # targets are the expert's labels, not the executed actions
+        assert np.array_equal(batch.actions[b, :10, h, 0], np.where(t + h < 10, -(t + h), 0))
+    expert = 1 - b  # an expert episode keeps its own actions
+    assert np.array_equal(batch.actions[expert, :10, 0, 0], t)
+    unlabelled = _episode(10, kind="dagger", correction=CORRECTIONS)
+    with pytest.raises(ConfigError, match="records no expert actions"):
+        _loader([unlabelled], mode="relabel")
+
+
 def test_paired_sequences_hold_the_video_first_then_the_robot_episode_of_its_config() -> None:
     videos = [_episode(5, kind="video", config=c, tag=10 + c, instruction="video")
               for c in (0, 1)]

@@ -15,10 +15,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from sb3_model import sb3_checkpoint
 
 import ltbench
 from ltbench.learned import LearnedPolicy
-from ltbench.policy import Policy, batch_obs, make_policy
+from ltbench.policy import Policy, PredictPolicy, batch_obs, make_policy
 from ltbench.registry import policy_entry_points
 from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
@@ -65,6 +66,8 @@ def _build(case: str, env: Any, seed: int) -> Policy:
     name, kwargs = POLICIES[case]
     if name is None:
         return CounterPolicy(env, seed=seed)
+    if name == "sb3":
+        kwargs = {**kwargs, "checkpoint": sb3_checkpoint()}
     return make_policy(name, env, seed=seed, **kwargs)
 
 
@@ -262,7 +265,7 @@ def _is_batched(case: str) -> bool:
     may differ in the last bit between a batch of 3 and a batch of 1."""
     envs = _vector_env(case)
     try:
-        return isinstance(_build(case, envs, seed=0), LearnedPolicy)
+        return isinstance(_build(case, envs, seed=0), LearnedPolicy | PredictPolicy)
     finally:
         envs.close()
 

@@ -1,0 +1,86 @@
+"""Wrapping a stable-baselines3 model (or anything with ``predict``) as a policy."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sb3_model import sb3_checkpoint
+
+import ltbench
+from ltbench.errors import ConfigError
+from ltbench.policy import PredictPolicy, batch_obs, make_policy
+from ltbench.runner import run_episodes
+from ltbench.types import ACTION_DIM
+
+TASK = "ltbench/Relay-v0"
+
+
+def test_a_saved_ppo_acts_as_its_own_predict_does() -> None:
+    from stable_baselines3 import PPO
+
+    env = ltbench.make(TASK)
+    obs, _ = env.reset(seed=3)
+    policy = make_policy("sb3", env, checkpoint=sb3_checkpoint(), seed=0)
+    model = PPO.load(sb3_checkpoint(), device="cpu")
+    keys = ("objects", "phase", "proprio")
+    for _ in range(5):
+        batch = batch_obs(obs)  # holds the instruction too, which PPO cannot read
+        expected, _ = model.predict({k: batch[k] for k in keys}, deterministic=True)
+        action = policy.act(batch)
+        np.testing.assert_allclose(action, np.clip(expected, -1, 1), atol=1e-6)
+        obs, *_ = env.step(action[0])
+    assert policy.metadata.name == "sb3-PPO" and policy.metadata.parameter_count > 0
+    env.close()
+
+
+def test_the_sb3_policy_runs_episodes_through_the_runner() -> None:
+    results = list(run_episodes(TASK, "sb3", seed=1_000_000, episodes=1, env_kwargs={
+        "control_hz": 5}, policy_kwargs={"checkpoint": sb3_checkpoint()}))
+    assert results[0].steps > 0 and results[0].policy == "sb3"
+
+
+class Recurrent:
+    """A predict-style model that counts steps since each episode start in its state."""
+
+    observation_space = gym.spaces.Dict({"proprio": gym.spaces.Box(-5, 5, (2, 9))})
+
+    def __init__(self) -> None:
+        self.starts: list[list[bool]] = []
+
+    def predict(self, obs: dict[str, Any], state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[np.ndarray, Any]:
+        assert set(obs) == {"proprio"}
+        n = obs["proprio"].shape[0]
+        self.starts.append(list(map(bool, episode_start)))
+        count = np.zeros(n) if state is None else state
+        count = np.where(episode_start, 0, count + 1)
+        return np.repeat((count / 100.0)[:, None], ACTION_DIM, axis=1), count
+
+
+def test_state_and_episode_starts_follow_resets() -> None:
+    model = Recurrent()
+    policy = PredictPolicy(model, 2)
+    obs = {"proprio": np.zeros((2, 2, 9)), "instruction": ("a", "b")}
+    counts = [policy.act(obs)[:, 0] * 100 for _ in range(3)]
+    policy.reset(np.array([False, True]))
+    counts.append(policy.act(obs)[:, 0] * 100)
+    assert model.starts == [[True, True], [False, False], [False, False], [False, True]]
+    np.testing.assert_allclose(counts, [[0, 0], [1, 1], [2, 2], [3, 0]], atol=1e-5)
+
+
+def test_bad_models_and_outputs_are_refused() -> None:
+    with pytest.raises(ConfigError, match="no predict method"):
+        PredictPolicy(object(), 1)
+
+    class Short(Recurrent):
+        def predict(self, obs: dict[str, Any], state: Any = None, episode_start: Any = None,
+                    deterministic: bool = False) -> tuple[np.ndarray, Any]:
+            return np.zeros((1, 4)), None
+
+    with pytest.raises(ConfigError, match="need \\(1, 16\\)"):
+        PredictPolicy(Short(), 1).act({"proprio": np.zeros((1, 2, 9))})
+    with pytest.raises(ConfigError, match="lacks"):
+        PredictPolicy(Recurrent(), 1).act({"objects": np.zeros((1, 3, 8))})
