@@ -45,6 +45,19 @@ CIRCUIT = TaskSpec(
     "the target only in a demonstration.",
 )
 
+GEAR_BOT = TaskSpec(
+    id="ltbench/GearBot-v0",
+    entry_point="envs.gear_bot:GearBotEnv",
+    modes=("language",),
+    hooks=("remove_wheel",),
+    n_configs=1,
+    split_sizes={"train": 1, "test": 1},
+    episode_seconds=450.0,
+    default_control_hz=30,
+    description="Flip a symmetric chassis twice, mount a gear and two wheels on each side "
+    "from a one-at-a-time feeder, put the head on and drive it with the remote: ten events.",
+)
+
 ALL = [RELAY, PUP_GO_CAR, CIRCUIT]
 """The registered tasks: those whose scripted expert passes ``ltbench
 verify``. Each task's docstring and the README say how far its aliasing

@@ -1,0 +1,1094 @@
+"""GearBot-v0: the ten-event, five-minute assembly of the paper (DESIGN 3.3).
+
+Read top to bottom: constants, the MJCF build, the named physics accessors,
+the task logic and rubric, the scripted expert, the perturbation hook.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+
+from envs.base import CAMERA_NAMES, MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv, grasp_weld
+from envs.mechanics import SnapFit, Tolerance, add_weld, holder
+from envs.parts import set_free_pose
+from envs.perturbation import Hook, PerturbationSchedule
+from envs.rubric import PrefixRubric, RubricResult
+from envs.scene import (
+    PALM_HALF,
+    TABLE_Z,
+    GripperModel,
+    add_grippers,
+    build_arena,
+    compile_model,
+    quat_angle,
+    quat_mul,
+)
+from envs.specs import GEAR_BOT
+from ltbench.types import ARM_NAMES, CAMERAS
+
+# ------------------------------------------------------------------ geometry
+CHASSIS_HALF = (0.09, 0.05, 0.065)
+"""Half sizes of the chassis with its rims (x along it, y across, z through
+its two faces). It lies on the table on one rim, its centre ``REST_Z`` up."""
+FACE_Z = 0.035
+"""The two faces (side A at +z, side B at -z of the chassis frame) lie this
+far from the centre; a rim 3 cm high runs round each, so a face's parts sit
+in a recess and the chassis rests on its rim whatever is mounted below."""
+RIM_WALL = 0.005
+HANDLE_HALF = (0.03, 0.01, 0.01)
+"""The handle sticks out of the chassis's +x end on its long axis (the flip
+axis), so a flip maps it onto itself."""
+REST_Z = TABLE_Z + CHASSIS_HALF[2]
+"""Height of the chassis's centre while it rests on a rim."""
+SOCKET_X = {"gear": 0.0, "wheel_1": -0.06, "wheel_2": 0.06}
+"""Where the gear shaft and the two wheel axles stand on each face (chassis x)."""
+GEAR_RADIUS, WHEEL_RADIUS, PART_HALF_HEIGHT = 0.022, 0.02, 0.012
+GEAR_TEETH = 12
+HEAD_HALF = 0.02
+"""The red head is a cube of this half size; it goes on top of the upper gear."""
+REMOTE_HALF = (0.045, 0.03, 0.012)
+STICK_LENGTH = 0.032
+"""From the joystick's hinge (on the remote's top face) to its knob's centre."""
+KNOB_RADIUS = 0.008
+JOYSTICK_RANGE_DEG = 35.0
+FEEDER_HALF = (0.08, 0.08, 0.06)
+"""Outer half sizes of the feeder's closed housing; its parts wait inside."""
+SPOT_HALF = (0.035, 0.035, 0.004)
+"""The plate in front of the housing where the feeder presents a part."""
+
+# ------------------------------------------------------------------- layout
+CHASSIS_XY = (0.0, 0.10)
+FEEDER_XY = (-0.32, 0.17)
+SPOT_XY = (-0.32, 0.0)
+HEAD_XY = (0.24, -0.16)
+REMOTE_XY = (-0.16, -0.2)
+JITTER = 0.015
+"""The chassis, head and remote start within this much (x and y) of their spots."""
+CRUISE_Z = TABLE_Z + 0.26
+"""Palm height at which the expert travels."""
+PARK = {"left": (-0.42, -0.25), "right": (0.45, -0.25)}
+PART_ORDER = ("gear_1", "wheel_1", "wheel_2", "gear_2", "wheel_3", "wheel_4")
+"""The feeder's contents, in the order it presents them."""
+STORAGE_SLOTS = tuple((x, y) for y in (-0.045, 0.0, 0.045) for x in (-0.025, 0.025))
+"""Where the parts wait in the housing (housing frame); they never touch."""
+
+# ------------------------------------------------------------------ rubric
+EVENTS = ("flip_1", "gear_a", "wheel_a1", "wheel_a2", "flip_2", "gear_b", "wheel_b1",
+          "wheel_b2", "head", "remote")
+EVENT_INDEX = {name: k for k, name in enumerate(EVENTS)}
+EVENT_VALUE = 0.1
+SNAP_TOLERANCE = Tolerance(pos=0.005, angle_deg=10.0)
+"""A gear, wheel or the head snaps in when let go within 5 mm and 10 degrees."""
+FLAT_TOLERANCE_DEG = 10.0
+"""A side is up when its normal is within this of straight up."""
+REST_SPEED, REST_ANG_SPEED = 0.02, 0.3
+"""A flip counts once the chassis lies still (m/s, rad/s), let go."""
+JOYSTICK_ON_DEG = 20.0
+"""The joystick drives the bot while pushed at least this far."""
+DRIVE_DISTANCE = 0.08
+"""The remote is used successfully once the bot has driven this far in one push."""
+DRIVE_SPEED = 0.05
+"""The bot's speed (m/s, along -x) while the joystick is pushed."""
+DRIVE_FORCE = 4.0
+DRIVE_GAIN = 150.0
+"""The bot's motor is an actuator on the chassis's free joint: while it is on,
+a horizontal force of ``DRIVE_GAIN * (v_target - v)`` newtons, at most
+``DRIVE_FORCE`` (the wheels are not simulated as rolling contacts; the
+chassis slides on its rim, friction 0.2)."""
+PUSH_ANGLE_DEG = 27.0
+"""The expert pushes the joystick this far and holds it there."""
+POSE_RESOLUTION_M = 0.001
+QUAT_RESOLUTION = 0.001
+"""Poses are observed at a tracker's resolution (as in Pup Go Car), so a
+resting part's sub-micrometre creep does not tell the time."""
+SPOT_CLEAR = 0.05
+"""The spot is clear when no loose part is within this (x and y) of it."""
+
+# ------------------------------------------------------------------ expert
+FAST = 0.036
+"""The expert's travelling speed (m/s): a careful pace, as a real robot
+assembling small parts, so the episode lasts about five minutes."""
+START_SPEED = 0.01
+ACCEL = 0.06
+DECEL = 0.16
+CORNER_SPEED = 0.02
+"""Speeds (m/s) and accelerations (m/s^2) of the expert's motions: a motion
+from rest starts at ``START_SPEED`` and speeds up by at most ``ACCEL``; it
+brakes at ``DECEL`` so as to arrive at rest; route corners are taken at
+``CORNER_SPEED`` (see Pup Go Car's expert, which this one follows)."""
+GRASP_DEPTH = PALM_HALF[2] + 0.03
+"""The grasp site's depth below the palm's centre."""
+GRASP_ABOVE_CENTRE = 0.01
+"""Parts are grasped this far above their centre (the fingertips clear the face)."""
+PICK_GRIP = -0.3
+"""The grip at which the expert opens to pick or release a part: 5.2 cm
+between the fingers, narrow enough to fit in a face's recess."""
+XY_READY, XY_CORRECT = 0.003, 0.015
+LIFT = 0.035
+"""How far the right hand lifts the chassis before turning it over."""
+HANDLE_PRE = 0.05
+"""The right hand lines up this far beyond the handle's end before sliding on."""
+FLIP_RATE = 0.6
+"""The turn rate (units of ``MAX_ANG_SPEED``) while turning the chassis over."""
+ANGLE_READY = math.radians(2.0)
+PUSH_BACK = 0.045
+"""The left hand starts its push on the joystick this far behind the stick (-y)."""
+PUSH_TRAVEL = 0.04
+
+
+def _axis_quat(axis: tuple[float, float, float], angle: float) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_axisAngle2Quat(q, np.array(axis, dtype=float), angle)
+    return q
+
+
+NOMINAL_QUAT = _axis_quat((0, 0, 1), math.pi / 2)
+"""Fingers down, closing along y."""
+HANDLE_QUAT = _axis_quat((0, 1, 0), math.pi / 2)
+"""Fingers pointing -x (towards the chassis), closing vertically on the handle."""
+FLIPPED_QUAT = quat_mul(_axis_quat((1, 0, 0), math.pi), HANDLE_QUAT)
+"""``HANDLE_QUAT`` rolled half a turn about x: the chassis turned over."""
+_FLIP = _axis_quat((1, 0, 0), math.pi)
+SIDES = ("a", "b")
+SOCKETS = tuple(f"{side}_{slot}" for side in SIDES for slot in SOCKET_X)
+GEARS = ("gear_1", "gear_2")
+WHEELS = ("wheel_1", "wheel_2", "wheel_3", "wheel_4")
+PARTS = GEARS + WHEELS
+ROLES = ("chassis", "head", "remote", "joystick", "gear", "wheel", "top_gear",
+         "top_wheel_1", "top_wheel_2")
+"""The ``objects`` rows. Each is a role that different bodies fill over an
+episode (see the class docstring), so the rows say what a camera sees, not
+which of two identical parts it is."""
+
+
+def part_type(part: str) -> str:
+    return "gear" if part.startswith("gear") else "wheel"
+
+
+def socket_type(socket: str) -> str:
+    return "gear" if socket.endswith("gear") else "wheel"
+
+
+def reduce_flip(quat: np.ndarray) -> np.ndarray:
+    """The chassis's orientation modulo its symmetry (half a turn about its
+    own x axis): of ``q`` and ``q * Rx(pi)``, the one nearer the identity,
+    with ``w >= 0``."""
+    other = quat_mul(quat, _FLIP)
+    q = quat if abs(quat[0]) >= abs(other[0]) else other
+    return q if q[0] >= 0 else -q
+
+
+@dataclass
+class GearBotState:
+    """Everything Gear Bot keeps per episode, besides the simulator."""
+
+    layout: dict[str, np.ndarray] = field(default_factory=dict)
+    reached: int = 0
+    """How many events, from the first, have been reached (in order)."""
+    queue: list[str] = field(default_factory=list)
+    """The parts still in the feeder, the next one first."""
+    installed: dict[str, str] = field(default_factory=dict)
+    """Socket -> part snapped onto it."""
+    head_on: str | None = None
+    """The gear the head sits on, or ``None``."""
+    drive_start_x: float | None = None
+    """The chassis's x when the joystick was pushed on (``None`` while off)."""
+    last_action: np.ndarray = field(default_factory=lambda: np.zeros(16))
+    """The last action applied (clipped): the expert reads the arms'
+    velocities from it, so it speeds up and slows down smoothly."""
+
+
+@dataclass
+class ArmPlan:
+    """What the expert wants of one arm this step."""
+
+    goal: np.ndarray
+    grip: float = PICK_GRIP
+    quat: np.ndarray | None = None
+    """Target orientation (``NOMINAL_QUAT`` when ``None``)."""
+    turn: np.ndarray | None = None
+    """An explicit angular action (roll, pitch, yaw), overriding ``quat``."""
+    route: bool = True
+    """Up to cruise height, across, then straight down (else straight to the goal)."""
+
+
+class RoleVisibility:
+    """The ray-cast visibility model of ``envs.visibility`` for rows whose
+    bodies change: ``bodies`` (from ``roles()``) is read anew at each call,
+    and an empty role (body 0) is never visible."""
+
+    def __init__(self, model: mujoco.MjModel, cameras: list[str], roles: Any) -> None:
+        self.model, self.roles = model, roles
+        self.cam_ids = [model.camera(c).id for c in cameras]
+        self.cos_half_fov = [math.cos(math.radians(model.cam_fovy[i]) / 2 * 1.2)
+                             for i in self.cam_ids]
+        parent = model.body_parentid.tolist()
+        self.subtree: list[set[int]] = [set() for _ in range(model.nbody)]
+        for b in range(model.nbody):
+            a = b
+            while a > 0:
+                self.subtree[a].add(b)
+                a = parent[a]
+        self._geom_body = model.geom_bodyid.tolist()
+        self._geom = np.zeros(1, dtype=np.int32)
+        self._unit = np.zeros(3)
+
+    @property
+    def bodies(self) -> np.ndarray:
+        return np.asarray(self.roles(), dtype=int)
+
+    def visible(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
+        bodies = self.bodies.tolist()
+        pts = points.tolist()
+        seen = [b == 0 for b in bodies]  # empty roles are skipped, then reported unseen
+        cam_pos, cam_mat = data.cam_xpos.tolist(), data.cam_xmat.tolist()
+        for cam, cos_half in zip(self.cam_ids, self.cos_half_fov, strict=True):
+            ox, oy, oz = cam_pos[cam]
+            mat = cam_mat[cam]
+            fx, fy, fz = -mat[2], -mat[5], -mat[8]
+            for i, (px, py, pz) in enumerate(pts):
+                if seen[i]:
+                    continue
+                vx, vy, vz = px - ox, py - oy, pz - oz
+                dist = math.sqrt(vx * vx + vy * vy + vz * vz)
+                if dist < 1e-9 or vx * fx + vy * fy + vz * fz < cos_half * dist:
+                    continue
+                self._unit[:] = (vx / dist, vy / dist, vz / dist)
+                depth = mujoco.mj_ray(self.model, data, data.cam_xpos[cam], self._unit, None,
+                                      1, -1, self._geom)
+                hit = int(self._geom[0])
+                if hit < 0 or depth >= dist - 1e-4 or self._geom_body[hit] in self.subtree[
+                        bodies[i]]:
+                    seen[i] = True
+            if all(seen):
+                break
+        return np.array([s and b != 0 for s, b in zip(seen, bodies, strict=True)], dtype=bool)
+
+
+class GearBotEnv(LtbenchEnv):
+    """Assemble the toy "Gear Bot" and drive it with its remote.
+
+    ## Description
+    A bimanual tabletop (DESIGN 3.1) with a chassis (18 x 10 cm, 13 cm
+    through its two faces), a parts feeder, a red head and a remote with a
+    joystick. The chassis is symmetric: each face (side A, side B) carries a
+    gear shaft in the middle and two wheel axles near the ends, inside a
+    rim 3 cm high, and a handle sticks out of its +x end on its long axis.
+    It lies on the table on one rim, side A down. The right hand takes the
+    handle from the side (fingers pointing at the chassis), lifts the
+    chassis 3.5 cm, rolls it half a turn about its long axis and sets it
+    down (flip 1: side A up; nothing is teleported). The feeder, a closed
+    housing with a plate in front, presents one part at a time on the
+    plate: a gear, then two wheels for the side that is up; the left hand
+    mounts each (gear on the shaft, wheels on the -x, then the +x axle),
+    where it snaps in. The right hand flips the chassis again (flip 2:
+    side B up), the left mounts a gear and two wheels on side B, the right
+    puts the head on the upper gear, and the left pushes the joystick: the
+    bot drives along -x on the table.
+
+    The feeder presents its next part when its plate is clear, the chassis
+    lies still with a free socket of that part's kind on the upper face,
+    and no loose part of that kind is about (the part appears on the plate;
+    the feeder's mechanism is not simulated). It shows nothing of how many
+    parts remain: they wait inside the housing, which no camera sees into.
+
+    ## Action Space
+    The framework's 16-dimensional action (``envs.base``).
+
+    ## Observation Space
+    The framework's observation. ``objects`` rows, in order, each a role
+    filled by whichever body plays it: ``chassis`` (its orientation modulo
+    half a turn about its long axis, the nearer the identity), ``head``,
+    ``remote``, ``joystick`` (the stick, tilting as it is pushed), ``gear``
+    (the gear that is neither in the feeder nor mounted: on the plate, in a
+    hand, on the table), ``wheel`` (likewise; the one nearest the plate if
+    several), ``top_gear``, ``top_wheel_1``, ``top_wheel_2`` (the parts
+    mounted on the upper face's shaft, -x axle, +x axle). Empty roles and
+    parts no camera sees report zeros with ``visible = 0``; the parts on
+    the lower face have no row (the rim and the table hide them from every
+    camera). Poses are a tracker's: positions rounded to 1 mm, quaternion
+    components to 0.001 (then normalised). ``hidden`` (privileged): one
+    flag per event done (``EVENTS``), ``side_a_up`` and
+    ``feeder_remaining`` (the parts left in the feeder, over six).
+    Instruction: ``"flip the chassis, mount a gear and two wheels, flip it,
+    mount a gear and two wheels, put the head on, then drive it with the
+    remote"``.
+
+    ## Rubric
+    Ten events, +0.1 each, checked in order, at most one per control step
+    (each counts only after the one before it): ``flip_1`` (side A up within
+    10 degrees, the handle let go, the chassis slower than 2 cm/s and
+    0.3 rad/s), ``gear_a`` (a gear snapped on side A's shaft: let go within
+    5 mm and 10 degrees of it), ``wheel_a1``, ``wheel_a2`` (one, then two
+    wheels snapped on side A's axles), ``flip_2`` (side B up, likewise),
+    ``gear_b``, ``wheel_b1``, ``wheel_b2``, ``head`` (the head snapped on a
+    gear's top: 5 mm, 10 degrees) and ``remote`` (the joystick pushed at
+    least 20 degrees and the bot driven 8 cm in that push). The score is the
+    value of the in-order prefix, so a skipped event caps it; the parts
+    (``rubric/<event>``) are the increments and add up to it. Tolerances
+    scale with ``tolerance_scale`` (the joystick's threshold divides by it).
+
+    ## Aliasing
+    The sides look alike. Right after flip 2 the scene is as right after
+    flip 1: the chassis lies on its rim (its height does not depend on what
+    is mounted below, and its orientation is reported modulo the flip), the
+    upper face is empty, the parts of side A are under it and unseen, and
+    the feeder presents a gear on the same spot. So the stages ``gear_a``
+    and ``gear_b`` are the stage probe's first aliased pair. Right after
+    wheel B2 the scene is as right after wheel A2 (a full upper face, an
+    empty plate, arms alike), but the expert flips the chassis after A2 and
+    fetches the head after B2: the audit's aliased decision points, the
+    probe's pair (``flip_2``, ``head``). The episode's start also looks
+    like the moments after the flips (an empty upper face, a gear on the
+    plate); the expert flips first. ``hidden`` (the events done, which side
+    is up, the feeder's count) tells them all apart. The expert moves
+    smoothly (as Pup Go Car's: gradual speed-ups, braking to rest, slow
+    corners), so that nothing else aliases.
+
+    ## Starting State
+    From ``np_random``: the chassis (side A down, long axis along x), the
+    head and the remote each within 1.5 cm (x and y) of their spots; the
+    feeder (back left) holds gear, wheel, wheel, gear, wheel, wheel and
+    presents the first gear; the grippers parked 26 cm above the table on
+    either side, fingers down.
+
+    ## Episode End
+    Success after ``remote``. The time limit (450 s, registered in control
+    steps at 30 Hz; ``ltbench.make`` rescales it to ``control_hz``)
+    truncates. The expert needs about five minutes.
+
+    ## Perturbations
+    ``remove_wheel``: a hand takes the last wheel mounted on the upper face
+    off and returns it into the feeder (it will be presented again); it
+    undoes that wheel's event and every one after it (only while a wheel is
+    mounted on the upper face; otherwise nothing happens). Default: 1 s
+    after stage ``wheel_a2`` begins (wheel A1 is on). Each firing is
+    recorded in ``info["fired"]`` with whether the score climbed back to
+    its value before the firing (recovered).
+
+    ## Arguments
+    Those of ``LtbenchEnv`` (``obs_mode``, ``control_hz``,
+    ``tolerance_scale``, ``image_size``, ``perturbations``); one mode,
+    ``language``, and one configuration.
+
+    ## Version History
+    - v0: first version.
+    """
+
+    task_id: ClassVar[str] = GEAR_BOT.id
+    object_names: ClassVar[tuple[str, ...]] = ROLES
+    stage_names: ClassVar[tuple[str, ...]] = (*EVENTS, "done")
+    hidden_names: ClassVar[tuple[str, ...]] = (*EVENTS, "side_a_up", "feeder_remaining")
+    graspable: ClassVar[tuple[str, ...]] = (*PARTS, "head", "chassis_handle")
+    aliased_stage_pairs: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("gear_a", "gear_b"), ("flip_2", "head"),
+    )
+    leak_object: ClassVar[tuple[str, int]] = ("chassis", 2)
+    """The coordinate the stage probe's planted-leak control offsets (the chassis's z)."""
+    task_state: GearBotState
+    _rubric_cache: ClassVar[dict[int, RubricResult]] = {}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        # The framework resolves each row of ``objects`` to one fixed body.
+        # Gear Bot's rows are roles that different bodies fill, so the
+        # framework is handed a stand-in (the chassis) for every row while it
+        # builds, and its visibility model is then replaced by one that
+        # follows the roles.
+        self.object_names = ("chassis",) * len(ROLES)  # type: ignore[misc]
+        try:
+            super().__init__(render_mode, **kwargs)
+        finally:
+            del self.object_names
+        self.visibility = RoleVisibility(  # type: ignore[assignment]
+            self.model, [CAMERA_NAMES[c] for c in CAMERAS], self._role_bodies)
+        m = self.model
+        self._body = {name: m.body(name).id for name in (*PARTS, "chassis", "head", "remote",
+                                                          "joystick", "chassis_handle")}
+        self._chassis_dof = int(m.jnt_dofadr[m.joint("chassis_free").id])
+        self._joystick_qpos = int(m.jnt_qposadr[m.joint("joystick_hinge").id])
+        self._drive_actuator = m.actuator("drive").id
+        self._snaps = {(part, socket): SnapFit(f"{part}_site", f"socket_{socket}",
+                                               f"{part}_on_{socket}", SNAP_TOLERANCE,
+                                               symmetry=GEAR_TEETH if part_type(part) == "gear"
+                                               else 36)
+                       for part in PARTS for socket in SOCKETS
+                       if part_type(part) == socket_type(socket)}
+        self._head_snaps = {gear: SnapFit("head_site", f"{gear}_top", f"head_on_{gear}",
+                                          SNAP_TOLERANCE, symmetry=4) for gear in GEARS}
+
+    # ------------------------------------------------------------------ build
+    def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
+        root = build_arena("gear_bot", self.timestep)
+        _add_chassis(root)
+        _add_feeder(root)
+        for k, part in enumerate(PARTS):
+            _add_part(root, part, k)
+        _add_head(root)
+        _add_remote(root)
+        home = {side: (*PARK[side], CRUISE_Z) for side in ARM_NAMES}
+        grippers = add_grippers(root, home)
+        for side in ARM_NAMES:
+            for part in self.graspable:
+                add_weld(root, grasp_weld(side, part), f"{side}/palm", part)
+        for part in PARTS:
+            add_weld(root, f"{part}_stored", "feeder", part)
+            for socket in SOCKETS:
+                if part_type(part) == socket_type(socket):
+                    add_weld(root, f"{part}_on_{socket}", "chassis", part)
+        for gear in GEARS:
+            add_weld(root, f"head_on_{gear}", gear, "head")
+        return compile_model(root), grippers
+
+    # ------------------------------------------------------------- accessors
+    def site_pos(self, site: str) -> np.ndarray:
+        return self.data.site(site).xpos.copy()
+
+    def body_pos(self, body: str) -> np.ndarray:
+        return self.data.xpos[self._body[body]].copy()
+
+    def chassis_up_z(self) -> float:
+        """The z component of side A's normal (1: side A up, -1: side B up)."""
+        return float(self.data.xmat[self._body["chassis"], 8])
+
+    def side_up(self) -> str | None:
+        """The side that faces up within ``FLAT_TOLERANCE_DEG``, or ``None``."""
+        cos = math.cos(math.radians(min(FLAT_TOLERANCE_DEG * self.tolerance_scale, 80.0)))
+        up = self.chassis_up_z()
+        return "a" if up >= cos else "b" if up <= -cos else None
+
+    def upper_side(self) -> str:
+        """The side whose normal points more upwards (the one a camera above sees)."""
+        return "a" if self.chassis_up_z() >= 0 else "b"
+
+    def chassis_at_rest(self) -> bool:
+        """Let go (the handle not held) and slower than the rest speeds."""
+        v = self.data.qvel[self._chassis_dof: self._chassis_dof + 6]
+        return (holder(self, "chassis_handle") is None
+                and float(np.linalg.norm(v[:3])) < REST_SPEED
+                and float(np.linalg.norm(v[3:])) < REST_ANG_SPEED)
+
+    def part_on(self, socket: str) -> str | None:
+        """The part snapped onto a socket (``"a_gear"``, ``"b_wheel_1"``...), or ``None``."""
+        return self.task_state.installed.get(socket)
+
+    def wheels_on(self, side: str) -> int:
+        return sum(self.part_on(f"{side}_{slot}") is not None for slot in ("wheel_1", "wheel_2"))
+
+    def head_installed(self) -> bool:
+        return self.task_state.head_on is not None
+
+    def loose_parts(self, kind: str | None = None) -> list[str]:
+        """Gears and wheels neither in the feeder nor mounted (of ``kind``)."""
+        state = self.task_state
+        mounted = set(state.installed.values())
+        return [p for p in PARTS if p not in state.queue and p not in mounted
+                and (kind is None or part_type(p) == kind)]
+
+    def feeder_remaining(self) -> int:
+        return len(self.task_state.queue)
+
+    def joystick_angle_deg(self) -> float:
+        """How far the joystick is pushed (degrees; positive towards +y)."""
+        return -math.degrees(float(self.data.qpos[self._joystick_qpos]))
+
+    def joystick_on(self) -> bool:
+        return self.joystick_angle_deg() >= JOYSTICK_ON_DEG / self.tolerance_scale
+
+    def drive_distance(self) -> float:
+        """How far the bot has driven since the joystick was last pushed on (m)."""
+        start = self.task_state.drive_start_x
+        return 0.0 if start is None else abs(float(self.body_pos("chassis")[0]) - start)
+
+    def spot_clear(self) -> bool:
+        spot = self.task_state.layout["spot"]
+        for part in self.loose_parts():
+            p = self.data.xpos[self._body[part]]
+            if abs(p[0] - spot[0]) < SPOT_CLEAR and abs(p[1] - spot[1]) < SPOT_CLEAR:
+                return False
+        return True
+
+    def free_socket(self, side: str, kind: str) -> str | None:
+        """The first free socket of ``kind`` on ``side`` (the -x axle before the +x one)."""
+        for slot in SOCKET_X:
+            socket = f"{side}_{slot}"
+            if socket_type(socket) == kind and self.part_on(socket) is None:
+                return socket
+        return None
+
+    # ------------------------------------------------------------- task logic
+    def _initialize_episode(self, options: dict[str, Any]) -> None:
+        rng = self.np_random
+        layout = {name: np.asarray(xy) + rng.uniform(-JITTER, JITTER, 2)
+                  for name, xy in (("chassis", CHASSIS_XY), ("head", HEAD_XY),
+                                   ("remote", REMOTE_XY))}
+        layout["spot"] = np.asarray(SPOT_XY, dtype=float)
+        m, d = self.model, self.data
+        set_free_pose(m, d, "chassis", (*layout["chassis"], REST_Z), _FLIP)  # side A down
+        set_free_pose(m, d, "head", (*layout["head"], TABLE_Z + HEAD_HALF))
+        set_free_pose(m, d, "remote", (*layout["remote"], TABLE_Z + REMOTE_HALF[2]))
+        for k, part in enumerate(PART_ORDER):
+            set_free_pose(m, d, part, _storage_pos(k))
+            self.welds.activate_at(f"{part}_stored", _storage_relpos(k), (1, 0, 0, 0))
+        for side in ARM_NAMES:
+            self.place_gripper(side, (*PARK[side], CRUISE_Z), tuple(NOMINAL_QUAT.tolist()))
+        self.task_state = GearBotState(layout=layout, queue=list(PART_ORDER))
+
+    def _after_reset(self) -> None:
+        self._run_feeder()
+
+    def _grasp_allowed(self, side: str, part: str) -> bool:
+        state = self.task_state
+        if part in state.queue or part in state.installed.values():
+            return False
+        if part == "head" and self.head_installed():
+            return False
+        return super()._grasp_allowed(side, part)
+
+    def _apply_action(self, a: np.ndarray) -> None:
+        self.task_state.last_action = a.copy()
+        super()._apply_action(a)
+
+    def _after_control_step(self) -> None:
+        self._snap_parts()
+        self._run_feeder()
+        self._drive()
+        state = self.task_state
+        if state.reached < len(EVENTS) and self._event_holds(state.reached):
+            state.reached += 1
+
+    def _snap_parts(self) -> None:
+        """Snap each loose, let-go part onto a free socket of its kind within
+        tolerance, and the head onto a gear's top."""
+        state = self.task_state
+        reach = SNAP_TOLERANCE.pos * self.tolerance_scale * 1.5
+        for part in self.loose_parts():
+            if holder(self, part) is not None:
+                continue
+            site = self.data.site(f"{part}_site").xpos
+            for socket in SOCKETS:
+                if socket_type(socket) != part_type(part) or socket in state.installed:
+                    continue
+                if float(np.linalg.norm(site - self.data.site(f"socket_{socket}").xpos)) > reach:
+                    continue
+                if self._snaps[(part, socket)].update(self):
+                    state.installed[socket] = part
+                    break
+        if state.head_on is None and holder(self, "head") is None:
+            for gear in GEARS:
+                if gear in state.installed.values() and self._head_snaps[gear].update(self):
+                    state.head_on = gear
+                    break
+
+    def _run_feeder(self) -> None:
+        """Present the next part on the plate when it is wanted (class docstring)."""
+        state = self.task_state
+        if not state.queue or not self.spot_clear():
+            return
+        side = self.side_up()
+        kind = part_type(state.queue[0])
+        if (side is None or not self.chassis_at_rest() or self.free_socket(side, kind) is None
+                or self.loose_parts(kind)):
+            return
+        part = state.queue.pop(0)
+        self.welds.deactivate(f"{part}_stored")
+        spot = state.layout["spot"]
+        set_free_pose(self.model, self.data, part,
+                      (spot[0], spot[1], TABLE_Z + 2 * SPOT_HALF[2] + PART_HALF_HEIGHT + 0.0005))
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def _drive(self) -> None:
+        """The bot's motor: while the joystick is pushed on, a horizontal force
+        drives the chassis along -x at ``DRIVE_SPEED``."""
+        state = self.task_state
+        on = self.joystick_on()
+        self.data.ctrl[self._drive_actuator] = 1.0 if on else 0.0
+        if not on:
+            state.drive_start_x = None
+        elif state.drive_start_x is None:
+            state.drive_start_x = float(self.body_pos("chassis")[0])
+
+    def _event_holds(self, k: int) -> bool:
+        """Whether event ``k``'s condition holds now (see the Rubric)."""
+        name = EVENTS[k]
+        if name.startswith("flip"):
+            return self.side_up() == ("a" if name == "flip_1" else "b") and self.chassis_at_rest()
+        if name.startswith("gear"):
+            return self.part_on(f"{name[-1]}_gear") is not None
+        if name.startswith("wheel"):
+            return self.wheels_on(name[-2]) >= int(name[-1])
+        if name == "head":
+            return self.head_installed()
+        return self.joystick_on() and self.drive_distance() >= DRIVE_DISTANCE
+
+    def _rubric(self) -> RubricResult:
+        key = self.task_state.reached
+        cached = self._rubric_cache.get(key)
+        if cached is None:
+            rubric = PrefixRubric([(name, round(EVENT_VALUE * (k + 1), 10))
+                                   for k, name in enumerate(EVENTS)])
+            for name in EVENTS[:key]:
+                rubric.reach(name)
+            cached = self._rubric_cache[key] = rubric.result(self.stage_names)
+        return cached
+
+    def _role_bodies(self) -> list[int]:
+        """The body filling each row of ``objects`` (0 for an empty role)."""
+        state, b = self.task_state, self._body
+        rows = [b["chassis"], b["head"], b["remote"], b["joystick"]]
+        if state is None:
+            return rows + [0] * 5
+        spot = state.layout["spot"]
+        for kind in ("gear", "wheel"):
+            loose = self.loose_parts(kind)
+            loose.sort(key=lambda p: float(np.sum((self.data.xpos[b[p], :2] - spot) ** 2)))
+            rows.append(b[loose[0]] if loose else 0)
+        side = self.upper_side()
+        for slot in SOCKET_X:
+            part = self.part_on(f"{side}_{slot}")
+            rows.append(b[part] if part is not None else 0)
+        return rows
+
+    def _object_poses(self) -> np.ndarray:
+        """The tracker's poses of the rows (the chassis's modulo its flip)."""
+        bodies = self.visibility.bodies
+        poses = np.concatenate([self.data.xpos[bodies], self.data.xquat[bodies]], axis=1)
+        poses[0, 3:] = reduce_flip(poses[0, 3:])
+        poses[:, :3] = np.round(poses[:, :3] / POSE_RESOLUTION_M) * POSE_RESOLUTION_M
+        q = np.round(poses[:, 3:] / QUAT_RESOLUTION) * QUAT_RESOLUTION
+        poses[:, 3:] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        return poses
+
+    def _hidden(self) -> np.ndarray:
+        n = self.task_state.reached
+        flags = [float(k < n) for k in range(len(EVENTS))]
+        return np.array([*flags, float(self.upper_side() == "a"),
+                         self.feeder_remaining() / len(PARTS)])
+
+    @property
+    def instruction(self) -> str:
+        return ("flip the chassis, mount a gear and two wheels, flip it, mount a gear and two "
+                "wheels, put the head on, then drive it with the remote")
+
+    def undo_from(self, event: str) -> None:
+        """Forget ``event`` and every one after it (a perturbation undid it)."""
+        self.task_state.reached = min(self.task_state.reached, EVENT_INDEX[event])
+
+    # ----------------------------------------------------------------- expert
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert: a function of the state (the physics, the
+        events reached, the feeder and the last action applied, which carries
+        the arms' velocities), so it takes over from anywhere. The right hand
+        flips the chassis and mounts the head; the left mounts the gears and
+        wheels and pushes the joystick."""
+        action = np.zeros(16, dtype=np.float32)
+        n = self.task_state.reached
+        if n >= len(EVENTS):
+            return action
+        for k, (side, plan) in enumerate((("left", self._left_plan(n)),
+                                          ("right", self._right_plan(n)))):
+            action[8 * k: 8 * k + 8] = self._plan_action(side, plan)
+        return action
+
+    def _plan_action(self, side: str, plan: ArmPlan) -> np.ndarray:
+        out = np.zeros(8)
+        p = self.mocap_pos(side)
+        target = NOMINAL_QUAT if plan.quat is None else plan.quat
+        if plan.route:
+            waypoint, end_speed = self._travel(side, plan.goal, target)
+        else:
+            waypoint, end_speed = plan.goal, 0.0
+        out[0:3] = np.clip(self._velocity(side, waypoint - p, end_speed)
+                           / (MAX_SPEED / self.control_hz), -1.0, 1.0)
+        out[3:6] = plan.turn if plan.turn is not None else self._turn_towards(side, target)
+        out[6] = plan.grip
+        return out
+
+    def _velocity(self, side: str, delta: np.ndarray, end_speed: float) -> np.ndarray:
+        """This step's mocap displacement towards a waypoint ``delta`` away:
+        the braking curve (``FAST`` at most, ``end_speed`` at the waypoint,
+        an exact landing on a final goal), reached from the last step's
+        velocity by at most ``ACCEL`` (a start from rest at ``START_SPEED``);
+        sideways velocity dies out at ``DECEL``."""
+        hz = self.control_hz
+        k = ARM_NAMES.index(side)
+        v = self.task_state.last_action[8 * k: 8 * k + 3] * (MAX_SPEED / hz)  # m a step
+        acc, dec = ACCEL / hz**2, DECEL / hz**2
+        dist = float(np.linalg.norm(delta))
+        if dist < 1e-9:
+            along, unit = 0.0, np.zeros(3)
+        else:
+            unit = delta / dist
+            along = float(v @ unit)
+        side_v = v - along * unit
+        side_speed = float(np.linalg.norm(side_v))
+        if side_speed > 0:
+            side_v *= max(0.0, side_speed - dec) / side_speed
+        wanted = min(FAST / hz, math.sqrt((end_speed / hz) ** 2 + 2 * dec * dist))
+        if along < -acc:  # moving away: brake that first
+            along = min(wanted, along + 2 * dec)
+        elif wanted > along:
+            along = min(wanted, max(along + acc, START_SPEED / hz))
+        else:
+            along = max(wanted, along - 2 * dec)
+        if end_speed == 0.0 and along >= dist:  # land on the goal
+            return delta + side_v
+        return along * unit + side_v
+
+    def _travel(self, side: str, goal: np.ndarray,
+                quat: np.ndarray) -> tuple[np.ndarray, float]:
+        """The next waypoint on the way to ``goal`` and the speed to pass it
+        at: up to cruise height, across, then straight down once the hand is
+        turned to ``quat`` (a goal close by is approached directly)."""
+        p = self.mocap_pos(side)
+        xy = float(np.linalg.norm(goal[:2] - p[:2]))
+        ready = self._turned(side, quat)
+        if (xy <= XY_READY or (p[2] < CRUISE_Z - 0.001 and xy <= XY_CORRECT)) and ready:
+            return goal, 0.0
+        if p[2] < CRUISE_Z - 0.005 and xy > XY_CORRECT:
+            return np.array([p[0], p[1], CRUISE_Z]), CORNER_SPEED
+        above = np.array([goal[0], goal[1], max(CRUISE_Z, goal[2])])
+        down = ready and goal[2] < above[2] - 0.005
+        return above, CORNER_SPEED if down else 0.0
+
+    def _mocap_quat(self, side: str) -> np.ndarray:
+        return self.data.mocap_quat[self.model.body(f"{side}_mocap").mocapid[0]].copy()
+
+    def _turned(self, side: str, quat: np.ndarray) -> bool:
+        return quat_angle(self._mocap_quat(side), quat) < ANGLE_READY
+
+    def _turn_towards(self, side: str, target: np.ndarray) -> np.ndarray:
+        q = self._mocap_quat(side)
+        err = quat_mul(target, np.array([q[0], -q[1], -q[2], -q[3]]))
+        if err[0] < 0:
+            err = -err
+        vel = np.empty(3)
+        mujoco.mju_quat2Vel(vel, err, 1.0)
+        vel /= MAX_ANG_SPEED / self.control_hz
+        return vel / max(1.0, float(np.abs(vel).max()))  # scaled, not clipped: one axis
+
+    # --------------------------------------------------------- expert motions
+    def _park(self, side: str) -> ArmPlan:
+        grip = 1.0 if self.holding(side) is not None else PICK_GRIP
+        return ArmPlan(np.array([*PARK[side], CRUISE_Z]), grip=grip)
+
+    def _pick(self, side: str, body: str) -> ArmPlan:
+        """Open, come down around the part, close."""
+        goal = self.body_pos(body) + np.array([0.0, 0.0, GRASP_ABOVE_CENTRE + GRASP_DEPTH])
+        near = float(np.linalg.norm(goal - self.mocap_pos(side))) < 0.003
+        return ArmPlan(goal, grip=1.0 if near and self._turned(side, NOMINAL_QUAT) else PICK_GRIP)
+
+    def _place(self, side: str, site: str, target: np.ndarray) -> ArmPlan:
+        """Carry the held part so its ``site`` goes 1 mm above ``target``; let go there."""
+        delta = target + np.array([0.0, 0.0, 0.001]) - self.site_pos(site)
+        if float(np.linalg.norm(delta)) < 0.002:
+            return ArmPlan(self.mocap_pos(side), grip=PICK_GRIP)
+        return ArmPlan(self.mocap_pos(side) + delta, grip=1.0)
+
+    def _let_go(self, side: str) -> ArmPlan:
+        return ArmPlan(self.mocap_pos(side), grip=PICK_GRIP, route=False)
+
+    def _left_plan(self, n: int) -> ArmPlan:
+        held = self.holding("left")
+        event = EVENTS[n]
+        if event == "remote":
+            return self._let_go("left") if held is not None else self._push_joystick()
+        if held is not None and held not in PARTS:
+            return self._let_go("left")
+        side = self.side_up()
+        if event.startswith(("gear", "wheel")):
+            kind = "gear" if side is None or self.free_socket(side, "gear") else "wheel"
+            if held is not None:
+                socket = self.free_socket(side, part_type(held)) if side else None
+                if socket is None or not self._chassis_free_for_left():
+                    return ArmPlan(np.array([*self.task_state.layout["spot"], CRUISE_Z]),
+                                   grip=1.0)
+                return self._place("left", f"{held}_site", self.site_pos(f"socket_{socket}"))
+            loose = self.loose_parts(kind)
+            if loose:
+                return self._pick("left", self._nearest("left", loose))
+        if held is not None:
+            return self._park("left")
+        return self._park("left")
+
+    def _nearest(self, side: str, bodies: list[str]) -> str:
+        p = self.mocap_pos(side)
+        return min(bodies, key=lambda b: float(np.sum((self.body_pos(b)[:2] - p[:2]) ** 2)))
+
+    def _chassis_free_for_left(self) -> bool:
+        """The chassis lies still and the right hand is well away from it."""
+        right = self.mocap_pos("right")
+        clear = right[0] > self.body_pos("chassis")[0] + CHASSIS_HALF[0] + 0.12 or (
+            right[2] > CRUISE_Z - 0.01)
+        return self.chassis_at_rest() and clear and self.holding("right") is None
+
+    def _push_joystick(self) -> ArmPlan:
+        """Fingers closed, line up behind the knob at its height, push it +y and hold."""
+        knob = self._knob_rest()
+        approach = knob + np.array([0.0, -PUSH_BACK, -0.008 + PALM_HALF[2] + 0.05])
+        push = approach + np.array([0.0, PUSH_TRAVEL, 0.0])
+        p = self.mocap_pos("left")
+        on_line = (abs(p[0] - approach[0]) < 0.004 and abs(p[2] - approach[2]) < 0.004
+                   and p[1] > approach[1] - 0.004)
+        if on_line:
+            far_enough = self.joystick_angle_deg() >= PUSH_ANGLE_DEG
+            return ArmPlan(p if far_enough else push, grip=1.0, route=False)
+        return ArmPlan(approach, grip=1.0)
+
+    def _knob_rest(self) -> np.ndarray:
+        """The knob's centre with the stick upright."""
+        return self.body_pos("remote") + np.array([0.0, 0.0, REMOTE_HALF[2] + STICK_LENGTH])
+
+    def _right_plan(self, n: int) -> ArmPlan:
+        held = self.holding("right")
+        event = EVENTS[n]
+        if event in ("flip_1", "flip_2"):
+            return self._flip("a" if event == "flip_1" else "b")
+        if held == "chassis_handle":
+            return self._let_go("right")
+        if event == "head":
+            if held == "head":
+                gear = self.part_on(f"{self.upper_side()}_gear")
+                if gear is None or self.side_up() is None:
+                    return ArmPlan(np.array([*self.task_state.layout["head"], CRUISE_Z]),
+                                   grip=1.0)
+                return self._place("right", "head_site", self.site_pos(f"{gear}_top"))
+            if held is not None:
+                return self._let_go("right")
+            if not self.head_installed() and self._not_turned_from_flip():
+                return self._pick("right", "head")
+        if held is not None:
+            return self._let_go("right")
+        return self._retreat_right()
+
+    def _not_turned_from_flip(self) -> bool:
+        return self._turned("right", NOMINAL_QUAT) or self.mocap_pos("right")[2] > CRUISE_Z - 0.01
+
+    def _turned_from_flip(self) -> bool:
+        """The right hand is still rolled from a flip (nearer ``FLIPPED_QUAT``
+        than ``HANDLE_QUAT``, and not upright)."""
+        q = self._mocap_quat("right")
+        return (quat_angle(q, FLIPPED_QUAT) < quat_angle(q, HANDLE_QUAT)
+                and not self._turned("right", NOMINAL_QUAT))
+
+    def _handle_grasp_palm(self) -> np.ndarray:
+        """The palm's goal with the grasp site on the handle (fingers pointing -x)."""
+        handle = self.body_pos("chassis_handle")
+        return handle + np.array([0.01 + GRASP_DEPTH, 0.0, 0.0])
+
+    def _flip(self, target: str) -> ArmPlan:
+        """Take the handle from the side, lift, roll half a turn, set down, let go."""
+        held = self.holding("right")
+        if held is not None and held != "chassis_handle":
+            return self._let_go("right")
+        if held is None:
+            if self.side_up() == target:
+                return self._retreat_right()
+            if self._turned_from_flip():
+                return self._retreat_right()
+            grasp = self._handle_grasp_palm()
+            pre = grasp + np.array([HANDLE_PRE, 0.0, 0.0])
+            p = self.mocap_pos("right")
+            on_line = (abs(p[1] - grasp[1]) < 0.004 and abs(p[2] - grasp[2]) < 0.004
+                       and p[0] < pre[0] + 0.004 and self._turned("right", HANDLE_QUAT))
+            if on_line:
+                at = float(np.linalg.norm(p - grasp)) < 0.003
+                return ArmPlan(grasp, grip=1.0 if at else -1.0, quat=HANDLE_QUAT, route=False)
+            return ArmPlan(pre, grip=-1.0, quat=HANDLE_QUAT)
+        p = self.mocap_pos("right")
+        turned = quat_angle(self._mocap_quat("right"), FLIPPED_QUAT)
+        lift_z = REST_Z + LIFT
+        if turned > ANGLE_READY:
+            chassis_z = float(self.body_pos("chassis")[2])
+            if self._turned("right", HANDLE_QUAT) and chassis_z < lift_z - 0.002:
+                goal = p + np.array([0.0, 0.0, lift_z - chassis_z])
+                return ArmPlan(goal, grip=1.0, quat=HANDLE_QUAT, route=False)
+            if turned > math.radians(30):
+                return ArmPlan(p, grip=1.0, turn=np.array([FLIP_RATE, 0.0, 0.0]), route=False)
+            return ArmPlan(p, grip=1.0, quat=FLIPPED_QUAT, route=False)
+        layout = self.task_state.layout["chassis"]
+        target_pos = np.array([layout[0], layout[1], REST_Z])
+        delta = target_pos - self.body_pos("chassis")
+        if float(np.linalg.norm(delta)) < 0.002:
+            return ArmPlan(p, grip=-1.0, quat=FLIPPED_QUAT, route=False)
+        return ArmPlan(p + delta, grip=1.0, quat=FLIPPED_QUAT, route=False)
+
+    def _retreat_right(self) -> ArmPlan:
+        """Off the handle (+x), up, turned back upright, then parked."""
+        p = self.mocap_pos("right")
+        q = self._mocap_quat("right")
+        if self._turned("right", NOMINAL_QUAT):
+            return self._park("right")
+        handle = self.body_pos("chassis_handle")
+        grip = -1.0
+        if p[0] < handle[0] + HANDLE_HALF[0] + GRASP_DEPTH + 0.03 and abs(
+                p[2] - handle[2]) < 0.06 and abs(p[1] - handle[1]) < 0.06:
+            goal = np.array([handle[0] + HANDLE_HALF[0] + GRASP_DEPTH + 0.035, p[1], p[2]])
+            return ArmPlan(goal, grip=grip, quat=q, route=False)
+        if p[2] < CRUISE_Z - 0.003:
+            return ArmPlan(np.array([p[0], p[1], CRUISE_Z]), grip=grip, quat=q, route=False)
+        if quat_angle(q, HANDLE_QUAT) > math.radians(30) and quat_angle(
+                q, NOMINAL_QUAT) > math.radians(100):
+            return ArmPlan(p, grip=grip, turn=np.array([-FLIP_RATE, 0.0, 0.0]), route=False)
+        return ArmPlan(p, grip=grip, route=False)
+
+
+STORAGE_Z = 0.03
+"""Height of the waiting parts' centres above the housing's floor level (the table)."""
+
+
+def _storage_relpos(k: int) -> tuple[float, float, float]:
+    """Where part ``k`` of ``PART_ORDER`` waits, in the feeder's frame."""
+    x, y = STORAGE_SLOTS[k]
+    return (x, y, STORAGE_Z)
+
+
+def _storage_pos(k: int) -> tuple[float, float, float]:
+    x, y, z = _storage_relpos(k)
+    return (FEEDER_XY[0] + x, FEEDER_XY[1] + y, TABLE_Z + z)
+
+
+# -------------------------------------------------------------- MJCF parts
+def _add_chassis(root: mjcf.RootElement) -> None:
+    """The chassis: a core, a rim round each face, the sockets (sites, z out
+    of the face) with their shafts and axles, and the handle (a child body)."""
+    hx, hy, hz = CHASSIS_HALF
+    body = root.worldbody.add("body", name="chassis", pos=(*CHASSIS_XY, REST_Z))
+    free = body.add("freejoint", name="chassis_free")
+    # The motor: force = ctrl * DRIVE_GAIN * (-DRIVE_SPEED - v_x), ctrl 0 (off) or 1.
+    root.actuator.add("general", name="drive", joint=free, gear=(1, 0, 0, 0, 0, 0),
+                      gaintype="affine", gainprm=(-DRIVE_GAIN * DRIVE_SPEED, 0, -DRIVE_GAIN),
+                      biastype="none", ctrlrange=(0, 1), ctrllimited=True,
+                      forcerange=(-DRIVE_FORCE, DRIVE_FORCE), forcelimited=True)
+    body.add("geom", name="chassis_core", type="box", size=(hx, hy, FACE_Z),
+             rgba=(0.95, 0.75, 0.15, 1), mass=0.3)
+    rim_h = (hz - FACE_Z) / 2
+    for sign in (1.0, -1.0):
+        z = sign * (FACE_Z + rim_h)
+        for sy in (1.0, -1.0):
+            body.add("geom", type="box", size=(hx, RIM_WALL / 2, rim_h),
+                     pos=(0, sy * (hy - RIM_WALL / 2), z), rgba=(0.85, 0.6, 0.1, 1),
+                     mass=0.01, priority=1, friction=(0.2, 0.01, 0.001))
+        for sx in (1.0, -1.0):
+            body.add("geom", type="box", size=(RIM_WALL / 2, hy - RIM_WALL, rim_h),
+                     pos=(sx * (hx - RIM_WALL / 2), 0, z), rgba=(0.85, 0.6, 0.1, 1),
+                     mass=0.01, priority=1, friction=(0.2, 0.01, 0.001))
+    for side, sign in (("a", 1.0), ("b", -1.0)):
+        quat = (1, 0, 0, 0) if sign > 0 else (0, 1, 0, 0)
+        for slot, x in SOCKET_X.items():
+            body.add("site", name=f"socket_{side}_{slot}", pos=(x, 0, sign * FACE_Z), quat=quat,
+                     size=(0.003,))
+            body.add("geom", type="cylinder", size=(0.004, 0.008),
+                     pos=(x, 0, sign * (FACE_Z + 0.008)), rgba=(0.7, 0.7, 0.75, 1),
+                     contype=0, conaffinity=0, mass=0.001)
+    handle = body.add("body", name="chassis_handle", pos=(hx + HANDLE_HALF[0], 0, 0))
+    handle.add("geom", name="chassis_handle", type="box", size=HANDLE_HALF,
+               rgba=(0.6, 0.45, 0.1, 1), mass=0.02)
+
+
+def _add_feeder(root: mjcf.RootElement) -> None:
+    """A closed housing (walls, roof, floor) and the presentation plate in front."""
+    hx, hy, hz = FEEDER_HALF
+    body = root.worldbody.add("body", name="feeder", pos=(*FEEDER_XY, TABLE_Z))
+    wall, rgba = 0.005, (0.35, 0.4, 0.45, 1)
+    for name, size, pos in (
+        ("floor", (hx, hy, wall), (0, 0, wall)), ("roof", (hx, hy, wall), (0, 0, 2 * hz - wall)),
+        ("front", (hx, wall, hz), (0, -hy + wall, hz)), ("back", (hx, wall, hz), (0, hy - wall, hz)),
+        ("left", (wall, hy, hz), (-hx + wall, 0, hz)), ("right", (wall, hy, hz), (hx - wall, 0, hz)),
+    ):
+        body.add("geom", name=f"feeder_{name}", type="box", size=size, pos=pos, rgba=rgba)
+    spot = root.worldbody.add("body", name="feeder_spot", pos=(*SPOT_XY, TABLE_Z))
+    spot.add("geom", name="feeder_spot", type="box", size=SPOT_HALF, pos=(0, 0, SPOT_HALF[2]),
+             rgba=(0.3, 0.3, 0.35, 1))
+
+
+def _add_part(root: mjcf.RootElement, name: str, k: int) -> None:
+    """A gear (yellow, with teeth) or a wheel (black, grey hub), upright; its
+    insertion site at the bottom face, a gear's head seat on its top."""
+    body = root.worldbody.add("body", name=name, pos=_storage_pos(PART_ORDER.index(name)))
+    body.add("freejoint", name=f"{name}_free")
+    h = PART_HALF_HEIGHT
+    if part_type(name) == "gear":
+        body.add("geom", name=name, type="cylinder", size=(GEAR_RADIUS - 0.003, h),
+                 rgba=(0.2, 0.6, 0.3, 1), mass=0.03)
+        for t in range(GEAR_TEETH):
+            a = 2 * math.pi * t / GEAR_TEETH
+            body.add("geom", type="box", size=(0.0025, 0.002, h * 0.9),
+                     pos=((GEAR_RADIUS - 0.002) * math.cos(a), (GEAR_RADIUS - 0.002) * math.sin(a),
+                          0),
+                     euler=(0, 0, math.degrees(a)), rgba=(0.2, 0.6, 0.3, 1),
+                     contype=0, conaffinity=0, mass=0.0001)
+        body.add("site", name=f"{name}_top", pos=(0, 0, h), size=(0.003,))
+    else:
+        body.add("geom", name=name, type="cylinder", size=(WHEEL_RADIUS, h),
+                 rgba=(0.1, 0.1, 0.1, 1), mass=0.03)
+        body.add("geom", type="cylinder", size=(0.008, h + 0.0005), rgba=(0.6, 0.6, 0.6, 1),
+                 contype=0, conaffinity=0, mass=0.0001)
+    body.add("site", name=f"{name}_site", pos=(0, 0, -h), size=(0.003,))
+
+
+def _add_head(root: mjcf.RootElement) -> None:
+    body = root.worldbody.add("body", name="head", pos=(*HEAD_XY, TABLE_Z + HEAD_HALF))
+    body.add("freejoint", name="head_free")
+    body.add("geom", name="head", type="box", size=(HEAD_HALF,) * 3, rgba=(0.85, 0.1, 0.1, 1),
+             mass=0.04)
+    for sx in (-1.0, 1.0):
+        body.add("geom", type="sphere", size=(0.004,),
+                 pos=(sx * 0.008, -HEAD_HALF, 0.006), rgba=(1, 1, 1, 1),
+                 contype=0, conaffinity=0, mass=0.0001)
+    body.add("site", name="head_site", pos=(0, 0, -HEAD_HALF), size=(0.003,))
+
+
+def _add_remote(root: mjcf.RootElement) -> None:
+    """The remote (a box) and its joystick: a stick on a spring hinge about x."""
+    body = root.worldbody.add("body", name="remote", pos=(*REMOTE_XY, TABLE_Z + REMOTE_HALF[2]))
+    body.add("freejoint", name="remote_free")
+    body.add("geom", name="remote", type="box", size=REMOTE_HALF, rgba=(0.2, 0.2, 0.25, 1),
+             mass=0.3)
+    stick = body.add("body", name="joystick", pos=(0, 0, REMOTE_HALF[2]))
+    stick.add("joint", name="joystick_hinge", type="hinge", axis=(1, 0, 0),
+              range=(-JOYSTICK_RANGE_DEG, JOYSTICK_RANGE_DEG), limited=True, stiffness=0.02,
+              damping=0.002, armature=0.0001)
+    stick.add("geom", name="joystick_stick", type="cylinder",
+              size=(0.004, (STICK_LENGTH - KNOB_RADIUS) / 2),
+              pos=(0, 0, (STICK_LENGTH - KNOB_RADIUS) / 2), rgba=(0.1, 0.1, 0.1, 1), mass=0.002)
+    stick.add("geom", name="joystick_knob", type="sphere", size=(KNOB_RADIUS,),
+              pos=(0, 0, STICK_LENGTH), rgba=(0.85, 0.1, 0.1, 1), mass=0.002)
+
+
+# ------------------------------------------------------------ perturbations
+def remove_wheel(env: GearBotEnv) -> bool:
+    """Take the last wheel mounted on the upper face off and return it into the feeder."""
+    side = env.side_up()
+    if side is None:
+        return False
+    for slot in ("wheel_2", "wheel_1"):
+        socket = f"{side}_{slot}"
+        part = env.part_on(socket)
+        if part is None:
+            continue
+        count = env.wheels_on(side)
+        env.welds.deactivate(f"{part}_on_{socket}")
+        del env.task_state.installed[socket]
+        set_free_pose(env.model, env.data, part, _storage_pos(PART_ORDER.index(part)))
+        env.welds.activate_at(f"{part}_stored", _storage_relpos(PART_ORDER.index(part)),
+                              (1, 0, 0, 0))
+        env.task_state.queue.insert(0, part)
+        mujoco.mj_forward(env.model, env.data)
+        env.undo_from(f"wheel_{side}{count}")
+        return True
+    return False
+
+
+GearBotEnv.hooks = {
+    "remove_wheel": Hook(
+        "remove_wheel", remove_wheel,
+        PerturbationSchedule("remove_wheel", after_stage="wheel_a2", delay_s=1.0),
+        "takes the last wheel mounted on the upper face off and returns it into the feeder",
+    ),
+}
