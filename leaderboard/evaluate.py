@@ -25,6 +25,7 @@ settings, on the test split, is *official*.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import shutil
@@ -251,10 +252,10 @@ def task_summary(results: Sequence[EpisodeResult]) -> dict[str, Any]:
 def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
               ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The memory probe's summary and its rows; a failure is the summary's ``error``."""
-    from ltbench.probe import ProbeSet, RunInfo, probe_policy
+    from ltbench.probe import RunInfo, probe_policy
 
-    probe_set = ProbeSet.collect(task, range(plan.seed, plan.seed + plan.probe_episodes),
-                                 control_hz=staged.control_hz, images="rgb" in staged.obs_mode)
+    probe_set = _probe_set(task, plan.seed, plan.probe_episodes, staged.control_hz,
+                           "rgb" in staged.obs_mode)
     started: list[SandboxedPolicy] = []
     start = _starter(staged, task, plan.seed, plan.limits, started)
     try:
@@ -270,6 +271,16 @@ def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
     return ({k: doc[k] for k in keep} | {"configs": sorted({e.config for e in probe_set.episodes
                                                             if e.config is not None})},
             result.rows())
+
+
+@functools.lru_cache(maxsize=8)
+def _probe_set(task: str, seed: int, episodes: int, control_hz: float, images: bool) -> Any:
+    """The probe's held-out expert episodes, recorded once for every submission
+    evaluated in this process at the same settings (a ``ProbeSet`` is immutable)."""
+    from ltbench.probe import ProbeSet
+
+    return ProbeSet.collect(task, range(seed, seed + episodes), control_hz=control_hz,
+                            images=images)
 
 
 def measure_latency(staged: Submission, task: str, plan: EvalPlan) -> dict[str, Any]:

@@ -1,0 +1,462 @@
+"""The leaderboard: validation, the sandboxed evaluation, entries and the built board.
+
+One module-scoped board is built the way a user would: ``ltbench submit``
+of the example, then one ``ltbench submit`` call with a valid submission
+whose name holds markup, a battery of misbehaving policies and a refused
+folder, then ``ltbench leaderboard build``. The evaluation is shrunk to fit
+CI (Relay only, 2 episodes, 2 probe episodes, latency at positions 4 and 16,
+a 2 s step limit; the battery 1 probe episode and position 2); the official
+plan differs only in those numbers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import re
+import shutil
+import socket
+import subprocess
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from leaderboard.evaluate import EVAL_SEED_START, EvalPlan, evaluate, split_configs
+from leaderboard.sandbox import SandboxLimits, derived_seed
+from leaderboard.submission import SizeLimits, SubmissionError, validate
+from ltbench.cli import main
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "leaderboard" / "examples" / "single_step_tiny"
+SMALL_PLAN = ["--tasks", "Relay-v0", "--episodes", "2", "--probe-episodes", "2",
+              "--latency-positions", "4,16", "--step-timeout", "2", "--episode-timeout", "60",
+              "--load-timeout", "60", "--memory-mib", "2048"]
+BATTERY_PLAN = [*SMALL_PLAN[:4], "--probe-episodes", "1", "--latency-positions", "2",
+                *SMALL_PLAN[8:]]
+MARKUP_NAME = "<script>alert(\"x\")</script> & 'quoted' \"name\""
+FIRST_SEED = derived_seed(EVAL_SEED_START)
+"""The seed the sandbox gives a policy for the first evaluation episode."""
+
+MANIFEST = """\
+name = {name}
+authors = ["Test Author"]
+contact = "test@example.org"
+license = "MIT"
+entry_point = "policy:make"
+weights = []
+context_length = {context_length}
+compute = "none"
+control_hz = 5
+"""
+
+POLICY = """\
+import numpy as np
+
+from ltbench.policy import Policy
+from ltbench.types import PolicyMetadata
+
+FIRST_SEED = {first_seed}
+
+
+class Scripted(Policy):
+    metadata = PolicyMetadata(name="scripted")
+
+    def __init__(self, num_envs):
+        super().__init__(num_envs)
+        self.first, self.steps = False, 0
+
+    def _reset(self, mask, seeds):
+        self.first = seeds is not None and FIRST_SEED in seeds
+        self.steps = 0
+
+    def act(self, obs):
+        self.steps += 1
+        action = np.zeros((self.num_envs, 16), np.float32)
+{behaviour}
+        return action
+
+
+def make(*, num_envs, **_):
+    return Scripted(num_envs)
+"""
+
+BEHAVIOURS = {
+    # name: (code inside act, indented 8 spaces)
+    "raises": "        if self.first and self.steps == 3:\n"
+              "            raise RuntimeError('planned failure in the first episode')",
+    "hangs": "        if self.first:\n"
+             "            import time\n"
+             "            time.sleep(3600)",
+    "crashes": "        if self.first:\n"
+               "            import os\n"
+               "            os._exit(3)",
+    "nan": "        if self.steps == 3:\n"
+           "            action[0, 5] = np.nan",
+    "wrong_shape": "        action = action[:, :15]",
+    # np.empty reserves address space without touching it: past the limit it
+    # fails; were the limit missing it would succeed without using memory
+    "memory": "        self.hog = np.empty(3 * 2**30, dtype=np.uint8)",
+    "network": "        import socket\n"
+               "        socket.create_connection(('127.0.0.1', {port}), timeout=2)",
+    "writer": "        open({target!r}, 'w').write('overwritten')",
+}
+
+
+def write_submission(root: Path, folder: str, *, name: str, behaviour: str = "",
+                     context_length: int = 1) -> Path:
+    path = root / folder
+    path.mkdir(parents=True)
+    (path / "submission.toml").write_text(
+        MANIFEST.format(name=json.dumps(name), context_length=context_length))
+    (path / "policy.py").write_text(POLICY.format(first_seed=FIRST_SEED, behaviour=behaviour))
+    return path
+
+
+def tree_digest(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def run_cli(*argv: str) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(list(argv))
+    return code, out.getvalue(), err.getvalue()
+
+
+class Listener:
+    """A TCP listener on the host's loopback that counts the connections it accepts."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.accepted = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            self.accepted += 1
+            conn.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+
+
+@pytest.fixture(scope="module")
+def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    root = tmp_path_factory.mktemp("leaderboard")
+    entries, site = root / "entries", root / "site"
+    code, _, err = run_cli("submit", str(EXAMPLE), "--board", str(entries), *SMALL_PLAN)
+    assert code == 0, err
+    [example_dir] = [p for p in entries.iterdir() if not p.name.startswith(".")]
+    before = tree_digest(example_dir)
+
+    listener = Listener()
+    with socket.create_connection(("127.0.0.1", listener.port), timeout=2):
+        pass  # the control: outside the sandbox the listener is reachable
+    folders = {"markup": write_submission(root, "markup", name=MARKUP_NAME, context_length=8)}
+    fill = {"port": listener.port, "target": str(example_dir / "entry.json")}
+    for name, code_text in BEHAVIOURS.items():
+        folders[name] = write_submission(root, name, name=f"bad: {name}",
+                                         behaviour=code_text.format(**fill))
+    pickled = write_submission(root, "pickled", name="bad: pickled weights")
+    (pickled / "weights.pt").write_bytes(b"\x80\x04K\x01.")
+    folders["pickled"] = pickled
+    try:
+        code, _, err = run_cli("submit", *map(str, folders.values()), "--board", str(entries),
+                               *BATTERY_PLAN)
+    finally:
+        listener.close()
+    build_code, _, _ = run_cli("leaderboard", "build", "--board", str(entries),
+                               "--out", str(site))
+    assert build_code == 0
+    docs = {}
+    for entry in entries.iterdir():
+        if not entry.name.startswith("."):
+            doc = json.loads((entry / "entry.json").read_text())
+            docs[doc["name"]] = doc | {"_dir": entry}
+    return {"root": root, "entries": entries, "site": site, "submit_code": code,
+            "submit_err": err, "docs": docs, "example_before": before,
+            "example_dir": example_dir, "accepted": listener.accepted}
+
+
+def example_doc(board: dict[str, Any]) -> dict[str, Any]:
+    return board["docs"]["single-step baseline (tiny, Relay)"]
+
+
+# ------------------------------------------------------------ end to end
+def test_example_goes_through_submit_and_build(board: dict[str, Any]) -> None:
+    doc = example_doc(board)
+    relay = doc["tasks"]["ltbench/Relay-v0"]
+    assert relay["episodes"] == 2 and relay["failures"] == {}
+    score = relay["score"]
+    assert 0.0 <= score["low"] <= score["mean"] <= score["high"] <= 1.0
+    assert score["mean"] > 0  # the trained baseline taps pads, unlike a zero policy
+    assert 0 <= relay["successes"] <= 2
+    probe = doc["probe"]["ltbench/Relay-v0"]
+    assert probe["decisions"] > 0 and probe["chance"] == 0.5
+    assert probe["accuracy_low"] <= probe["accuracy"] <= probe["accuracy_high"]
+    assert set(doc["latency_ms"]) == {"task", "4", "16"}
+    assert all(doc["latency_ms"][p] > 0 for p in ("4", "16"))
+    from safetensors import safe_open
+
+    with safe_open(str(EXAMPLE / "weights" / "relay.safetensors"), "np") as f:
+        n = sum(int(np.prod(f.get_slice(k).get_shape())) for k in f.keys())
+    assert doc["parameter_count"] == n > 100_000
+    revision = f"{doc['code_revision']}^{{commit}}"
+    known = subprocess.run(["git", "rev-parse", "--verify", revision], capture_output=True,
+                           cwd=EXAMPLE)
+    assert known.returncode == 0, "the entry's code revision is not a commit of this repository"
+    assert doc["evaluation"]["official"] is False  # a shrunk plan never ranks as official
+    rows = (doc["_dir"] / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].endswith(",outcome,message")
+    md = (board["site"] / "leaderboard.md").read_text()
+    assert "| single-step baseline (tiny, Relay) | ltbench maintainers |" in md
+    csv_link = f"entries/{doc['id']}/episodes.csv"
+    assert f"({csv_link})" in md and (board["site"] / csv_link).read_text().splitlines() == rows
+
+
+def test_a_refused_folder_does_not_stop_the_others(board: dict[str, Any]) -> None:
+    assert board["submit_code"] == 2
+    assert "weights.pt" in board["submit_err"] and "pickle" in board["submit_err"]
+    assert "bad: pickled weights" not in board["docs"]
+    assert {f"bad: {b}" for b in BEHAVIOURS} <= set(board["docs"])
+
+
+@pytest.mark.parametrize(("behaviour", "kind", "message"), [
+    ("raises", "raised", "RuntimeError: planned failure in the first episode (policy.py:"),
+    ("hangs", "timeout", "per-step limit of 2 s (timed out)"),
+    ("crashes", "crashed", "exited (code 3)"),
+    ("nan", "bad_action", "NaN or inf at indices [[0, 5]]"),
+    ("wrong_shape", "bad_action", "must have shape (1, 16), got (1, 15)"),
+    ("memory", "memory", "exceeded the memory limit (2048 MiB): MemoryError"),
+    ("network", "raised", "Network is unreachable"),
+    ("writer", "raised", "Read-only file system"),
+])
+def test_misbehaving_policies_are_recorded(board: dict[str, Any], behaviour: str, kind: str,
+                                           message: str) -> None:
+    relay = board["docs"][f"bad: {behaviour}"]["tasks"]["ltbench/Relay-v0"]
+    assert relay["episodes"] == 2
+    first = relay["messages"][0]
+    assert first.startswith(f"seed {EVAL_SEED_START}: {kind}: ")
+    assert message in first
+    if behaviour in ("raises", "hangs", "crashes"):  # only the first episode misbehaves:
+        assert relay["failures"] == {kind: 1}  # the next one runs in a fresh sandbox
+    else:
+        assert relay["failures"] == {kind: 2}
+
+
+def test_the_network_attempt_failed_inside_the_sandbox(board: dict[str, Any]) -> None:
+    # the host's listener was up (the fixture's own control connection got in)
+    # and the sandboxed policy's connections to it never arrived
+    assert board["accepted"] == 1
+    assert "Network is unreachable" in board["docs"]["bad: network"]["tasks"][
+        "ltbench/Relay-v0"]["messages"][0]
+
+
+def test_no_submission_corrupts_another_entry(board: dict[str, Any]) -> None:
+    assert tree_digest(board["example_dir"]) == board["example_before"]
+    html = (board["site"] / "index.html").read_text()
+    assert html.count('<tr class="entry">') == 2 * len(board["docs"])
+    assert "unreadable entry" not in html
+
+
+def test_markup_in_a_name_is_accepted_and_escaped(board: dict[str, Any]) -> None:
+    doc = board["docs"][MARKUP_NAME]
+    assert doc["failures"] == 0
+    html = (board["site"] / "index.html").read_text()
+    assert "<script" not in html
+    escaped = ("&lt;script&gt;alert(&quot;x&quot;)&lt;/script&gt; &amp; &#x27;quoted&#x27; "
+               "&quot;name&quot;")
+    assert f"<td>{escaped}</td>" in html
+    md = (board["site"] / "leaderboard.md").read_text()
+    assert "<script" not in md and "&lt;script&gt;" in md
+
+
+# -------------------------------------------------------------- validation
+@pytest.fixture
+def good(tmp_path: Path) -> Path:
+    return write_submission(tmp_path, "good", name="good")
+
+
+def _edit(path: Path, old: str, new: str) -> None:
+    manifest = path / "submission.toml"
+    text = manifest.read_text()
+    assert old in text
+    manifest.write_text(text.replace(old, new))
+
+
+def test_a_valid_folder_is_accepted(good: Path) -> None:
+    sub = validate(good)
+    assert (sub.name, sub.entry_point, sub.context_length, sub.control_hz) == (
+        "good", "policy:make", 1, 5.0)
+    assert sub.files == ("policy.py", "submission.toml")
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    (lambda p: _edit(p, 'license = "MIT"\n', ""), "field 'license' is missing"),
+    (lambda p: _edit(p, "context_length = 1", 'context_length = "long"'),
+     "field 'context_length' must be int, got str 'long'"),
+    (lambda p: _edit(p, "context_length = 1", "context_length = 0"),
+     "field 'context_length' must be >= 1, got 0"),
+    (lambda p: _edit(p, '"policy:make"', '"policy.make"'),
+     "field 'entry_point' must be 'module:factory'"),
+    (lambda p: _edit(p, 'compute = "none"', 'compute = "none"\ncomptue = 1'),
+     "unknown field 'comptue' \\(did you mean 'compute'\\?\\)"),
+    (lambda p: _edit(p, 'name = "good"', 'name = "good'), "not valid TOML"),
+    (lambda p: _edit(p, "control_hz = 5", 'control_hz = 5\nobs_mode = "privileged"'),
+     "field 'obs_mode' must be one of state, rgb, state\\+rgb"),
+    (lambda p: (p / "submission.toml").unlink(), "submission.toml is missing"),
+    (lambda p: _edit(p, '"policy:make"', '"agent:make"'),
+     "entry_point module 'agent' is not a file in the submission folder"),
+])
+def test_a_malformed_manifest_is_refused(good: Path, change: Any, match: str) -> None:
+    change(good)
+    with pytest.raises(SubmissionError, match=match):
+        validate(good)
+
+
+def test_pickled_weights_are_refused(good: Path) -> None:
+    _edit(good, "weights = []", 'weights = ["model.pt"]')
+    (good / "model.pt").write_bytes(b"\x80\x04K\x01.")
+    with pytest.raises(SubmissionError, match=r"weights\[0\] 'model.pt' must be a "
+                                              r"\.safetensors file") as err:
+        validate(good)
+    assert any("'model.pt': .pt files may hold pickles" in p for p in err.value.problems)
+
+
+def test_a_pickle_under_another_name_is_refused(good: Path) -> None:
+    (good / "data.bin").write_bytes(b"\x80\x05\x95\x00")
+    import zipfile
+
+    with zipfile.ZipFile(good / "archive.bin", "w") as z:
+        z.writestr("archive/data.pkl", b"\x80\x02.")
+    _edit(good, "weights = []", 'weights = ["fake.safetensors"]')
+    (good / "fake.safetensors").write_bytes(b"\x80\x04K\x01.")
+    with pytest.raises(SubmissionError) as err:
+        validate(good)
+    text = "; ".join(err.value.problems)
+    assert "'data.bin' is a pickle (by its content)" in text
+    assert "'archive.bin' is a zip holding a pickle" in text
+    assert "weights[0] 'fake.safetensors' is not a valid safetensors file" in text
+
+
+@pytest.mark.parametrize(("weights", "match"), [
+    ('["../outside.safetensors"]', "must be a relative path inside the submission folder"),
+    ('["/etc/passwd.safetensors"]', "must be a relative path inside the submission folder"),
+])
+def test_weights_paths_that_leave_the_folder_are_refused(good: Path, weights: str,
+                                                         match: str) -> None:
+    (good.parent / "outside.safetensors").write_bytes(b"")
+    _edit(good, "weights = []", f"weights = {weights}")
+    with pytest.raises(SubmissionError, match=match):
+        validate(good)
+
+
+def test_a_symlink_that_leaves_the_folder_is_refused(good: Path) -> None:
+    (good / "secrets.txt").symlink_to("/etc/passwd")
+    with pytest.raises(SubmissionError, match=re.escape(
+            "symlink 'secrets.txt' points to '/etc/passwd', outside the submission folder")):
+        validate(good)
+    (good / "secrets.txt").unlink()
+    (good / "inside.py").symlink_to(good / "policy.py")  # inside the folder is fine
+    assert "inside.py" in validate(good).files
+
+
+def test_files_over_the_size_limit_are_refused(good: Path) -> None:
+    with (good / "big.dat").open("wb") as f:  # sparse: large on paper, nothing on disk
+        f.truncate(300 * 2**20)
+    with pytest.raises(SubmissionError, match=r"file 'big.dat' is 300.0 MiB, over the 256 MiB "
+                                              "limit per file"):
+        validate(good)
+    with pytest.raises(SubmissionError, match=r"the files total .* over the 100 MiB limit"):
+        validate(good, SizeLimits(file_mib=1000, total_mib=100))
+
+
+# ------------------------------------------------------------------ split
+def test_official_evaluations_use_only_the_test_split(tmp_path: Path) -> None:
+    from envs.circuit_configs import TEST_IDS, TRAIN_IDS
+    from ltbench.registry import task_specs
+
+    official = EvalPlan()
+    assert official.official and official.split == "test"
+    assert not EvalPlan(split="train").official
+    for task in task_specs():
+        chosen = split_configs(task, official.split, official.episodes)
+        assert not set(chosen) & set(TRAIN_IDS) or chosen == [None] * official.episodes
+    circuit = split_configs("ltbench/Circuit-v0", "test", official.episodes)
+    assert set(circuit) <= set(TEST_IDS) and len(set(circuit)) == official.episodes
+    assert set(split_configs("ltbench/Circuit-v0", "train", 20)) == set(TRAIN_IDS)
+
+    # and the evaluation itself: the configurations the env ran were test ones
+    sub = validate(write_submission(tmp_path, "zero", name="zero"))
+    plan = EvalPlan(tasks=("Circuit-v0",), episodes=2, probe_episodes=1,
+                    latency_positions=(2,), limits=SandboxLimits(step_s=5, load_s=60))
+    entry = evaluate(sub, plan, tmp_path / "entries", log=lambda _: None)
+    rows = (entry / "episodes.csv").read_text().splitlines()[1:]
+    header = (entry / "episodes.csv").read_text().splitlines()[0].split(",")
+    configs = [int(r.split(",")[header.index("config")]) for r in rows]
+    splits = {r.split(",")[header.index("split")] for r in rows}
+    assert len(configs) == 2 and set(configs) <= set(TEST_IDS) and splits == {"test"}
+    doc = json.loads((entry / "entry.json").read_text())
+    assert set(doc["probe"]["ltbench/Circuit-v0"]["configs"]) <= set(TEST_IDS)
+
+
+# ---------------------------------------------------------------- Chromium
+def _chromium() -> str:
+    path = shutil.which("chromium")
+    if path is None:
+        pytest.fail("Debian's chromium is needed to render the leaderboard page: "
+                    "apt-get install -y chromium (.ci/run installs it)")
+    return path
+
+
+def _screenshot(page: Path, out: Path) -> np.ndarray:
+    subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
+                    "--hide-scrollbars", f"--screenshot={out}", "--window-size=1400,1100",
+                    page.as_uri()], check=True, capture_output=True, timeout=120)
+    from PIL import Image
+
+    return np.asarray(Image.open(out).convert("RGB")).astype(int)
+
+
+def _plot_pixels(image: np.ndarray) -> int:
+    """Pixels of matplotlib's first colour (C0, #1f77b4): the plot's markers and bars."""
+    return int((np.abs(image - np.array([31, 119, 180])).sum(-1) < 30).sum())
+
+
+def test_the_page_renders_in_headless_chromium(board: dict[str, Any], tmp_path: Path) -> None:
+    page = board["site"] / "index.html"
+    dom = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
+                          "--dump-dom", page.as_uri()], check=True, capture_output=True,
+                         text=True, timeout=120).stdout
+    scores = re.search(r'<table id="scores">(.*?)</table>', dom, re.S)
+    assert scores is not None
+    rows = re.findall(r'<tr class="entry">(.*?)</tr>', scores.group(1), re.S)
+    assert len(rows) == len(board["docs"])
+    names = [r.split("</td>", 1)[0].removeprefix("<td>") for r in rows]
+    assert "single-step baseline (tiny, Relay)" in names
+    assert "&lt;script&gt;" in "".join(names) and "<script" not in dom
+    assert re.search(r'<img id="plot" src="scaling.png"', dom)
+
+    rendered = _screenshot(page, tmp_path / "page.png")
+    assert _plot_pixels(rendered) > 200  # the plot is drawn
+    broken = tmp_path / "site"
+    shutil.copytree(board["site"], broken)
+    (broken / "scaling.png").unlink()  # the control: the same page without its plot
+    assert _plot_pixels(_screenshot(broken / "index.html", tmp_path / "broken.png")) < 50
