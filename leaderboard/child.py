@@ -8,7 +8,9 @@ limits). ``FOLDER`` is the staged copy of the submission; it goes first on
 
 Standard output is the protocol pipe, so the policy's own prints are sent
 to standard error (which the evaluator keeps the end of, for messages).
-Requests, in order: one ``build``, then ``reset`` and ``act`` (any number),
+The process first says ``ready`` (before any submission code runs: a
+failure before it is the sandbox's, not the policy's). Requests, in order:
+one ``build``, then ``reset`` and ``act`` (any number),
 then ``close``. An exception from the policy is answered with an ``error``
 message naming it, and the process ends: its state is unknown from then on.
 """
@@ -119,6 +121,7 @@ def main(argv: list[str]) -> int:
     os.dup2(2, 1)  # the policy's prints go to stderr, never into the protocol
     null = os.open(os.devnull, os.O_RDONLY)
     os.dup2(null, 0)
+    write_message(outbox, {"op": "ready"})  # the sandbox is up; the submission runs next
     sys.path.insert(0, str(folder))
     return serve(folder, entry_point, inbox, outbox)
 

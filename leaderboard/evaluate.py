@@ -44,6 +44,7 @@ import numpy as np
 
 from leaderboard.sandbox import PolicyFailure, SandboxedPolicy, SandboxLimits
 from leaderboard.submission import Submission, stage
+from ltbench.data import EVAL_SEED_START
 from ltbench.errors import ConfigError
 from ltbench.policy import batch_obs
 from ltbench.results import COLUMNS, append_rows, provenance
@@ -51,8 +52,6 @@ from ltbench.runner import StreamHash, episode_row
 from ltbench.stats import bootstrap_interval, proportion_interval
 from ltbench.types import EpisodeResult
 
-EVAL_SEED_START = 1_000_000
-"""The first evaluation seed (:data:`ltbench.data.EVAL_SEED_START`)."""
 OFFICIAL_LATENCY_POSITIONS = (16, 1024, 8192)
 LATENCY_WINDOW = 5
 """Latency at position ``p`` is the median of the steps ``p - 4 .. p``."""
@@ -179,7 +178,7 @@ def _episode(env: Any, policy: SandboxedPolicy, seed: int, config: int | None,
     ok = outcome == "ok"
     return EpisodeResult(
         task=base.task_id, config=int(getattr(base, "config", 0) or 0), seed=seed,
-        score=float(info["score"]) if ok else 0.0, success=bool(info["success"]) and ok,
+        score=float(info["score"]) if ok else 0.0, success=ok and bool(info["success"]),
         stages=list(info.get("stages", [])), fired=[], recovered=[], steps=steps,
         sha256=h.hexdigest(), split=str(getattr(base, "split", "test")),
         wall_s=time.perf_counter() - start, latency_ms_mean=float(lat.mean()),

@@ -69,7 +69,7 @@ scratch="$1"; shift
 awk '{print $5}' /proc/self/mountinfo | while read -r mp; do
   mount -o remount,bind,ro "$(printf '%b' "$mp")" 2>/dev/null || true
 done
-mount -t tmpfs -o size=64m,mode=1777 ltbench-scratch "$scratch" || exit 97
+mount -t tmpfs -o size=64m,mode=1777 ltbench-scratch "$scratch" || exit 1
 exec setpriv --bounding-set=-all --inh-caps=-all --no-new-privs -- "$@"
 """
 
@@ -77,7 +77,7 @@ exec setpriv --bounding-set=-all --inh-caps=-all --no-new-privs -- "$@"
 class PolicyFailure(LtbenchError):
     """A sandboxed policy failed; ``kind`` says how, the message what happened."""
 
-    KINDS = ("raised", "crashed", "timeout", "memory", "bad_action", "protocol", "sandbox")
+    KINDS = ("raised", "crashed", "timeout", "memory", "bad_action", "protocol")
 
     def __init__(self, kind: str, message: str) -> None:
         assert kind in self.KINDS, kind
@@ -151,6 +151,26 @@ class PolicyProcess:
         self._stderr_size = 0
         self._drain = threading.Thread(target=self._drain_stderr, daemon=True)
         self._drain.start()
+        self._wait_ready()
+
+    def _wait_ready(self) -> None:
+        """Wait for the child's ``ready``: until then nothing of the submission
+        has run, so a failure is the sandbox's (raised as :class:`ConfigError`,
+        which stops the evaluation: it is not the policy's doing)."""
+        assert self.proc.stdout is not None
+        try:
+            hello, _ = read_message(self.proc.stdout.fileno(),
+                                    time.monotonic() + self.limits.load_s)
+        except ProtocolError as err:
+            self.kill()
+            self._drain.join(timeout=5)
+            raise ConfigError(f"the sandbox did not start ({err}; exit code "
+                              f"{self.proc.returncode}): {self.stderr_tail() or 'no output'}"
+                              " (it needs root, unshare, setpriv and mount; is --memory-mib "
+                              "too low for Python to start?)") from None
+        if hello.get("op") != "ready":
+            self.kill()
+            raise ConfigError(f"the sandbox sent {hello.get('op')!r} before 'ready'")
 
     def _set_limits(self) -> None:
         """Runs in the child between fork and exec (``preexec_fn``)."""
@@ -205,8 +225,6 @@ class PolicyProcess:
             return PolicyFailure("protocol", f"the policy process sent a bad message: {err}")
         code = self._wait_exit()
         tail = self.stderr_tail()
-        if code == 97:
-            return PolicyFailure("sandbox", f"the sandbox could not be set up: {tail}")
         if code is not None and code < 0:
             sig = signal.Signals(-code).name
             what = {"SIGXCPU": f"exceeded the CPU limit ({self.limits.cpu_s} s)",

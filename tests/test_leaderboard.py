@@ -388,6 +388,21 @@ def test_files_over_the_size_limit_are_refused(good: Path) -> None:
         validate(good, SizeLimits(file_mib=1000, total_mib=100))
 
 
+def test_a_sandbox_that_cannot_start_is_an_evaluator_error(good: Path) -> None:
+    """Python cannot even load numpy in 20 MiB: that is no failure of the policy's
+    (none of its code ran), so the evaluation stops with the reason."""
+    import ltbench
+    from leaderboard.sandbox import SandboxedPolicy
+    from ltbench.errors import ConfigError
+
+    env = ltbench.make("ltbench/Relay-v0", control_hz=5)
+    with pytest.raises(ConfigError, match=r"the sandbox did not start .*--memory-mib too low"):
+        SandboxedPolicy(good, "policy:make", [], task="ltbench/Relay-v0",
+                        observation_space=env.observation_space, num_envs=1, seed=0,
+                        control_hz=5, obs_mode="state", limits=SandboxLimits(memory_mib=20))
+    env.close()
+
+
 # ------------------------------------------------------------------ split
 def test_official_evaluations_use_only_the_test_split(tmp_path: Path) -> None:
     from envs.circuit_configs import TEST_IDS, TRAIN_IDS
