@@ -1,5 +1,16 @@
-"""The leaderboard: submissions, validation, sandboxed evaluation, rendering.
+"""The leaderboard: submissions, validation, sandboxed evaluation, rendering (DESIGN 8).
 
-Empty until the leaderboard issue lands; it adds its CLI commands through
-the ``ltbench.commands`` entry-point group.
+- :mod:`leaderboard.submission`: the ``submission.toml`` schema and the checks
+  that refuse a folder before anything of it runs;
+- :mod:`leaderboard.sandbox` (with :mod:`leaderboard.protocol` and the
+  sandboxed side, :mod:`leaderboard.child`): the policy in a subprocess with
+  no network, a read-only filesystem, no privileges and resource limits,
+  behind the ordinary :class:`ltbench.policy.Policy` interface;
+- :mod:`leaderboard.evaluate`: ``ltbench submit``, the episodes, probe and
+  latency of every registered task on the test split, written as an entry;
+- :mod:`leaderboard.build`: ``ltbench leaderboard build``, Markdown, a static
+  HTML page and the context-scaling plot.
+
+The CLI commands come in through the ``ltbench.commands`` entry-point group
+(:func:`leaderboard.cli.register`), so the core never imports this package.
 """

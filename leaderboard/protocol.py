@@ -101,6 +101,23 @@ def read_message(fd: int, deadline: float) -> tuple[dict[str, Any], dict[str, np
     return _decode(head, payload)
 
 
+def write_all(fd: int, data: bytes, deadline: float) -> None:
+    """Write ``data`` to a non-blocking file descriptor by ``deadline``: a policy
+    process that stops reading its requests cannot block the evaluator."""
+    view = memoryview(data)
+    while view:
+        wait = deadline - time.monotonic()
+        if wait <= 0 or not select.select([], [fd], [], wait)[1]:
+            raise ProtocolError("timeout", "the policy process stopped reading its requests")
+        try:
+            sent = os.write(fd, view[:1 << 20])
+        except BlockingIOError:
+            continue
+        except OSError as err:  # EPIPE: it closed its end
+            raise ProtocolError("closed", f"the policy process closed its pipe ({err})") from None
+        view = view[sent:]
+
+
 def _read_exact(fd: int, n: int, deadline: float) -> bytes:
     chunks: list[bytes] = []
     remaining = n

@@ -52,7 +52,13 @@ from typing import Any
 
 import numpy as np
 
-from leaderboard.protocol import ProtocolError, encode, read_message, space_to_json
+from leaderboard.protocol import (
+    ProtocolError,
+    encode,
+    read_message,
+    space_to_json,
+    write_all,
+)
 from ltbench.errors import ConfigError, LtbenchError
 from ltbench.policy import Policy
 from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
@@ -149,9 +155,15 @@ class PolicyProcess:
         )
         self._stderr: collections.deque[bytes] = collections.deque()
         self._stderr_size = 0
+        assert self.proc.stdin is not None
+        os.set_blocking(self.proc.stdin.fileno(), False)  # writes go through write_all
         self._drain = threading.Thread(target=self._drain_stderr, daemon=True)
         self._drain.start()
-        self._wait_ready()
+        try:
+            self._wait_ready()
+        except ConfigError:
+            self.close()
+            raise
 
     def _wait_ready(self) -> None:
         """Wait for the child's ``ready``: until then nothing of the submission
@@ -163,7 +175,6 @@ class PolicyProcess:
                                     time.monotonic() + self.limits.load_s)
         except ProtocolError as err:
             self.kill()
-            self._drain.join(timeout=5)
             raise ConfigError(f"the sandbox did not start ({err}; exit code "
                               f"{self.proc.returncode}): {self.stderr_tail() or 'no output'}"
                               " (it needs root, unshare, setpriv and mount; is --memory-mib "
@@ -198,11 +209,11 @@ class PolicyProcess:
                 timeout_s: float) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """Send one request and wait at most ``timeout_s`` for its answer."""
         assert self.proc.stdin is not None and self.proc.stdout is not None
+        deadline = time.monotonic() + timeout_s
         try:
-            self.proc.stdin.write(encode(header, arrays))
-            self.proc.stdin.flush()
-            answer, out = read_message(self.proc.stdout.fileno(), time.monotonic() + timeout_s)
-        except (BrokenPipeError, ProtocolError) as err:
+            write_all(self.proc.stdin.fileno(), encode(header, arrays), deadline)
+            answer, out = read_message(self.proc.stdout.fileno(), deadline)
+        except ProtocolError as err:
             raise self._failure(err, timeout_s) from None
         if answer["op"] == "error":
             self.kill()
@@ -215,8 +226,8 @@ class PolicyProcess:
             raise PolicyFailure(kind, text)
         return answer, out
 
-    def _failure(self, err: Exception, timeout_s: float) -> PolicyFailure:
-        kind = getattr(err, "kind", "closed")
+    def _failure(self, err: ProtocolError, timeout_s: float) -> PolicyFailure:
+        kind = err.kind
         if kind == "timeout":
             self.kill()
             return PolicyFailure("timeout", f"no answer within {timeout_s:g} s (timed out)")
@@ -256,10 +267,10 @@ class PolicyProcess:
         if self.proc.poll() is None:
             try:
                 assert self.proc.stdin is not None
-                self.proc.stdin.write(encode({"op": "close"}))
-                self.proc.stdin.flush()
+                write_all(self.proc.stdin.fileno(), encode({"op": "close"}),
+                          time.monotonic() + 1)
                 self.proc.wait(timeout=5)
-            except (BrokenPipeError, subprocess.TimeoutExpired, OSError):
+            except (ProtocolError, subprocess.TimeoutExpired):
                 pass
         self.kill()
         for stream in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
