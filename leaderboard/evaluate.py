@@ -5,9 +5,10 @@ task added to the registry joins by itself): ``episodes`` closed-loop
 episodes on evaluation seeds ``seed, seed + 1, ...`` (which collection never
 uses), each on a configuration of the ``test`` split (Circuit's held-out
 configurations, spread evenly); the memory probe (:mod:`ltbench.probe`) on
-``probe_episodes`` held-out expert episodes; and, on the first task, the
-per-step latency at the context positions ``latency_positions``. The policy
-runs in the sandbox (:mod:`leaderboard.sandbox`) the whole time.
+``probe_episodes`` held-out expert episodes; and the per-step latency at
+the context positions ``latency_positions``, on the first task the policy
+can be built for. The policy runs in the sandbox
+(:mod:`leaderboard.sandbox`) the whole time.
 
 A failure (exception, crash, hang, bad action, memory) ends its episode with
 score 0, is recorded with its kind and message, and a fresh sandbox starts
@@ -60,6 +61,8 @@ ENTRY_FILE = "entry.json"
 EPISODES_FILE = "episodes.csv"
 PROBE_FILE = "probe.csv"
 SCHEMA_VERSION = 1
+BUILD_FAILED = "could not build the policy"
+"""How the message of an episode whose policy could not be built begins."""
 MESSAGES_KEPT = 5
 """Failure messages kept per task in ``entry.json`` (all are in the CSV)."""
 
@@ -191,7 +194,7 @@ def _failed(task: str, seed: int, config: int | None, split: str,
     return EpisodeResult(task=task, config=config or 0, seed=seed, score=0.0, success=False,
                          stages=[], fired=[], recovered=[], steps=0, sha256="", split=split,
                          extra={"outcome": failure.kind,
-                                "message": f"could not build the policy: {failure}"})
+                                "message": f"{BUILD_FAILED}: {failure}"})
 
 
 def run_task(staged: Submission, task: str, plan: EvalPlan,
@@ -341,9 +344,12 @@ def evaluate(submission: Submission, plan: EvalPlan, board: str | Path,
 
 def _evaluate_staged(staged: Submission, plan: EvalPlan, ident: str, work: Path,
                      say: Callable[[str], None]) -> dict[str, Any]:
+    from ltbench.probe import append_probe_rows
+
     tasks = plan.task_ids()
     per_task: dict[str, Any] = {}
     probes: dict[str, Any] = {}
+    built: list[str] = []  # the tasks the policy could be built for
     for task in tasks:
         say(f"{staged.name}: {task}, {plan.episodes} episodes on the {plan.split} split")
         results = run_task(staged, task, plan, say)
@@ -352,15 +358,23 @@ def _evaluate_staged(staged: Submission, plan: EvalPlan, ident: str, work: Path,
             for r in results]
         append_rows(work / EPISODES_FILE, rows, columns=ENTRY_COLUMNS)
         per_task[task] = task_summary(results)
-        if plan.probe_episodes:
-            say(f"{staged.name}: {task}, memory probe on {plan.probe_episodes} episodes")
-            probes[task], probe_rows = run_probe(staged, task, plan, ident)
-            if probe_rows:
-                from ltbench.probe import append_probe_rows
-
-                append_probe_rows(work / PROBE_FILE, probe_rows)
-    say(f"{staged.name}: latency at context positions {list(plan.latency_positions)}")
-    latency = measure_latency(staged, tasks[0], plan)
+        unbuildable = [r for r in results if r.extra["message"].startswith(BUILD_FAILED)]
+        if len(unbuildable) < len(results):
+            built.append(task)
+        if not plan.probe_episodes:
+            continue
+        if unbuildable and task not in built:  # no need to record expert episodes for it
+            first = unbuildable[0].extra
+            probes[task] = {"error": first["outcome"], "message": first["message"]}
+            continue
+        say(f"{staged.name}: {task}, memory probe on {plan.probe_episodes} episodes")
+        probes[task], probe_rows = run_probe(staged, task, plan, ident)
+        if probe_rows:
+            append_probe_rows(work / PROBE_FILE, probe_rows)
+    latency_task = (built or tasks)[0]
+    say(f"{staged.name}: latency on {latency_task} at context positions "
+        f"{list(plan.latency_positions)}")
+    latency = measure_latency(staged, latency_task, plan)
     prov = provenance()
     return {
         "schema": SCHEMA_VERSION, "id": ident, "name": staged.name,
@@ -372,7 +386,7 @@ def _evaluate_staged(staged: Submission, plan: EvalPlan, ident: str, work: Path,
         "code_revision": prov["code_revision"], "ltbench_version": prov["ltbench_version"],
         "mujoco_version": prov["mujoco_version"], "evaluation": plan.describe(),
         "tasks": per_task, "probe": probes,
-        "latency_ms": {"task": tasks[0], **latency},
+        "latency_ms": {"task": latency_task, **latency},
         "failures": sum(sum(t["failures"].values()) for t in per_task.values()),
         "mean_score": float(np.mean([t["score"]["mean"] for t in per_task.values()])),
         "files": {"episodes": EPISODES_FILE,

@@ -161,7 +161,9 @@ class Listener:
 def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     root = tmp_path_factory.mktemp("leaderboard")
     entries, site = root / "entries", root / "site"
-    code, _, err = run_cli("submit", str(EXAMPLE), "--board", str(entries), *SMALL_PLAN)
+    # the example on Circuit too, for which it has no weights: its factory says so
+    code, _, err = run_cli("submit", str(EXAMPLE), "--board", str(entries), *SMALL_PLAN,
+                           "--tasks", "Circuit-v0,Relay-v0")
     assert code == 0, err
     [example_dir] = [p for p in entries.iterdir() if not p.name.startswith(".")]
     before = tree_digest(example_dir)
@@ -211,6 +213,7 @@ def test_example_goes_through_submit_and_build(board: dict[str, Any]) -> None:
     probe = doc["probe"]["ltbench/Relay-v0"]
     assert probe["decisions"] > 0 and probe["chance"] == 0.5
     assert probe["accuracy_low"] <= probe["accuracy"] <= probe["accuracy_high"]
+    assert doc["latency_ms"]["task"] == "ltbench/Relay-v0"  # the task it could be built for
     assert set(doc["latency_ms"]) == {"task", "4", "16"}
     assert all(doc["latency_ms"][p] > 0 for p in ("4", "16"))
     from safetensors import safe_open
@@ -224,11 +227,23 @@ def test_example_goes_through_submit_and_build(board: dict[str, Any]) -> None:
     assert known.returncode == 0, "the entry's code revision is not a commit of this repository"
     assert doc["evaluation"]["official"] is False  # a shrunk plan never ranks as official
     rows = (doc["_dir"] / "episodes.csv").read_text().splitlines()
-    assert len(rows) == 3 and rows[0].endswith(",outcome,message")
+    assert len(rows) == 5 and rows[0].endswith(",outcome,message")
     md = (board["site"] / "leaderboard.md").read_text()
     assert "| single-step baseline (tiny, Relay) | ltbench maintainers |" in md
     csv_link = f"entries/{doc['id']}/episodes.csv"
     assert f"({csv_link})" in md and (board["site"] / csv_link).read_text().splitlines() == rows
+
+
+def test_a_task_the_policy_cannot_be_built_for_is_recorded(board: dict[str, Any]) -> None:
+    doc = example_doc(board)
+    circuit = doc["tasks"]["ltbench/Circuit-v0"]
+    assert circuit["failures"] == {"raised": 2} and circuit["score"]["mean"] == 0.0
+    assert ("could not build the policy: the policy raised ValueError: no weights for "
+            "ltbench/Circuit-v0; this submission was trained on ltbench/Relay-v0 only "
+            "(policy.py:") in circuit["messages"][0]
+    assert doc["probe"]["ltbench/Circuit-v0"]["error"] == "raised"
+    html = (board["site"] / "index.html").read_text()
+    assert "0.000 [0.000, 0.000], 0/2 (2 failed)" in html
 
 
 def test_a_refused_folder_does_not_stop_the_others(board: dict[str, Any]) -> None:
@@ -406,14 +421,19 @@ def test_a_sandbox_that_cannot_start_is_an_evaluator_error(good: Path) -> None:
 # ------------------------------------------------------------------ split
 def test_official_evaluations_use_only_the_test_split(tmp_path: Path) -> None:
     from envs.circuit_configs import TEST_IDS, TRAIN_IDS
-    from ltbench.registry import task_specs
+    from ltbench.registry import load_attr, task_spec, task_specs
 
     official = EvalPlan()
     assert official.official and official.split == "test"
     assert not EvalPlan(split="train").official
-    for task in task_specs():
+    for task in task_specs():  # every registered task, GearBot too once it registers
         chosen = split_configs(task, official.split, official.episodes)
-        assert not set(chosen) & set(TRAIN_IDS) or chosen == [None] * official.episodes
+        env_cls = load_attr(task_spec(task).entry_point)
+        if hasattr(env_cls, "config_ids"):
+            assert set(chosen) <= set(env_cls.config_ids("test"))
+            assert not set(chosen) & set(env_cls.config_ids("train"))
+        else:
+            assert chosen == [None] * official.episodes  # one configuration only
     circuit = split_configs("ltbench/Circuit-v0", "test", official.episodes)
     assert set(circuit) <= set(TEST_IDS) and len(set(circuit)) == official.episodes
     assert set(split_configs("ltbench/Circuit-v0", "train", 20)) == set(TRAIN_IDS)
