@@ -39,6 +39,7 @@ Observation (``Dict``), in ``obs_mode="state"``:
 from __future__ import annotations
 
 import copy
+import math
 import string
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -88,6 +89,7 @@ PROPRIO_HIGH = np.array([*_POSE_HIGH, MAX_OPENING + 0.005, 1.0])
 """The finger opening's bounds leave 5 mm for soft joint limits."""
 OBJECT_LOW = np.array([-POSITION_BOUND] * 3 + [-1.0] * 4 + [0.0])
 OBJECT_HIGH = np.array([*_POSE_HIGH, 1.0])
+_OPENING_LOW, _OPENING_HIGH = float(PROPRIO_LOW[7]), float(PROPRIO_HIGH[7])
 
 
 @dataclass
@@ -161,6 +163,9 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._eq_data0 = self.welds.state()
         self._body_pos0 = self.model.body_pos.copy()
         self._ids = _Ids(self.model, self.grippers, self.object_names, self.graspable)
+        self._grasp_eq = {side: tuple((part, self.welds.id(grasp_weld(side, part)))
+                                      for part in self.graspable) for side in ARM_NAMES}
+        """Per arm, (part, equality id) of its grasp welds, in ``graspable`` order."""
         self.visibility = Visibility(
             self.model, [CAMERA_NAMES[c] for c in CAMERAS],
             [self._ids.object[name] for name in self.object_names],
@@ -170,6 +175,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.observation_space = self._make_observation_space()
         self._obs_keys = frozenset(self.observation_space.spaces)
+        self._observes_objects = "objects" in self._obs_keys
 
         self.commands = {side: ArmCommand() for side in ARM_NAMES}
         self._hold_reach = dict.fromkeys(ARM_NAMES, 0.0)
@@ -358,10 +364,9 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def holding(self, side: str) -> str | None:
         """The part a gripper holds, or ``None``."""
-        if not self.graspable:
-            return None
-        for part in self.graspable:
-            if self.welds.is_active(grasp_weld(side, part)):
+        active = self.data.eq_active
+        for part, eq in self._grasp_eq[side]:
+            if active[eq]:
                 return part
         return None
 
@@ -380,26 +385,29 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return np.minimum(np.maximum(a, -1.0), 1.0)
 
     def _apply_action(self, a: np.ndarray) -> None:
+        # Python floats throughout: for 16 numbers, numpy's per-call cost
+        # would be most of the work.
         ids, data = self._ids, self.data
         flat = a.tolist()
         dpos = MAX_SPEED / self.control_hz
+        mocap_pos, ctrl = data.mocap_pos, data.ctrl
         for k, side in enumerate(ARM_NAMES):
             arm = flat[8 * k: 8 * k + 8]
-            pos = data.mocap_pos[ids.mocap[side]]
-            for axis in range(3):
-                low = _WORK_LOW[axis] + (self._hold_reach[side] if axis == 2 else 0.0)
-                moved = pos[axis] + arm[axis] * dpos
-                pos[axis] = min(max(moved, low), _WORK_HIGH[axis])
+            m = ids.mocap[side]
+            x, y, z = mocap_pos[m].tolist()
+            z_low = _WORK_LOW[2] + self._hold_reach[side]
+            mocap_pos[m] = (min(max(x + arm[0] * dpos, _WORK_LOW[0]), _WORK_HIGH[0]),
+                            min(max(y + arm[1] * dpos, _WORK_LOW[1]), _WORK_HIGH[1]),
+                            min(max(z + arm[2] * dpos, z_low), _WORK_HIGH[2]))
             if arm[3] or arm[4] or arm[5]:
-                m = ids.mocap[side]
                 rpy = np.array(arm[3:6]) * (MAX_ANG_SPEED / self.control_hz)
                 q = quat_mul(euler_delta_quat(rpy), data.mocap_quat[m])
-                data.mocap_quat[m] = q / np.linalg.norm(q)
+                data.mocap_quat[m] = q / math.sqrt(q.dot(q))
             command = self.commands[side]
             command.grip, command.trigger = arm[6], arm[7] > 0
             target = (1.0 - arm[6]) * (MAX_OPENING / 4.0)
             for act in ids.finger_act[side]:
-                data.ctrl[act] = target
+                ctrl[act] = target
 
     def _update_grasps(self) -> None:
         """Grasp on closing, release on opening.
@@ -421,9 +429,16 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
             if cmd.grip <= 0.5:
                 continue
             site = self.data.site_xpos[self._ids.grasp_site[side]]
-            for part in self.graspable:
+            radius = GRASP_RADIUS * self.tolerance_scale
+            # one batched bound rules out the parts far out of reach; the
+            # exact norm decides for the rest, as it would for every part
+            offsets = self.data.xpos[self._ids.parts] - site  # (n, 3)
+            maybe = ((offsets * offsets).sum(axis=1) <= (radius * 1.000001) ** 2).tolist()
+            for part, reachable in zip(self.graspable, maybe, strict=True):
+                if not reachable:
+                    continue
                 near = np.linalg.norm(self.data.xpos[self._ids.part[part]] - site)
-                if (near <= GRASP_RADIUS * self.tolerance_scale
+                if (near <= radius
                         and self._grasp_allowed(side, part)
                         and self._fingers_touch(side, part)):
                     self.welds.activate(grasp_weld(side, part))
@@ -529,24 +544,32 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def _observation(self) -> dict[str, Any]:
         # Palm positions stay inside the mocap workspace, so only the opening
-        # (soft finger limits) needs clipping to the space's bounds.
+        # (soft finger limits) needs clipping to the space's bounds. Few numpy
+        # calls: for a few dozen numbers their fixed cost is most of the work.
         ids, data = self._ids, self.data
-        opening = data.qpos[ids.fingers].sum(axis=1).clip(PROPRIO_LOW[7], PROPRIO_HIGH[7])
-        holding = [float(self.holding(side) is not None) for side in ARM_NAMES]
-        proprio = np.column_stack(
-            (data.xpos[ids.palms], data.xquat[ids.palms], opening, holding)
-        )
+        qpos = data.qpos
+        proprio = np.empty((len(ARM_NAMES), PROPRIO_DIM))
+        proprio[:, 0:3] = data.xpos[ids.palms]
+        proprio[:, 3:7] = data.xquat[ids.palms]
+        for k, (a, b) in enumerate(ids.finger_rows):  # the rows of ids.palms
+            proprio[k, 7] = min(max(qpos[a] + qpos[b], _OPENING_LOW), _OPENING_HIGH)
+        for k, side in enumerate(ARM_NAMES):
+            proprio[k, 8] = self.holding(side) is not None
         obs: dict[str, Any] = {
             "proprio": proprio,
             "instruction": self.instruction,
             "phase": int(self._phase()),
         }
-        if "objects" in self._obs_keys:
+        if self._observes_objects:
             seen = self.visibility.visible(data, data.xpos[self.visibility.bodies])
             poses = self._object_poses()
-            np.clip(poses[:, :3], -POSITION_BOUND, POSITION_BOUND, out=poses[:, :3])
-            rows = np.column_stack((poses, np.ones(len(poses))))
-            obs["objects"] = np.where(seen[:, None], rows, 0.0)
+            objects = np.zeros((len(poses), OBJECT_DIM))  # unseen rows stay zero
+            objects[:, :7] = poses
+            xyz = objects[:, :3]
+            np.minimum(np.maximum(xyz, -POSITION_BOUND, out=xyz), POSITION_BOUND, out=xyz)
+            objects[:, 7] = 1.0
+            objects[~seen] = 0.0
+            obs["objects"] = objects
         if self.obs_mode == "privileged":
             obs["hidden"] = np.asarray(self._hidden(), dtype=np.float64).copy()
             obs["stage"] = int(self.result.stage)
@@ -594,8 +617,10 @@ class _Ids:
         self.mocaps = np.array([self.mocap[s] for s in sides])
         self.palms = np.array([self.palm[s] for s in sides])
         self.fingers = np.array([self.finger_qpos[s] for s in sides])
+        self.finger_rows = [self.finger_qpos[s] for s in sides]
         self.finger_acts = np.array([self.finger_act[s] for s in sides])
         self.part = {name: model.body(name).id for name in graspable}
+        self.parts = np.array([self.part[name] for name in graspable], dtype=int)
         self.finger_bodies = {
             s: {int(model.joint(j).bodyid[0]) for j in g.finger_joints} for s, g in grippers.items()
         }

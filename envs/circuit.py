@@ -29,7 +29,7 @@ from envs.circuit_configs import (
     split_of,
 )
 from envs.circuit_configs import config as config_by_id
-from envs.mechanics import SnapFit, add_weld, reduce_symmetry
+from envs.mechanics import SnapFit, add_weld, reduce_symmetry_rows
 from envs.parts import add_socket, set_free_pose
 from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import RubricResult
@@ -641,8 +641,7 @@ class CircuitEnv(LtbenchEnv):
 
     def _object_poses(self) -> np.ndarray:
         poses = super()._object_poses()
-        for i in range(len(PARTS)):
-            poses[i, 3:] = reduce_symmetry(poses[i, 3:], SYMMETRY)
+        poses[:len(PARTS), 3:] = reduce_symmetry_rows(poses[:len(PARTS), 3:], SYMMETRY)
         # reduce_symmetry's product can round a unit component to 1 + 1e-16
         np.clip(poses[:, 3:], -1.0, 1.0, out=poses[:, 3:])
         return poses

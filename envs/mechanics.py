@@ -32,7 +32,8 @@ Tolerances are given at ``tolerance_scale`` 1 and multiplied by the env's
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -48,6 +49,9 @@ from ltbench.types import ARM_NAMES
 _REL_POS = slice(3, 6)
 _REL_QUAT = slice(6, 10)
 _Z = np.array([0.0, 0.0, 1.0])
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+_PRUNE_FROM = 8
+"""From this many symmetric turns on, :func:`_best_turn` prunes them first."""
 ATTACH_SOLREF = (0.01, 1.0)
 """Time constant and damping ratio of the attachment welds."""
 
@@ -156,24 +160,66 @@ def _site_quat(data: mujoco.MjData, site: int) -> np.ndarray:
     return q
 
 
+@functools.cache
+def _z_turns(symmetry: int) -> np.ndarray:
+    """(symmetry, 4) read-only quaternions of the turns by k/symmetry of a full
+    turn about z, k = 0 .. symmetry - 1."""
+    turns = np.empty((symmetry, 4))
+    for k in range(symmetry):
+        mujoco.mju_axisAngle2Quat(turns[k], _Z, 2 * np.pi * k / symmetry)
+    turns.setflags(write=False)
+    return turns
+
+
 def _z_turn(k: int, symmetry: int) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_axisAngle2Quat(q, _Z, 2 * np.pi * k / symmetry)
-    return q
+    return _z_turns(symmetry)[k]
+
+
+_PRUNE_MARGIN = 1e-9
+"""Turns whose ``|qa . qb_k|``, estimated in one batch, falls this far below
+the largest estimate cannot give the smallest angle: the estimate is off by
+rounding (~1e-16), and the angle falls at least as fast as the cosine rises."""
+
+
+def _candidate_turns(qa: np.ndarray, qb: np.ndarray, turns: np.ndarray) -> list[int]:
+    """The k that can give :func:`_best_turn`'s smallest angle, in order
+    (every k if the estimate is not finite)."""
+    a0, a1, a2, a3 = qb.tolist()
+    left = np.array([[a0, -a1, -a2, -a3], [a1, a0, -a3, a2],  # qb * t == left @ t
+                     [a2, a3, a0, -a1], [a3, -a2, a1, a0]])
+    cos = np.abs(turns @ (left.T @ qa))  # (symmetry,) |qa . (qb * turn_k)|
+    near = np.flatnonzero(cos >= cos.max() - _PRUNE_MARGIN).tolist()
+    return near or list(range(len(turns)))
 
 
 def _best_turn(qa: np.ndarray, qb: np.ndarray, symmetry: int) -> tuple[float, int]:
     """The smallest angle between ``qa`` and ``qb`` turned by k/symmetry of a
-    full turn about its own z axis, and that k."""
+    full turn about its own z axis, and that k (the first, on a tie).
+
+    With many turns (a tire's 36) only the candidates that a batched
+    estimate leaves are evaluated exactly; the result is the same."""
     n = max(1, symmetry)
+    turns = _z_turns(n)
+    ks = range(n) if n < _PRUNE_FROM else _candidate_turns(qa, qb, turns)
+    return _search_turns(qa, qb, turns, ks)
+
+
+def _search_turns(qa: np.ndarray, qb: np.ndarray, turns: np.ndarray,
+                  ks: Iterable[int]) -> tuple[float, int]:
+    """:func:`_best_turn` over the turns ``ks`` (in increasing order)."""
     best, best_k = np.pi, 0
-    for k in range(n):
-        qbk = np.empty(4)
-        mujoco.mju_mulQuat(qbk, qb, _z_turn(k, n))
+    qbk = np.empty(4)
+    for k in ks:
+        mujoco.mju_mulQuat(qbk, qb, turns[k])
         angle = quat_angle(qa, qbk)
         if angle < best:
             best, best_k = angle, k
     return best, best_k
+
+
+def position_error(data: mujoco.MjData, site_a: int, site_b: int) -> float:
+    """Distance between two sites, in metres."""
+    return float(np.linalg.norm(data.site_xpos[site_a] - data.site_xpos[site_b]))
 
 
 def pose_error(data: mujoco.MjData, site_a: int, site_b: int, symmetry: int = 1) -> tuple[
@@ -181,7 +227,7 @@ def pose_error(data: mujoco.MjData, site_a: int, site_b: int, symmetry: int = 1)
 ]:
     """Position and angle error between two sites; the angle is taken modulo a
     ``symmetry``-fold rotation about site b's z axis."""
-    pos_err = float(np.linalg.norm(data.site_xpos[site_a] - data.site_xpos[site_b]))
+    pos_err = position_error(data, site_a, site_b)
     angle, _ = _best_turn(_site_quat(data, site_a), _site_quat(data, site_b), symmetry)
     return pos_err, angle
 
@@ -192,9 +238,31 @@ def reduce_symmetry(quat: npt.ArrayLike, symmetry: int) -> np.ndarray:
     ``w >= 0``. Symmetric bodies report this, so their observation does not
     reveal which of the equivalent poses they are in."""
     q = np.asarray(quat, dtype=float)
-    _, k = _best_turn(np.array([1.0, 0, 0, 0]), q, symmetry)
+    _, k = _best_turn(_IDENTITY, q, symmetry)
+    return _turned(q, k, max(1, symmetry))
+
+
+def reduce_symmetry_rows(quats: npt.ArrayLike, symmetry: int) -> np.ndarray:
+    """:func:`reduce_symmetry` of each row of ``quats`` (n, 4): the same
+    numbers, with the candidate turns of all rows estimated in one batch
+    (an observation reduces every symmetric part each step)."""
+    q = np.array(quats, dtype=float)
+    n = max(1, symmetry)
+    turns = _z_turns(n)
+    # |identity . (q * turn)| is |w| of the product: |q_w t_w - q_z t_z| (a turn about z)
+    cos = np.abs(np.outer(q[:, 0], turns[:, 0]) - np.outer(q[:, 3], turns[:, 3]))  # (rows, n)
+    near = cos >= cos.max(axis=1, keepdims=True) - _PRUNE_MARGIN
+    out = np.empty_like(q)
+    for i, row in enumerate(q):
+        ks = np.flatnonzero(near[i]).tolist() or range(n)  # every k if not finite
+        _, k = _search_turns(_IDENTITY, row, turns, ks)
+        out[i] = _turned(row, k, n)
+    return out
+
+
+def _turned(q: np.ndarray, k: int, symmetry: int) -> np.ndarray:
     out = np.empty(4)
-    mujoco.mju_mulQuat(out, q, _z_turn(k, max(1, symmetry)))
+    mujoco.mju_mulQuat(out, q, _z_turns(symmetry)[k])
     return out if out[0] >= 0 else -out
 
 
@@ -261,7 +329,13 @@ class SnapFit:
                           self.symmetry)
 
     def within_tolerance(self, env: AttachmentEnv) -> bool:
-        return self.tolerance.scaled(env.tolerance_scale).holds(*self.error(env))
+        tol = self.tolerance.scaled(env.tolerance_scale)
+        m = env.model
+        # the angle (a search over the symmetric turns) only once the position holds
+        if position_error(env.data, m.site(self.part_site).id,
+                          m.site(self.socket_site).id) > tol.pos:
+            return False
+        return tol.holds(*self.error(env))
 
     def is_snapped(self, env: AttachmentEnv) -> bool:
         return env.welds.is_active(self.weld)
@@ -337,7 +411,7 @@ class Screw:
 
     def tightness(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
         angle = float(data.joint(self.joint).qpos[0])
-        return float(np.clip(angle / (2 * np.pi * self.turns_to_tighten), 0.0, 1.0))
+        return min(max(angle / (2 * np.pi * self.turns_to_tighten), 0.0), 1.0)
 
     def is_tight(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return self.tightness(model, data) >= 1.0
@@ -371,7 +445,7 @@ def drill_engaged(data: mujoco.MjData, tip_site: int, head_site: int, held: bool
         return True
     bit = data.site_xmat[tip_site].reshape(3, 3)[:, 2]
     axis = data.site_xmat[head_site].reshape(3, 3)[:, 2]
-    cos = float(np.clip(-np.dot(bit, axis), -1.0, 1.0))
+    cos = min(max(-float(np.dot(bit, axis)), -1.0), 1.0)
     return bool(np.degrees(np.arccos(cos)) <= max_angle_deg)
 
 

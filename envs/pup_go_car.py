@@ -488,9 +488,11 @@ class PupGoCarEnv(LtbenchEnv):
         """The tracker's poses: positions rounded to ``POSE_RESOLUTION_M``,
         quaternion components to ``QUAT_RESOLUTION`` (then normalised)."""
         poses = super()._object_poses()
-        poses[:, :3] = np.round(poses[:, :3] / POSE_RESOLUTION_M) * POSE_RESOLUTION_M
-        q = np.round(poses[:, 3:] / QUAT_RESOLUTION) * QUAT_RESOLUTION
-        poses[:, 3:] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        # np.rint and the row norm spelled out: what np.round(decimals=0) and
+        # np.linalg.norm(axis=1) compute, without their per-call cost
+        poses[:, :3] = np.rint(poses[:, :3] / POSE_RESOLUTION_M) * POSE_RESOLUTION_M
+        q = np.rint(poses[:, 3:] / QUAT_RESOLUTION) * QUAT_RESOLUTION
+        poses[:, 3:] = q / np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))
         return poses
 
     def _hidden(self) -> np.ndarray:

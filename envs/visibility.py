@@ -40,20 +40,25 @@ class Visibility:
         self._geom = np.zeros(n, dtype=np.int32)
         self._unit = np.zeros(3)
         self._geom_body = model.geom_bodyid.tolist()
+        self._members = [set(np.flatnonzero(row).tolist()) for row in self.member]
+        """Per object, the ids of its body and the bodies below it (``member``'s rows)."""
 
     def visible(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
         """Per object, whether its point (row of ``points``, (n, 3)) is seen.
 
-        Written with Python floats: for a handful of objects this is several
-        times faster than numpy's per-call overhead.
+        Written with Python floats and one read of the cameras' poses: for a
+        handful of objects numpy's per-call cost would be most of the work.
         """
         pts = points.tolist()
         seen = [False] * len(pts)
-        geom = self._geom[:1]
+        unseen = len(pts)
+        cam_pos, cam_mat = data.cam_xpos.tolist(), data.cam_xmat.tolist()
+        unit, geom = self._unit, self._geom[:1]
         for cam, cos_half in zip(self.cam_ids, self.cos_half_fov, strict=True):
-            ox, oy, oz = data.cam_xpos[cam].tolist()
-            mat = data.cam_xmat[cam].tolist()
+            ox, oy, oz = cam_pos[cam]
+            mat = cam_mat[cam]
             fx, fy, fz = -mat[2], -mat[5], -mat[8]
+            origin = None
             for i, (px, py, pz) in enumerate(pts):
                 if seen[i]:
                     continue
@@ -61,13 +66,15 @@ class Visibility:
                 dist = math.sqrt(vx * vx + vy * vy + vz * vz)
                 if dist < 1e-9 or vx * fx + vy * fy + vz * fz < cos_half * dist:
                     continue
-                self._unit[:] = (vx / dist, vy / dist, vz / dist)
-                depth = mujoco.mj_ray(self.model, data, self._origin_of(cam, data), self._unit,
-                                      None, 1, -1, geom)
+                if origin is None:
+                    origin = self._origin_of(cam, data)
+                unit[:] = (vx / dist, vy / dist, vz / dist)
+                depth = mujoco.mj_ray(self.model, data, origin, unit, None, 1, -1, geom)
                 hit = int(geom[0])
-                if hit < 0 or depth >= dist - 1e-4 or self.member[i, self._geom_body[hit]]:
+                if hit < 0 or depth >= dist - 1e-4 or self._geom_body[hit] in self._members[i]:
                     seen[i] = True
-            if all(seen):
+                    unseen -= 1
+            if not unseen:
                 break
         return np.array(seen, dtype=bool)
 
