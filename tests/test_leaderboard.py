@@ -418,6 +418,33 @@ def test_a_sandbox_that_cannot_start_is_an_evaluator_error(good: Path) -> None:
     env.close()
 
 
+def test_the_per_episode_time_limit_ends_a_slow_episode(tmp_path: Path) -> None:
+    """Each step (0.3 s) is within the 2 s step limit; the episode's 1 s is not."""
+    import ltbench
+    from leaderboard.sandbox import PolicyFailure, SandboxedPolicy
+    from ltbench.policy import batch_obs
+
+    folder = write_submission(tmp_path, "slow", name="slow",
+                              behaviour="        import time\n        time.sleep(0.3)")
+    env = ltbench.make("ltbench/Relay-v0", control_hz=5)
+    obs, _ = env.reset(seed=EVAL_SEED_START)
+    policy = SandboxedPolicy(folder, "policy:make", [], task="ltbench/Relay-v0",
+                             observation_space=env.observation_space, num_envs=1, seed=0,
+                             control_hz=5, obs_mode="state",
+                             limits=SandboxLimits(step_s=2, episode_s=1, load_s=60))
+    steps = 0
+    try:
+        policy.reset(seeds=[EVAL_SEED_START])
+        with pytest.raises(PolicyFailure, match=r"the episode's policy time passed its limit "
+                                                r"of 1 s \(timed out\)") as failure:
+            for steps in range(1, 20):  # noqa: B007 (steps is read after the loop)
+                policy.act(batch_obs(obs))
+        assert failure.value.kind == "timeout" and 3 <= steps <= 5
+    finally:
+        policy.close()
+        env.close()
+
+
 # ------------------------------------------------------------------ split
 def test_official_evaluations_use_only_the_test_split(tmp_path: Path) -> None:
     from envs.circuit_configs import TEST_IDS, TRAIN_IDS
