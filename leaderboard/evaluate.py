@@ -211,15 +211,15 @@ def run_task(staged: Submission, task: str, plan: EvalPlan,
     try:
         for i, config in enumerate(split_configs(task, plan.split, plan.episodes)):
             seed = plan.seed + i
-            if build_failure is None and policy is None:
+            if policy is None and build_failure is None:
                 try:
                     policy = start(env, 1)
                 except PolicyFailure as failure:
-                    build_failure = failure
-            if build_failure is not None or policy is None:
-                assert build_failure is not None
+                    build_failure = failure  # deterministic: not retried for this task
+            if build_failure is not None:
                 results.append(_failed(task, seed, config, plan.split, build_failure))
                 continue
+            assert policy is not None
             r = _episode(env, policy, seed, config)
             if r.extra["outcome"] != "ok":
                 policy.close()
