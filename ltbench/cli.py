@@ -26,6 +26,7 @@ from ltbench.probe import register_probe
 from ltbench.report import register_report
 from ltbench.reproduce import register_reproduce
 from ltbench.sweep import register_sweep
+from ltbench.types import OBS_MODES
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -297,18 +298,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from ltbench.registry import task_id, task_specs
 
     tasks = [task_id(args.task)] if args.task else sorted(task_specs())
-    modes = args.obs_modes.split(",")
-    doc = {"machine": bench.machine(),
-           "env": bench.bench_env(tasks, modes, steps=args.steps, repeats=args.repeats)}
-    lines = [f"{'task':<22} {'obs_mode':<11} {'env ms':>7} {'bare ms':>8} {'ratio':>6}  target"]
-    for task, per_mode in doc["env"].items():
-        for mode, r in per_mode.items():
-            target = ("<= 1.3 " + ("met" if r["overhead_ratio"] <= 1.3 else "MISSED")
-                      if mode in ("state", "privileged") else "-")
-            lines.append(f"{task:<22} {mode:<11} {r['env_step_ms']:>7.3f} "
-                         f"{r['bare_step_ms']:>8.3f} {r['overhead_ratio']:>6.2f}  {target}")
-    lines.append(" ".join(f"{k}={v}" for k, v in doc["machine"].items()))
-    _emit(args, doc, "\n".join(lines))
+    sections = bench.SECTIONS if args.what == "all" else (args.what,)
+    sizes = bench.Sizes(
+        steps=args.steps, image_steps=args.image_steps, repeats=args.repeats,
+        render_frames=args.render_frames, positions=args.positions,
+        latency_repeats=args.latency_repeats, rollout_steps=args.rollout_steps,
+        tbptt_contexts=args.tbptt_contexts, full_bptt_contexts=args.full_bptt_contexts,
+        segment=args.segment, memory_policies=args.memory_policies,
+        train_steps=args.train_steps, sweep_episodes=args.episodes,
+        vector_episodes=args.eval_episodes)
+    doc = bench.run(sections, sizes, tasks, args.obs_modes.split(","), log=_bench_log)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench.json").write_text(json.dumps(doc, indent=1) + "\n")
+        (out / "bench.txt").write_text(bench.summary(doc) + "\n")
+    _emit(args, doc, bench.summary(doc))
     return 0
 
 
@@ -321,6 +326,32 @@ def _common(p: argparse.ArgumentParser, *, task_required: bool = True, json_: bo
     p.add_argument("--control-hz", type=float, default=None, help="control rate (default 30)")
     if json_:
         p.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def _bench_log(line: str) -> None:
+    print(f"[bench] {line}", file=sys.stderr, flush=True)
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}") from None
+
+
+def _str_list(text: str) -> tuple[str, ...]:
+    return tuple(text.split(","))
+
+
+def _bench_defaults() -> dict[str, Any]:
+    from dataclasses import asdict
+
+    from ltbench.bench import Sizes
+
+    d = asdict(Sizes())
+    d["episodes"], d["eval_episodes"] = d["sweep_episodes"], d["vector_episodes"]
+    return d
 
 
 def build_parser() -> ArgumentParser:
@@ -411,12 +442,35 @@ def build_parser() -> ArgumentParser:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="performance figures, each a ratio measured in one run")
-    p.add_argument("what", nargs="?", default="env", choices=["env"])
-    p.add_argument("--task", default=None, help="one task (default: all)")
-    p.add_argument("--obs-modes", default="state,privileged,state+rgb")
-    p.add_argument("--steps", type=positive_int, default=600)
-    p.add_argument("--repeats", type=positive_int, default=7)
+    p.add_argument("what", nargs="?", default="env", choices=["env", "policy", "train", "sweep",
+                                                              "all"])
+    p.add_argument("--task", default=None, help="env: one task (default: every registered one)")
+    p.add_argument("--obs-modes", default=",".join(OBS_MODES), help="env: comma-separated")
+    p.add_argument("--out", default=None, metavar="DIR", help="also write bench.json, bench.txt")
     p.add_argument("--json", action="store_true")
+    sizes = p.add_argument_group("sizes (the defaults are the reported run; smaller ones "
+                                 "for a quick look)")
+    d = _bench_defaults()
+    for flag, cast, help_ in (
+            ("--steps", positive_int, "env: control steps per repeat"),
+            ("--image-steps", positive_int, "env: control steps per repeat with images"),
+            ("--repeats", positive_int, "repeats of each paired measurement (median)"),
+            ("--render-frames", positive_int, "env: frames per camera and size"),
+            ("--positions", _int_list, "policy: context positions, comma-separated"),
+            ("--latency-repeats", positive_int, "policy: timed steps per position and round"),
+            ("--rollout-steps", positive_int, "policy: closed-loop steps"),
+            ("--tbptt-contexts", _int_list, "train: two contexts with a fixed TBPTT segment"),
+            ("--full-bptt-contexts", _int_list, "train: two contexts with full BPTT"),
+            ("--segment", positive_int, "train: the TBPTT segment"),
+            ("--memory-policies", _str_list, "train: policies whose peak memory is measured"),
+            ("--train-steps", positive_int, "train: timed steps per policy"),
+            ("--episodes", positive_int, "sweep: episodes per local-pool run"),
+            ("--eval-episodes", positive_int, "sweep: episodes per evaluation mode")):
+        dest = flag[2:].replace("-", "_")
+        value = d[dest]
+        shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+        sizes.add_argument(flag, type=cast, default=value,
+                           help=f"{help_} ({'each helper its own' if value is None else shown})")
     p.set_defaults(func=cmd_bench)
 
     register_collect(sub)

@@ -150,7 +150,9 @@ allocations instead of the allocator's cache."""
 TINY = {"d_model": 64, "n_blocks": 2, "chunk": 4, "registers": 4}
 
 
-def _fake_batch(cfg: ModelConfig, b: int, t: int, seed: int) -> dict[str, Any]:
+def fake_batch(cfg: ModelConfig, b: int, t: int, seed: int) -> dict[str, Any]:
+    """Random training tensors of ``b`` sequences of ``t`` timesteps, shaped as
+    :func:`ltbench.train.batch_tensors` makes them for ``cfg``."""
     g = torch.Generator().manual_seed(seed)
     start = torch.zeros(b, t, dtype=torch.bool)
     start[:, 0] = True
@@ -160,6 +162,8 @@ def _fake_batch(cfg: ModelConfig, b: int, t: int, seed: int) -> dict[str, Any]:
         "phase": torch.zeros(b, t, dtype=torch.long),
         "instruction": torch.zeros(b, t, cfg.instruction_buckets),
     }
+    if cfg.n_stages:
+        obs["stage"] = torch.zeros(b, t, dtype=torch.long)
     return {"obs": obs, "actions": torch.randn(b, t, cfg.chunk, 16, generator=g),
             "action_mask": torch.ones(b, t, cfg.chunk, dtype=torch.bool),
             "loss_mask": torch.ones(b, t, dtype=torch.bool), "episode_start": start}
@@ -173,25 +177,35 @@ def _rss_kib(field_name: str) -> int:
 
 
 def training_memory(context: int, segment: int, batch: int = 2,
-                    model: dict[str, Any] | None = None, seed: int = 0) -> dict[str, Any]:
+                    model: dict[str, Any] | None = None, seed: int = 0,
+                    policy: str = NAME) -> dict[str, Any]:
     """Peak resident memory of one training batch of ``context`` timesteps.
 
     MiB above the level before the step (after a short warm-up step): the
     loss and its backward with truncated BPTT over ``segment`` timesteps
     (0: full BPTT), on random tensors shaped as the loader's. Linux only (it
     resets and reads the process's peak RSS); run it in a fresh process, as
-    :func:`peak_training_memory` does."""
+    :func:`peak_training_memory` does. ``policy`` names another registered
+    sequence policy to measure the same way (its ``make`` at the same sizes;
+    a KV cache is sized to hold ``context``)."""
     from ltbench.train import TrainConfig, sequence_loss
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
-    cfg = ModelConfig(**{**TINY, **(model or {}), "temporal": temporal_name()})
-    net = PolicyModel(cfg, ttt_factory).train()
-    data = _fake_batch(cfg, batch, context, seed)
+    if policy == NAME:
+        cfg = ModelConfig(**{**TINY, **(model or {}), "temporal": temporal_name()})
+        net = PolicyModel(cfg, ttt_factory).train()
+    else:
+        from ltbench.policy import make_policy
+
+        learned = make_policy(policy, None, model={**TINY, **(model or {})}, max_context=context)
+        assert isinstance(learned, LearnedPolicy)
+        net, cfg = learned.model.train(), learned.model.cfg
+    data = fake_batch(cfg, batch, context, seed)
     train_cfg = TrainConfig(segment=segment)
     # a warm-up step (checkpointed groups included), so that first-call
     # allocations are not counted as the step's
-    warm = _fake_batch(cfg, batch, WARMUP_STEPS, seed + 1)
+    warm = fake_batch(cfg, batch, WARMUP_STEPS, seed + 1)
     sequence_loss(net, warm, train_cfg, torch.Generator().manual_seed(seed))
     net.zero_grad(set_to_none=True)
     del warm
@@ -199,14 +213,14 @@ def training_memory(context: int, segment: int, batch: int = 2,
     base = _rss_kib("VmRSS")
     sequence_loss(net, data, train_cfg, torch.Generator().manual_seed(seed))
     peak = _rss_kib("VmHWM")
-    return {"context": context, "segment": segment, "batch": batch,
+    return {"context": context, "segment": segment, "batch": batch, "policy": policy,
             "peak_mib": (peak - base) / 1024.0, "model": {**TINY, **(model or {})}}
 
 
 def peak_training_memory(cases: Sequence[tuple[int, int]] = ((1024, 64), (8192, 64),
                                                              (1024, 0), (2048, 0)),
                          batch: int = 2, model: dict[str, Any] | None = None,
-                         ) -> list[dict[str, Any]]:
+                         policy: str = NAME) -> list[dict[str, Any]]:
     """:func:`training_memory` for each ``(context, segment)``, each in a
     fresh Python process (with :data:`MALLOC_ENV`) so that no allocator
     cache carries over."""
@@ -214,7 +228,7 @@ def peak_training_memory(cases: Sequence[tuple[int, int]] = ((1024, 64), (8192, 
     for context, segment in cases:
         code = ("import json, sys; from robottt.policy import training_memory; "
                 "print(json.dumps(training_memory(*json.loads(sys.argv[1]))))")
-        args = json.dumps([context, segment, batch, model])
+        args = json.dumps([context, segment, batch, model, 0, policy])
         res = subprocess.run([sys.executable, "-c", code, args], capture_output=True, text=True,
                              check=True, env={**os.environ, **MALLOC_ENV})
         out.append(json.loads(res.stdout.strip().splitlines()[-1]))

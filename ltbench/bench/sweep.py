@@ -1,0 +1,83 @@
+"""``ltbench bench sweep``: sweep throughput and batched evaluation.
+
+- The local pool (:func:`ltbench.sweep.run_sweep`, backend ``local``) playing
+  the same sweep (the scripted expert on Relay under several labels, one
+  job per label) with 1 worker and then 2: episodes per hour of wall time,
+  start-up of the worker processes included, and their ratio.
+- :func:`ltbench.vector_eval.run_episodes_vector` against
+  :func:`ltbench.runner.run_episodes` (one environment at a time): the same
+  episodes of an untrained ``single_step`` policy at ``tiny``, wall time
+  of each and their ratio.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from typing import Any
+
+POOL_LABELS = 4
+"""Labels (so jobs) of the pool's sweep, at most: enough to keep 2 workers busy."""
+
+
+def pool_throughput(workers: int, episodes: int, task: str = "Relay-v0") -> dict[str, Any]:
+    """Episodes per hour of a fresh local-pool sweep with ``workers``."""
+    from ltbench.sweep import run_sweep, spec_from_mapping
+
+    labels = min(POOL_LABELS, episodes)
+    spec, _ = spec_from_mapping({
+        "policies": [f"expert_{i}" for i in range(labels)], "tasks": [task],
+        "episodes": episodes // labels, "preset": "tiny",
+        "variants": {f"expert_{i}": {"policy": "expert"} for i in range(labels)},
+    })
+    with tempfile.TemporaryDirectory(prefix="ltbench-bench-") as tmp:
+        result = run_sweep(spec, f"{tmp}/out", backend="local", workers=workers,
+                           cache=f"{tmp}/cache", progress=False)
+    if result.failed:
+        raise RuntimeError(f"bench sweep: cells failed: {result.failed}")
+    return {"episodes": result.episodes, "wall_s": result.wall_s,
+            "episodes_per_hour": 3600.0 * result.episodes / result.wall_s,
+            "workers": workers, "jobs": labels}
+
+
+def vector_eval(episodes: int, num_envs: int, policy: str = "single_step",
+                task: str = "Relay-v0", seed: int = 0) -> dict[str, Any]:
+    """Wall time of the same episodes one at a time and in a vector env."""
+    from ltbench.experiment import model_overrides
+    from ltbench.presets import preset
+    from ltbench.runner import run_episodes
+    from ltbench.vector_eval import run_episodes_vector
+
+    p = preset("tiny")
+    kwargs: dict[str, Any] = {
+        "seed": seed, "episodes": episodes, "env_kwargs": {"control_hz": p.control_hz},
+        "policy_kwargs": {"model": model_overrides(p, policy)},
+    }
+    t0 = time.perf_counter()
+    one = list(run_episodes(task, policy, **kwargs))
+    one_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    vec = list(run_episodes_vector(task, policy, num_envs=num_envs, **kwargs))
+    vec_s = time.perf_counter() - t0
+    steps = sum(r.steps for r in one)
+    if steps != sum(r.steps for r in vec):
+        raise RuntimeError("bench sweep: the vector env played other episodes than one at a time")
+    return {"one_at_a_time_s": one_s, "vector_s": vec_s, "speedup": one_s / vec_s,
+            "episodes": episodes, "num_envs": num_envs, "steps": steps, "policy": policy,
+            "preset": "tiny", "task": task}
+
+
+def bench_sweep(episodes: int, vector_episodes: int, num_envs: int,
+                log: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
+    """The ``sweep`` section."""
+    out: dict[str, Any] = {"local_pool": {}}
+    for workers in (1, 2):
+        log(f"sweep: local pool, {workers} worker(s)")
+        out["local_pool"][f"workers_{workers}"] = pool_throughput(workers, episodes)
+    pool = out["local_pool"]
+    pool["speedup_2_1"] = (pool["workers_2"]["episodes_per_hour"]
+                           / pool["workers_1"]["episodes_per_hour"])
+    log("sweep: vector-env evaluation")
+    out["vector_eval"] = vector_eval(vector_episodes, num_envs)
+    return out

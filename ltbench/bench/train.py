@@ -1,0 +1,163 @@
+"""``ltbench bench train``: memory against context, throughput, and the two fast paths.
+
+- Memory: peak resident memory of one training batch of the ``tiny`` model
+  (:func:`robottt.policy.peak_training_memory`, each case in a fresh
+  process) at 1024 and 8192 timesteps with a fixed truncated-BPTT segment
+  (constant-memory layers: at most 1.15), and with full BPTT at 1024 and
+  2048 (the graph of the whole sequence: it must grow).
+- Throughput: timesteps per second of one training step (loss, backward,
+  AdamW), per learned policy at ``tiny``, on random batches shaped as the
+  loader's (one thread).
+- RoboTTT's analytic inner gradient against autograd
+  (:func:`robottt.ttt.inner_update_speed`) and GDN's chunked rule against
+  the recurrent reference, forward and backward through one layer.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+TBPTT_TARGET = 1.15
+"""Peak-memory ratio target, long context over short, with a fixed TBPTT segment."""
+CONSTANT_MEMORY = ("robottt", "gdn")
+"""The policies whose memory the TBPTT target applies to."""
+THROUGHPUT_POLICIES = ("single_step", "history", "oracle_stage", "gdn", "kv_transformer",
+                       "robottt")
+
+
+def memory(policies: Sequence[str], tbptt: Sequence[int], full: Sequence[int], segment: int,
+           batch: int = 2, workers: int = 2) -> dict[str, dict[str, Any]]:
+    """Per policy, peak training memory at the ``tbptt`` contexts (segment
+    ``segment``) and the ``full`` contexts (full BPTT), and the ratios last
+    / first. Each case is its own process (``workers`` at a time: resident
+    memory is per process, so running side by side changes no figure)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from robottt.policy import peak_training_memory
+
+    cases = [(p, c, segment) for p in policies for c in tbptt]
+    cases += [(p, c, 0) for p in policies for c in full]
+
+    def one(case: tuple[str, int, int]) -> float:
+        policy, context, seg = case
+        return float(peak_training_memory([(context, seg)], batch=batch, policy=policy)[0][
+            "peak_mib"])
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        mib = dict(zip(cases, pool.map(one, cases), strict=True))
+    t_lo, t_hi, f_lo, f_hi = tbptt[0], tbptt[-1], full[0], full[-1]
+    out: dict[str, dict[str, Any]] = {}
+    for p in policies:
+        tbptt_ratio = mib[(p, t_hi, segment)] / mib[(p, t_lo, segment)]
+        full_ratio = mib[(p, f_hi, 0)] / mib[(p, f_lo, 0)]
+        out[p] = {
+            "tbptt_memory_mib": {str(c): mib[(p, c, segment)] for c in tbptt},
+            f"tbptt_memory_ratio_{t_hi}_{t_lo}": tbptt_ratio,
+            "full_bptt_memory_mib": {str(c): mib[(p, c, 0)] for c in full},
+            f"full_bptt_memory_ratio_{f_hi}_{f_lo}": full_ratio,
+            "segment": segment, "batch": batch, "model": "tiny",
+            "full_bptt_grows": full_ratio > 1.0,
+        }
+        if p in CONSTANT_MEMORY:
+            out[p]["tbptt_target"] = f"<= {TBPTT_TARGET}"
+            out[p]["tbptt_met"] = tbptt_ratio <= TBPTT_TARGET
+    return out
+
+
+def throughput(policy: str, steps: int, batch: int = 4, timesteps: int = 64,
+               seed: int = 0) -> dict[str, Any]:
+    """Timesteps per second of a full training step (median of ``steps``)."""
+    import torch
+
+    import ltbench
+    from ltbench.experiment import model_overrides
+    from ltbench.learned import LearnedPolicy
+    from ltbench.policy import make_policy
+    from ltbench.presets import preset
+    from ltbench.train import TrainConfig, sequence_loss
+    from robottt.policy import fake_batch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        p = preset("tiny")
+        obs_mode = "privileged" if policy == "oracle_stage" else "state"
+        env = ltbench.make("Relay-v0", control_hz=p.control_hz, obs_mode=obs_mode)
+        learned = make_policy(policy, env, seed=seed, model=model_overrides(p, policy))
+        env.close()
+        assert isinstance(learned, LearnedPolicy)
+        model = learned.model
+        model.train()
+        data = fake_batch(model.cfg, batch, timesteps, seed)
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        cfg, gen = TrainConfig(), torch.Generator().manual_seed(seed)
+        times = []
+        for i in range(steps + 1):  # the first step warms up
+            t0 = time.perf_counter()
+            sequence_loss(model, data, cfg, gen)
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            if i:
+                times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    step_s = statistics.median(times)
+    return {"timesteps_per_s": batch * timesteps / step_s, "step_ms": 1e3 * step_s,
+            "batch": batch, "timesteps": timesteps, "steps": steps, "threads": 1}
+
+
+def gdn_forms(repeats: int, batch: int = 2, timesteps: int = 16, seed: int = 0,
+              ) -> dict[str, Any]:
+    """One GDN layer (``tiny`` widths), forward and backward, in its chunked
+    form against the recurrent reference (same weights, interleaved). The
+    recurrent form steps token by token under autograd, so the batch is small."""
+    import torch
+
+    from baselines.gdn import gdn_layer
+    from ltbench.experiment import model_overrides
+    from ltbench.model import ModelConfig
+    from ltbench.presets import preset
+
+    torch.manual_seed(seed)
+    cfg = ModelConfig(**model_overrides(preset("tiny"), "gdn"), temporal="gdn")
+    layer = gdn_layer(cfg)
+    tokens = cfg.registers + 1 + cfg.chunk
+    x = torch.randn(batch, timesteps, tokens, cfg.d_model, requires_grad=True)
+    start = torch.zeros(batch, timesteps, dtype=torch.bool)
+    start[:, 0] = True
+    times: dict[str, list[float]] = {"chunk": [], "recurrent": []}
+    for r in range(repeats + 1):
+        for form in times:
+            layer.form = form
+            state = layer.initial_state(batch, "cpu")
+            t0 = time.perf_counter()
+            out, _ = layer(x, state, start)
+            out.square().mean().backward()
+            if r:
+                times[form].append(time.perf_counter() - t0)
+    ms = {f: 1e3 * statistics.median(v) for f, v in times.items()}
+    return {"chunk_ms": ms["chunk"], "recurrent_ms": ms["recurrent"],
+            "speedup": ms["recurrent"] / ms["chunk"], "batch": batch, "timesteps": timesteps,
+            "tokens": tokens, "repeats": repeats, "threads": torch.get_num_threads()}
+
+
+def bench_train(tbptt: Sequence[int], full: Sequence[int], segment: int, steps: int,
+                repeats: int, memory_policies: Sequence[str] = CONSTANT_MEMORY,
+                log: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
+    """The ``train`` section, per policy (the fast paths under their policy)."""
+    from robottt.ttt import inner_update_speed
+
+    out: dict[str, Any] = {name: {} for name in (*THROUGHPUT_POLICIES, *memory_policies)}
+    log(f"train: peak memory of {', '.join(memory_policies)}")
+    for name, figures in memory(memory_policies, tbptt, full, segment).items():
+        out[name].update(figures)
+    for name in THROUGHPUT_POLICIES:
+        log(f"train: {name} throughput")
+        out[name]["throughput"] = throughput(name, steps)
+    log("train: TTT inner gradient, GDN forms")
+    out["robottt"]["inner_gradient"] = inner_update_speed(repeats=max(10, 10 * repeats))
+    out["gdn"]["chunked_vs_recurrent"] = gdn_forms(repeats)
+    return out
