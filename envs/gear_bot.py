@@ -50,6 +50,12 @@ SOCKET_X = {"gear": 0.0, "wheel_1": -0.06, "wheel_2": 0.06}
 """Where the gear shaft and the two wheel axles stand on each face (chassis x)."""
 GEAR_RADIUS, WHEEL_RADIUS, PART_HALF_HEIGHT = 0.022, 0.02, 0.012
 GEAR_TEETH = 12
+SYMMETRY = {"gear": GEAR_TEETH, "wheel": 36, "head": 4}
+"""Each part's rotational symmetry about its axis (a snap-fit checks its
+angle modulo this)."""
+FACES = ("bottom", "top")
+"""Gears, wheels and the head go on either flat face down (a part has an
+insertion site on each face); a gear seats the head on whichever face is up."""
 HEAD_HALF = 0.02
 """The red head is a cube of this half size; it goes on top of the upper gear."""
 REMOTE_HALF = (0.045, 0.03, 0.012)
@@ -66,7 +72,9 @@ SPOT_HALF = (0.035, 0.035, 0.004)
 CHASSIS_XY = (0.0, 0.10)
 FEEDER_XY = (-0.32, 0.17)
 SPOT_XY = (-0.32, 0.0)
-HEAD_XY = (0.24, -0.16)
+HEAD_XY = (0.5, -0.34)
+"""The head lies front right, beyond the right hand's park, so that after the
+last wheel the right hand sets off the opposite way to a flip's."""
 REMOTE_XY = (-0.16, -0.2)
 JITTER = 0.015
 """The chassis, head and remote start within this much (x and y) of their spots."""
@@ -317,8 +325,7 @@ class GearBotEnv(LtbenchEnv):
     flag per event done (``EVENTS``), ``side_a_up`` and
     ``feeder_remaining`` (the parts left in the feeder, over six).
     Instruction: ``"flip the chassis, mount a gear and two wheels, flip it,
-    mount a gear and two wheels, put the head on, then drive it with the
-    remote"``.
+    mount a gear and two wheels, add the head, drive it with the remote"``.
 
     ## Rubric
     Ten events, +0.1 each, checked in order, at most one per control step
@@ -413,14 +420,18 @@ class GearBotEnv(LtbenchEnv):
         self._chassis_dof = int(m.jnt_dofadr[m.joint("chassis_free").id])
         self._joystick_qpos = int(m.jnt_qposadr[m.joint("joystick_hinge").id])
         self._drive_actuator = m.actuator("drive").id
-        self._snaps = {(part, socket): SnapFit(f"{part}_site", f"socket_{socket}",
-                                               f"{part}_on_{socket}", SNAP_TOLERANCE,
-                                               symmetry=GEAR_TEETH if part_type(part) == "gear"
-                                               else 36)
-                       for part in PARTS for socket in SOCKETS
-                       if part_type(part) == socket_type(socket)}
-        self._head_snaps = {gear: SnapFit("head_site", f"{gear}_top", f"head_on_{gear}",
-                                          SNAP_TOLERANCE, symmetry=4) for gear in GEARS}
+        # Each part goes on either face down: one snap-fit per face, on one weld.
+        self._snaps = {
+            (part, socket): tuple(
+                SnapFit(f"{part}_{face}", f"socket_{socket}", f"{part}_on_{socket}",
+                        SNAP_TOLERANCE, symmetry=SYMMETRY[part_type(part)])
+                for face in FACES)
+            for part in PARTS for socket in SOCKETS if part_type(part) == socket_type(socket)}
+        self._head_snaps = {
+            gear: tuple(SnapFit(f"head_{face}", f"{gear}_seat_{seat}", f"head_on_{gear}",
+                                SNAP_TOLERANCE, symmetry=SYMMETRY["head"])
+                        for face in FACES for seat in FACES)
+            for gear in GEARS}
 
     # ------------------------------------------------------------------ build
     def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
@@ -479,6 +490,11 @@ class GearBotEnv(LtbenchEnv):
 
     def wheels_on(self, side: str) -> int:
         return sum(self.part_on(f"{side}_{slot}") is not None for slot in ("wheel_1", "wheel_2"))
+
+    def gear_seat(self, gear: str) -> str:
+        """The site on the gear's upper face where the head goes."""
+        up = float(self.data.xmat[self._body[gear], 8])
+        return f"{gear}_seat_{'top' if up >= 0 else 'bottom'}"
 
     def head_installed(self) -> bool:
         return self.task_state.head_on is not None
@@ -570,18 +586,20 @@ class GearBotEnv(LtbenchEnv):
         for part in self.loose_parts():
             if holder(self, part) is not None:
                 continue
-            site = self.data.site(f"{part}_site").xpos
+            centre = self.data.xpos[self._body[part]]
             for socket in SOCKETS:
                 if socket_type(socket) != part_type(part) or socket in state.installed:
                     continue
-                if float(np.linalg.norm(site - self.data.site(f"socket_{socket}").xpos)) > reach:
+                gap = float(np.linalg.norm(centre - self.data.site(f"socket_{socket}").xpos))
+                if gap > PART_HALF_HEIGHT + reach:
                     continue
-                if self._snaps[(part, socket)].update(self):
+                if any(snap.update(self) for snap in self._snaps[(part, socket)]):
                     state.installed[socket] = part
                     break
         if state.head_on is None and holder(self, "head") is None:
             for gear in GEARS:
-                if gear in state.installed.values() and self._head_snaps[gear].update(self):
+                if gear in state.installed.values() and any(
+                        snap.update(self) for snap in self._head_snaps[gear]):
                     state.head_on = gear
                     break
 
@@ -673,7 +691,7 @@ class GearBotEnv(LtbenchEnv):
     @property
     def instruction(self) -> str:
         return ("flip the chassis, mount a gear and two wheels, flip it, mount a gear and two "
-                "wheels, put the head on, then drive it with the remote")
+                "wheels, add the head, drive it with the remote")
 
     def undo_from(self, event: str) -> None:
         """Forget ``event`` and every one after it (a perturbation undid it)."""
@@ -783,12 +801,39 @@ class GearBotEnv(LtbenchEnv):
         near = float(np.linalg.norm(goal - self.mocap_pos(side))) < 0.003
         return ArmPlan(goal, grip=1.0 if near and self._turned(side, NOMINAL_QUAT) else PICK_GRIP)
 
-    def _place(self, side: str, site: str, target: np.ndarray) -> ArmPlan:
-        """Carry the held part so its ``site`` goes 1 mm above ``target``; let go there."""
+    def _place(self, side: str, site: str, target_site: str) -> ArmPlan:
+        """Carry the held part so its ``site`` goes 1 mm above ``target_site``,
+        its axis along the target's (the hand turns a part held askew); let go there."""
+        target = self.site_pos(target_site)
         delta = target + np.array([0.0, 0.0, 0.001]) - self.site_pos(site)
-        if float(np.linalg.norm(delta)) < 0.002:
-            return ArmPlan(self.mocap_pos(side), grip=PICK_GRIP)
-        return ArmPlan(self.mocap_pos(side) + delta, grip=1.0)
+        quat = self._aligning_quat(side, site, target_site)
+        aligned = quat_angle(quat, self._mocap_quat(side)) < ANGLE_READY
+        if float(np.linalg.norm(delta)) < 0.002 and aligned:
+            return ArmPlan(self.mocap_pos(side), grip=PICK_GRIP, quat=quat)
+        return ArmPlan(self.mocap_pos(side) + delta, grip=1.0, quat=quat)
+
+    def _aligning_quat(self, side: str, site: str, target_site: str) -> np.ndarray:
+        """The hand's orientation that turns the held part's ``site`` onto
+        ``target_site``'s orientation, modulo the part's symmetry about its
+        axis (the smallest rotation), as its snap-fit checks it."""
+        body = self.model.body(int(self.model.site(site).bodyid[0])).name
+        symmetry = SYMMETRY[part_type(body) if body != "head" else "head"]
+        q_site, q_target = np.empty(4), np.empty(4)
+        mujoco.mju_mat2Quat(q_site, self.data.site(site).xmat)
+        mujoco.mju_mat2Quat(q_target, self.data.site(target_site).xmat)
+        best, best_angle = q_target, math.pi
+        for k in range(symmetry):
+            turned = quat_mul(q_target, _axis_quat((0, 0, 1), 2 * math.pi * k / symmetry))
+            angle = quat_angle(turned, q_site)
+            if angle < best_angle:
+                best, best_angle = turned, angle
+        turn = quat_mul(best, np.array([q_site[0], -q_site[1], -q_site[2], -q_site[3]]))
+        return quat_mul(turn, self._mocap_quat(side))
+
+    def _lower_face(self, part: str) -> str:
+        """The insertion site of the part's face that points down."""
+        up = float(self.data.xmat[self._body[part], 8])
+        return f"{part}_{'bottom' if up >= 0 else 'top'}"
 
     def _let_go(self, side: str) -> ArmPlan:
         return ArmPlan(self.mocap_pos(side), grip=PICK_GRIP, route=False)
@@ -808,7 +853,7 @@ class GearBotEnv(LtbenchEnv):
                 if socket is None or not self._chassis_free_for_left():
                     return ArmPlan(np.array([*self.task_state.layout["spot"], CRUISE_Z]),
                                    grip=1.0)
-                return self._place("left", f"{held}_site", self.site_pos(f"socket_{socket}"))
+                return self._place("left", self._lower_face(held), f"socket_{socket}")
             loose = self.loose_parts(kind)
             if loose:
                 return self._pick("left", self._nearest("left", loose))
@@ -857,7 +902,7 @@ class GearBotEnv(LtbenchEnv):
                 if gear is None or self.side_up() is None:
                     return ArmPlan(np.array([*self.task_state.layout["head"], CRUISE_Z]),
                                    grip=1.0)
-                return self._place("right", "head_site", self.site_pos(f"{gear}_top"))
+                return self._place("right", self._lower_face("head"), self.gear_seat(gear))
             if held is not None:
                 return self._let_go("right")
             if not self.head_installed() and self._not_turned_from_flip():
@@ -997,9 +1042,12 @@ def _add_feeder(root: mjcf.RootElement) -> None:
     body = root.worldbody.add("body", name="feeder", pos=(*FEEDER_XY, TABLE_Z))
     wall, rgba = 0.005, (0.35, 0.4, 0.45, 1)
     for name, size, pos in (
-        ("floor", (hx, hy, wall), (0, 0, wall)), ("roof", (hx, hy, wall), (0, 0, 2 * hz - wall)),
-        ("front", (hx, wall, hz), (0, -hy + wall, hz)), ("back", (hx, wall, hz), (0, hy - wall, hz)),
-        ("left", (wall, hy, hz), (-hx + wall, 0, hz)), ("right", (wall, hy, hz), (hx - wall, 0, hz)),
+        ("floor", (hx, hy, wall), (0, 0, wall)),
+        ("roof", (hx, hy, wall), (0, 0, 2 * hz - wall)),
+        ("front", (hx, wall, hz), (0, -hy + wall, hz)),
+        ("back", (hx, wall, hz), (0, hy - wall, hz)),
+        ("left", (wall, hy, hz), (-hx + wall, 0, hz)),
+        ("right", (wall, hy, hz), (hx - wall, 0, hz)),
     ):
         body.add("geom", name=f"feeder_{name}", type="box", size=size, pos=pos, rgba=rgba)
     spot = root.worldbody.add("body", name="feeder_spot", pos=(*SPOT_XY, TABLE_Z))
@@ -1023,13 +1071,26 @@ def _add_part(root: mjcf.RootElement, name: str, k: int) -> None:
                           0),
                      euler=(0, 0, math.degrees(a)), rgba=(0.2, 0.6, 0.3, 1),
                      contype=0, conaffinity=0, mass=0.0001)
-        body.add("site", name=f"{name}_top", pos=(0, 0, h), size=(0.003,))
+        # Where the head goes: on the top face (z up), or on the bottom face
+        # (z out of it) for a gear mounted upside down.
+        body.add("site", name=f"{name}_seat_top", pos=(0, 0, h), size=(0.003,))
+        body.add("site", name=f"{name}_seat_bottom", pos=(0, 0, -h), quat=(0, 1, 0, 0),
+                 size=(0.003,))
     else:
         body.add("geom", name=name, type="cylinder", size=(WHEEL_RADIUS, h),
                  rgba=(0.1, 0.1, 0.1, 1), mass=0.03)
         body.add("geom", type="cylinder", size=(0.008, h + 0.0005), rgba=(0.6, 0.6, 0.6, 1),
                  contype=0, conaffinity=0, mass=0.0001)
-    body.add("site", name=f"{name}_site", pos=(0, 0, -h), size=(0.003,))
+    _add_face_sites(body, name, h)
+
+
+def _add_face_sites(body: mjcf.Element, name: str, half_height: float) -> None:
+    """A part's two insertion sites, one on each flat face, z out of the
+    part's other side: ``<name>_bottom`` on its bottom face (z up) and
+    ``<name>_top`` on its top face (for the part mounted upside down)."""
+    body.add("site", name=f"{name}_bottom", pos=(0, 0, -half_height), size=(0.003,))
+    body.add("site", name=f"{name}_top", pos=(0, 0, half_height), quat=(0, 1, 0, 0),
+             size=(0.003,))
 
 
 def _add_head(root: mjcf.RootElement) -> None:
@@ -1041,7 +1102,7 @@ def _add_head(root: mjcf.RootElement) -> None:
         body.add("geom", type="sphere", size=(0.004,),
                  pos=(sx * 0.008, -HEAD_HALF, 0.006), rgba=(1, 1, 1, 1),
                  contype=0, conaffinity=0, mass=0.0001)
-    body.add("site", name="head_site", pos=(0, 0, -HEAD_HALF), size=(0.003,))
+    _add_face_sites(body, "head", HEAD_HALF)
 
 
 def _add_remote(root: mjcf.RootElement) -> None:
