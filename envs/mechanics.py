@@ -250,12 +250,19 @@ def reduce_symmetry_rows(quats: npt.ArrayLike, symmetry: int) -> np.ndarray:
     n = max(1, symmetry)
     turns = _z_turns(n)
     # |identity . (q * turn)| is |w| of the product: |q_w t_w - q_z t_z| (a turn about z)
-    cos = np.abs(np.outer(q[:, 0], turns[:, 0]) - np.outer(q[:, 3], turns[:, 3]))  # (rows, n)
+    cos = np.abs(q[:, :1] * turns[:, 0] - q[:, 3:] * turns[:, 3])  # (rows, n)
     near = cos >= cos.max(axis=1, keepdims=True) - _PRUNE_MARGIN
+    # A lone candidate is the answer: its cosine is above the margin, so its
+    # angle is below pi and the exact search over it alone would return it.
+    lone = (near.sum(axis=1) == 1).tolist()
+    first = cos.argmax(axis=1).tolist()
     out = np.empty_like(q)
     for i, row in enumerate(q):
-        ks = np.flatnonzero(near[i]).tolist() or range(n)  # every k if not finite
-        _, k = _search_turns(_IDENTITY, row, turns, ks)
+        if lone[i]:
+            k = first[i]
+        else:  # a near tie, or not finite (then every k)
+            ks = np.flatnonzero(near[i]).tolist() or range(n)
+            _, k = _search_turns(_IDENTITY, row, turns, ks)
         out[i] = _turned(row, k, n)
     return out
 

@@ -50,7 +50,7 @@ class Sizes:
 
     steps: int = 300
     """env: control steps per repeat (state observations)."""
-    image_steps: int = 40
+    image_steps: int = 30
     """env: control steps per repeat with images (each renders four cameras)."""
     repeats: int = 7
     """Repeats of each paired or interleaved measurement (the median is reported)."""
@@ -59,7 +59,7 @@ class Sizes:
     """policy: context positions of the latency figures."""
     latency_repeats: int | None = None
     """policy: timed steps per position and round (None: each helper's own)."""
-    rollout_steps: int = 100
+    rollout_steps: int = 60
     """policy: closed-loop steps per policy and commit option."""
     tbptt_contexts: tuple[int, int] = (1024, 8192)
     full_bptt_contexts: tuple[int, int] = (1024, 2048)
