@@ -80,7 +80,7 @@ from torch import Tensor, nn
 
 from ltbench.errors import ConfigError
 from ltbench.learned import LearnedPolicy, build_policy
-from ltbench.model import ModelConfig
+from ltbench.model import DEFAULT_COMMIT, ModelConfig
 
 CONV_SIZE = 4
 CHUNK_TOKENS = 32
@@ -373,7 +373,7 @@ def gdn_layer(cfg: ModelConfig) -> GatedDeltaNet:
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
          num_envs: int | None = None, model: dict[str, Any] | None = None,
-         context_length: int = 64, commit: str = "clean", **_: Any) -> LearnedPolicy:
+         context_length: int = 64, commit: str = DEFAULT_COMMIT, **_: Any) -> LearnedPolicy:
     """The GDN policy: 16 registers unless ``model`` says otherwise (the tiny preset: 4).
     ``commit`` is the state-commit option of :meth:`ltbench.model.PolicyModel.sample`."""
     config = {"registers": DEFAULT_REGISTERS, **(model or {}), "temporal": "gdn"}

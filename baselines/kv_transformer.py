@@ -48,7 +48,7 @@ from torch import Tensor, nn
 
 from ltbench.errors import ConfigError
 from ltbench.learned import LearnedPolicy, build_policy
-from ltbench.model import ModelConfig
+from ltbench.model import DEFAULT_COMMIT, ModelConfig
 
 DEFAULT_MAX_CONTEXT = 8192
 DEFAULT_REGISTERS = 16
@@ -159,7 +159,7 @@ def kv_layer(cfg: ModelConfig, max_context: int = DEFAULT_MAX_CONTEXT) -> KVAtte
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
          num_envs: int | None = None, model: dict[str, Any] | None = None,
          context_length: int = 64, max_context: int = DEFAULT_MAX_CONTEXT,
-         commit: str = "clean", **_: Any) -> LearnedPolicy:
+         commit: str = DEFAULT_COMMIT, **_: Any) -> LearnedPolicy:
     """The KV-cache reference policy: 16 registers unless ``model`` says otherwise.
 
     ``max_context`` (timesteps of one episode the cache may hold) must be at

@@ -22,6 +22,7 @@ from typing import Any, NoReturn
 
 from ltbench.data import EVAL_SEED_START, register_collect, register_merge
 from ltbench.errors import LtbenchError
+from ltbench.model import COMMITS
 from ltbench.probe import register_probe
 from ltbench.report import register_report
 from ltbench.reproduce import register_reproduce
@@ -434,9 +435,10 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--csv", default=None, metavar="PATH")
     p.add_argument("--num-envs", type=positive_int, default=8,
                    help="environments stepped in one batch (default 8, at most --episodes)")
-    p.add_argument("--commit", choices=("clean", "last"), default=None,
-                   help="sequence policies: commit the temporal state from a pass over the "
-                        "clean chunk (default) or from the last denoising pass")
+    p.add_argument("--commit", choices=COMMITS, default=None,
+                   help="sequence policies: commit the temporal state from the first "
+                        "denoising pass over pure noise (noise, the default), from a pass "
+                        "over the clean chunk, or from the last denoising pass")
     p.add_argument("--json", action="store_true")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_eval)

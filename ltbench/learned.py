@@ -22,7 +22,14 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from ltbench.errors import ConfigError
-from ltbench.model import ModelConfig, PolicyModel, count_parameters, to_tensors
+from ltbench.model import (
+    COMMITS,
+    DEFAULT_COMMIT,
+    ModelConfig,
+    PolicyModel,
+    count_parameters,
+    to_tensors,
+)
 from ltbench.policy import Policy
 from ltbench.types import ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
@@ -85,13 +92,13 @@ class LearnedPolicy(Policy):
     """A trained (or freshly initialised) model driving ``num_envs`` environments."""
 
     def __init__(self, model: PolicyModel, spec: PolicySpec, num_envs: int,
-                 seed: int | None = None, commit: str = "clean",
+                 seed: int | None = None, commit: str = DEFAULT_COMMIT,
                  threads: int | None = INFERENCE_THREADS) -> None:
         super().__init__(num_envs)
         if threads is not None:
             torch.set_num_threads(threads)
-        if commit not in ("clean", "last"):
-            raise ConfigError(f"commit must be 'clean' or 'last', got {commit!r}")
+        if commit not in COMMITS:
+            raise ConfigError(f"commit must be one of {COMMITS}, got {commit!r}")
         self.model, self.spec, self.commit = model.eval(), spec, commit
         self.context_length = spec.context_length
         self.metadata = PolicyMetadata(name=spec.name, parameter_count=count_parameters(model),
@@ -208,7 +215,7 @@ def env_shapes(env: Any) -> dict[str, Any]:
 
 def build_policy(name: str, env: Any, *, seed: int | None, checkpoint: str | Path | None,
                  num_envs: int | None, config: dict[str, Any], temporal_factory: Any = None,
-                 context_length: int = 1, commit: str = "clean",
+                 context_length: int = 1, commit: str = DEFAULT_COMMIT,
                  init_seed: int = 0) -> LearnedPolicy:
     """A learned policy from a checkpoint, or freshly initialised from ``config``
     and the environment's shapes when there is none (weights from

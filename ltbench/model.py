@@ -36,6 +36,21 @@ from ltbench.types import ACTION_DIM, CAMERAS
 
 TAU_SCALE = 0.999
 GATE_INIT = 0.001
+COMMITS = ("noise", "clean", "last")
+"""How :meth:`PolicyModel.sample` commits the temporal state of a timestep.
+
+``"noise"`` (the default): the update of the first denoising pass, over
+pure noise at tau = 0 (the flow time training sees most often), so the
+state carried forward holds what the timestep observed and nothing of the
+chunk the policy chose; it costs no extra pass. ``"clean"``: a pass over
+the final chunk at tau = 0.999. ``"last"``: the last denoising pass's own
+update. Why the default is
+``"noise"``: a temporal layer that remembers clean chunks learns to copy
+its own last actions (the copycat problem), and closed-loop errors then
+persist instead of being corrected. At ``tiny`` on Relay (context 64,
+20 episodes, one checkpoint) a Gated DeltaNet policy completed 15 episodes
+committing noise, 6 committing the clean chunk."""
+DEFAULT_COMMIT = "noise"
 STD_FLOOR = 0.01
 """Normalisation divides by at least this: a feature that never varies in
 the training data (a resting part's quaternion, a parked arm) stays near 0
@@ -364,18 +379,21 @@ class PolicyModel(nn.Module):
     # ---- inference
     @torch.inference_mode()
     def sample(self, obs: dict[str, Tensor], states: list[Any], episode_start: Tensor,
-               generator: torch.Generator | None = None, commit: str = "clean",
+               generator: torch.Generator | None = None, commit: str = DEFAULT_COMMIT,
                noise: Tensor | None = None) -> tuple[Tensor, list[Any]]:
         """The last timestep of obs (B, T, ...) -> chunk (B, H, 16), new state.
 
         T is 1, or 2 for the history model (the earlier frame, then the
         current one). Denoising passes read the temporal state without
         keeping its update;
-        the state carried forward comes from one more pass over the final
-        chunk at tau = 0.999 (``commit="clean"``) or from the last denoising
-        pass (``commit="last"``). ``noise`` (B, H, 16) is the starting point
-        (else drawn from ``generator``), so each environment can bring its own.
+        the state carried forward is the first pass's (``commit="noise"``,
+        over pure noise at tau = 0), one more pass's over the final chunk at
+        tau = 0.999 (``"clean"``) or the last pass's (``"last"``); see
+        :data:`COMMITS`. ``noise`` (B, H, 16) is the starting point (else
+        drawn from ``generator``), so each environment can bring its own.
         """
+        if commit not in COMMITS:
+            raise ConfigError(f"commit must be one of {COMMITS}, got {commit!r}")
         b, t = obs["proprio"].shape[:2]
         vl, q = self.encode(obs, episode_start)
         vl = vl.reshape(b, t, *vl.shape[1:])[:, -1]
@@ -387,7 +405,9 @@ class PolicyModel(nn.Module):
         new = states
         for i in range(k):
             tau = torch.full((b,), i / k, device=q.device)
-            v, new = self.velocity(vl, q, x, tau, (b, 1), states, episode_start)
+            v, passed = self.velocity(vl, q, x, tau, (b, 1), states, episode_start)
+            if i == 0 or commit != "noise":
+                new = passed
             x = x + v / k
         if self.has_temporal and commit == "clean":
             tau = torch.full((b,), TAU_SCALE, device=q.device)

@@ -5,8 +5,10 @@
 :class:`robottt.ttt.TTTLayer`, 16 register tokens by default (a ``model``
 override sets another count: the ``tiny`` preset passes 4), context length
 64 unless told, and the commit rule of :meth:`ltbench.model.PolicyModel.sample`
-(``"clean"``: one more pass over the final chunk at tau = 0.999 commits the
-state; ``"last"``: the last denoising pass does).
+(:data:`ltbench.model.COMMITS`: ``"noise"``, the default, keeps the first
+denoising pass's update, over pure noise; ``"clean"``: one more pass over
+the final chunk at tau = 0.999 commits the state; ``"last"``: the last
+denoising pass does).
 
 Decisions fixed here:
 
@@ -46,7 +48,7 @@ from safetensors.torch import load_file
 
 from ltbench.errors import ConfigError
 from ltbench.learned import LearnedPolicy, PolicySpec, build_policy
-from ltbench.model import ModelConfig, PolicyModel
+from ltbench.model import DEFAULT_COMMIT, ModelConfig, PolicyModel
 from robottt.ttt import parse_temporal, temporal_name, ttt_factory
 
 NAME = "robottt"
@@ -57,7 +59,7 @@ SOURCE_POLICY = "single_step"
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
          num_envs: int | None = None, model: dict[str, Any] | None = None,
-         context_length: int = DEFAULT_CONTEXT, commit: str = "clean",
+         context_length: int = DEFAULT_CONTEXT, commit: str = DEFAULT_COMMIT,
          fast_model: str | None = None, tokens: str | None = None,
          init: str | Path | None = None, **_: Any) -> LearnedPolicy:
     """A RoboTTT policy: from ``checkpoint``, else fresh (from ``init``, a

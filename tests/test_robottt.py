@@ -15,6 +15,7 @@ import torch
 
 import ltbench
 from ltbench.errors import ConfigError
+from ltbench.model import COMMITS
 from ltbench.learned import LearnedPolicy, PolicySpec, save_checkpoint
 from ltbench.model import GATE_INIT, ModelConfig, PolicyModel
 from ltbench.policy import batch_obs
@@ -346,14 +347,30 @@ def test_make_acts_and_a_checkpoint_keeps_the_layer_options(tmp_path: Path) -> N
     env.close()
 
 
-def test_both_commit_rules_act_and_commit_differently() -> None:
+def test_the_commit_rules_act_alike_and_commit_differently() -> None:
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
-    clean = make(env, seed=1, model=SMALL, commit="clean")
-    last = make(env, seed=1, model=SMALL, commit="last")
-    a, b = _drive(clean, env, 3), _drive(last, env, 3)
-    assert np.array_equal(a[0], b[0])  # same W0, same noise
-    assert not torch.equal(clean.states[0]["w1"], last.states[0]["w1"])
-    assert int(clean.states[0]["pos"][0]) == 3
+    policies = {c: make(env, seed=1, model=SMALL, commit=c) for c in COMMITS}
+    first = {c: _drive(p, env, 3)[0] for c, p in policies.items()}
+    assert all(np.array_equal(first["noise"], a) for a in first.values())  # same W0 and noise
+    w1 = {c: p.states[0]["w1"] for c, p in policies.items()}
+    for x, y in itertools.combinations(COMMITS, 2):
+        assert not torch.equal(w1[x], w1[y]), (x, y)
+    assert int(policies["noise"].states[0]["pos"][0]) == 3
+    env.close()
+
+
+def test_the_noise_commit_remembers_nothing_of_the_chosen_chunk() -> None:
+    """Changing the action read-out changes the chunk the policy picks at the
+    first step; the state committed from pure noise stays the same there, the
+    clean commit's does not."""
+    env = ltbench.make("ltbench/Relay-v0", control_hz=5)
+    for commit, same in (("noise", True), ("clean", False)):
+        a, b = (make(env, seed=1, model=SMALL, commit=commit) for _ in range(2))
+        with torch.no_grad():
+            b.model.action_out.bias += 0.5
+        acts_a, acts_b = _drive(a, env, 1), _drive(b, env, 1)
+        assert not np.array_equal(acts_a[0], acts_b[0])
+        assert torch.equal(a.states[0]["w1"], b.states[0]["w1"]) == same, commit
     env.close()
 
 
