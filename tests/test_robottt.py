@@ -15,9 +15,8 @@ import torch
 
 import ltbench
 from ltbench.errors import ConfigError
-from ltbench.model import COMMITS
 from ltbench.learned import LearnedPolicy, PolicySpec, save_checkpoint
-from ltbench.model import GATE_INIT, ModelConfig, PolicyModel
+from ltbench.model import COMMITS, GATE_INIT, ModelConfig, PolicyModel
 from ltbench.policy import batch_obs
 from robottt.policy import init_from_single_step, make
 from robottt.ttt import (
