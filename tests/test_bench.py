@@ -14,6 +14,7 @@ import pytest
 
 from ltbench.bench import Sizes
 from ltbench.errors import ConfigError
+from ltbench.model import COMMITS, DEFAULT_COMMIT
 from ltbench.registry import task_specs
 from ltbench.types import OBS_MODES
 
@@ -69,7 +70,7 @@ def test_policy_latency_sees_growth_only_in_the_kv_cache(
             assert r["latency_ratio_2048_16"] >= 2 and r["met"]
         else:
             assert numel["2048"] == numel["16"]  # a fixed-size state
-        commits = {"clean", "last"} if name == "robottt" else {"clean"}
+        commits = set(COMMITS) if name == "robottt" else {DEFAULT_COMMIT}
         assert set(r["closed_loop"]) == commits
         for c in r["closed_loop"].values():
             assert _positive(c["real_time_factor"]) and c["preset"] == "small"

@@ -11,7 +11,8 @@ Closed loop: the whole policy at the ``small`` preset (untrained: the cost
 does not depend on the weights) acting on Relay at the preset's control
 rate, environment and policy together: the real-time factor is simulated
 seconds per wall second, beside the median ``act`` latency. RoboTTT runs
-with both commit options (``clean`` spends one more pass per step).
+with every commit option of :data:`ltbench.model.COMMITS` (``clean`` spends
+one more pass per step), the other policies with the default.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ LATENCY_TARGETS: dict[str, tuple[str, float]] = {
     "kv_transformer": (">=", 2.0),
 }
 """Per sequence policy, the bound on its latency ratio (last / first position)."""
-COMMITS = {"robottt": ("clean", "last"), "gdn": ("clean",), "kv_transformer": ("clean",)}
+EVERY_COMMIT = ("robottt",)
+"""The policies whose closed loop runs with every commit option."""
 
 
 def layer_latency(name: str, positions: Sequence[int], repeats: int | None = None,
@@ -61,7 +63,7 @@ def layer_latency(name: str, positions: Sequence[int], repeats: int | None = Non
     return out
 
 
-def closed_loop(name: str, steps: int, commit: str = "clean", task: str = "Relay-v0",
+def closed_loop(name: str, steps: int, commit: str, task: str = "Relay-v0",
                 preset_name: str = "small", seed: int = 0) -> dict[str, Any]:
     """Real-time factor and median act latency of a closed-loop rollout."""
     import torch
@@ -100,12 +102,14 @@ def closed_loop(name: str, steps: int, commit: str = "clean", task: str = "Relay
 def bench_policy(positions: Sequence[int], rollout_steps: int, repeats: int | None = None,
                  log: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
     """The ``policy`` section: per sequence policy, latency and closed loop."""
+    from ltbench.model import COMMITS, DEFAULT_COMMIT
+
     out: dict[str, Any] = {}
     for name in LATENCY_TARGETS:
         log(f"policy: {name} latency")
         out[name] = layer_latency(name, positions, repeats)
         out[name]["closed_loop"] = {}
-        for commit in COMMITS[name]:
+        for commit in COMMITS if name in EVERY_COMMIT else (DEFAULT_COMMIT,):
             log(f"policy: {name} closed loop (commit {commit})")
             out[name]["closed_loop"][commit] = closed_loop(name, rollout_steps, commit)
     return out
