@@ -22,6 +22,7 @@ from typing import Any, NoReturn
 
 from ltbench.data import EVAL_SEED_START, register_collect, register_merge
 from ltbench.errors import LtbenchError
+from ltbench.loader import MODES
 from ltbench.model import COMMITS
 from ltbench.probe import register_probe
 from ltbench.report import register_report
@@ -258,6 +259,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.policy, args.task, context_length=args.context_length, preset_name=args.preset,
         obs_mode=args.obs_mode, data=args.data, init=args.init, seed=args.seed, out=args.out,
         steps=args.steps, workers=args.workers, progress=not args.json,
+        loader_options={"mode": args.loader_mode, "pair_video": args.pair_video},
     )
     if not distributed.is_main():
         return 0
@@ -414,7 +416,17 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--context-length", type=positive_int, default=1)
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
     p.add_argument("--obs-mode", default="state")
-    p.add_argument("--data", default=None, metavar="DIR", help="a dataset from ltbench collect")
+    p.add_argument("--data", action="append", default=None, metavar="DIR",
+                   help="a dataset from ltbench collect (repeat for several, e.g. "
+                        "demonstration videos and robot episodes)")
+    p.add_argument("--loader-mode", default="full", choices=MODES,
+                   help="how DAgger episodes train: full (every step, its own action), "
+                        "distillation (robot steps as context, corrections as targets), "
+                        "dagger_standard (correction runs only), relabel (every step, the "
+                        "expert's action)")
+    p.add_argument("--pair-video", action="store_true",
+                   help="one-shot training: each sequence is a demonstration video, then a "
+                        "robot episode of the same configuration")
     p.add_argument("--init", default=None, metavar="DIR", help="start from a checkpoint")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=None, help="override the preset's steps")

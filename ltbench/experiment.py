@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -99,7 +99,8 @@ def model_overrides(p: Preset, name: str) -> dict[str, Any]:
 
 
 def train_policy(policy: str, task: str, *, context_length: int, preset_name: str = "tiny",
-                 obs_mode: str = "state", data: str | None = None, init: str | None = None,
+                 obs_mode: str = "state", data: str | Sequence[str] | None = None,
+                 init: str | None = None,
                  seed: int = 0, out: str, steps: int | None = None, workers: int = 1,
                  progress: bool = True, model: dict[str, Any] | None = None,
                  policy_options: dict[str, Any] | None = None,
@@ -107,6 +108,9 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
                  loader_options: dict[str, Any] | None = None) -> tuple[Path, list[float]]:
     """Train one policy on one task's demonstrations; returns the checkpoint and losses.
 
+    ``data`` is one dataset or several (demonstration videos beside robot
+    episodes, DAgger rollouts beside demonstrations); without it, the
+    preset's cached expert demonstrations.
     ``model`` overrides the preset's model config (:func:`model_overrides`),
     ``policy_options`` go to the policy factory, ``train_options`` to
     :class:`TrainConfig` and ``loader_options`` (``mode``, ``pair_video``) to
@@ -123,8 +127,9 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
     plan = PLANS[p.name]
     distributed.init_from_env()
     with distributed.main_first():
-        path = Path(data) if data else demonstrations(
-            task, p, seed, obs_mode, workers, progress=progress and distributed.is_main())
+        paths = [Path(d) for d in ([data] if isinstance(data, str) else data or [])] or [
+            demonstrations(task, p, seed, obs_mode, workers,
+                           progress=progress and distributed.is_main())]
     env = ltbench.make(task, obs_mode=obs_mode, control_hz=p.control_hz)
     try:
         learned = make_policy(policy, env, seed=seed,
@@ -138,11 +143,13 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
                       context_length=(context_length if learned.model.has_temporal
                                       else max(context_length, learned.context_length)),
                       obs_mode=obs_mode, control_hz=p.control_hz,
-                      trained_on=f"{task} expert demonstrations ({path.name}), preset {p.name}")
+                      trained_on=f"{task}: {', '.join(x.name for x in paths)}, preset {p.name}")
     seq_len = context_length if learned.model.has_temporal else max(
         1, learned.spec.model.history_gap + 1)
-    episodes = read_episodes(path)
-    train_eps, heldout = split_heldout(episodes, plan.heldout)
+    episodes = [e for x in paths for e in read_episodes(x)]
+    videos = [e for e in episodes if e.is_video]
+    train_eps, heldout = split_heldout([e for e in episodes if not e.is_video], plan.heldout)
+    train_eps += videos  # a video has no targets to hold out
     if init is None:
         fit_normalization(learned.model, train_eps)
     loader = SequenceLoader(train_eps, context_length=seq_len, chunk_size=spec.model.chunk,

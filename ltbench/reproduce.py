@@ -228,7 +228,7 @@ def _one_shot(s: Setup) -> None:
     s.gaps.append("one_shot: trained on one-shot episodes (the scripted hand's demonstration, "
                   "then the expert's assembly, in one episode, the demonstration's loss "
                   "masked), not on separately recorded videos paired with robot episodes "
-                  "(SequenceLoader pair_video is not reachable through train_policy)")
+                  "(ltbench train --pair-video does that)")
     s.gaps.append("one_shot: the demonstrations are noise-free (with the preset's noise the "
                   "5 Hz Circuit expert timed out in 2 of 2 one-shot episodes)")
     s.run(s.spec(SEQUENCE, tasks, modes=("one_shot",), context_lengths=(longest,),

@@ -351,3 +351,38 @@ def test_circuit_human_video_holds_its_demonstration(tmp_path: Path) -> None:
     assert episode.kind == "video" and (episode.phase == 1).all() and not episode.actions.any()
     assert episode.instruction == "assemble circuit" and split_of(episode.config) == "train"
     assert 5 * 30 < len(episode) < 25 * 30  # the demonstration lasts 10 to 20 s
+
+
+# ------------------------------------------------- training on each kind
+def test_robottt_trains_on_plain_paired_video_and_distillation_data(
+    one_shot_task: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``ltbench train --policy robottt`` at tiny on demonstrations, on demonstration
+    videos paired with robot episodes, and on DAgger rollouts in distillation
+    mode; ``ltbench eval`` scores each checkpoint."""
+    from ltbench.cli import main
+
+    hz = {"control_hz": 5}
+    video = collect(CollectConfig(task=one_shot_task, episodes=2, out=str(tmp_path / "v"),
+                                  kind="video", **hz))
+    robot = collect(CollectConfig(task=one_shot_task, episodes=2, out=str(tmp_path / "r"), **hz))
+    dagger = collect(CollectConfig(task="Relay-v0", episodes=2, out=str(tmp_path / "d"),
+                                   kind="dagger", policy="random", **hz))
+    runs = {
+        "plain": (["--data", robot.path], one_shot_task, "language"),
+        "paired": (["--data", video.path, "--data", robot.path, "--pair-video"],
+                   one_shot_task, "one_shot"),
+        "distillation": (["--data", dagger.path, "--loader-mode", "distillation"],
+                         "ltbench/Relay-v0", "language"),
+    }
+    for name, (data_args, task, mode) in runs.items():
+        ckpt = tmp_path / name
+        assert main(["train", "--policy", "robottt", "--task", task, "--context-length", "16",
+                     *data_args, "--steps", "2", "--out", str(ckpt), "--json"]) == 0
+        doc = json.loads(capsys.readouterr().out)
+        assert doc["steps"] == 2 and np.isfinite(doc["loss_last"]), name
+        assert main(["eval", "--checkpoint", str(ckpt), "--task", task, "--mode", mode,
+                     "--episodes", "1", "--json"]) == 0
+        record = json.loads(capsys.readouterr().out.splitlines()[0])
+        assert record["policy"] == "robottt" and record["mode"] == mode, name
+    assert dagger.correction_steps > 0 and dagger.robot_steps > 0
