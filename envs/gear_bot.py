@@ -148,6 +148,8 @@ ANGLE_READY = math.radians(2.0)
 PUSH_BACK = 0.045
 """The left hand starts its push on the joystick this far behind the stick (-y)."""
 PUSH_TRAVEL = 0.04
+PUSH_SPEED = 0.01
+"""The speed (m/s) of the push, so that it stops close to ``PUSH_ANGLE_DEG``."""
 
 
 def _axis_quat(axis: tuple[float, float, float], angle: float) -> np.ndarray:
@@ -396,6 +398,10 @@ class GearBotEnv(LtbenchEnv):
     aliased_stage_pairs: ClassVar[tuple[tuple[str, str], ...]] = (
         ("gear_a", "gear_b"), ("flip_2", "head"),
     )
+    timestep: ClassVar[float] = 0.004
+    """Twice the framework's: 8 substeps of 4.2 ms a control step at 30 Hz
+    (the stiff gripper welds are then as stiff as MuJoCo allows at that
+    step). A five-minute episode then costs half as much."""
     leak_object: ClassVar[tuple[str, int]] = ("chassis", 2)
     """The coordinate the stage probe's planted-leak control offsets (the chassis's z)."""
     task_state: GearBotState
@@ -881,8 +887,10 @@ class GearBotEnv(LtbenchEnv):
         on_line = (abs(p[0] - approach[0]) < 0.004 and abs(p[2] - approach[2]) < 0.004
                    and p[1] > approach[1] - 0.004)
         if on_line:
-            far_enough = self.joystick_angle_deg() >= PUSH_ANGLE_DEG
-            return ArmPlan(p if far_enough else push, grip=1.0, route=False)
+            if self.joystick_angle_deg() >= PUSH_ANGLE_DEG:
+                return ArmPlan(p, grip=1.0, route=False)  # far enough: hold it there
+            step = min(PUSH_SPEED / self.control_hz, max(0.0, float(push[1] - p[1])))
+            return ArmPlan(p + np.array([0.0, step, 0.0]), grip=1.0, route=False)
         return ArmPlan(approach, grip=1.0)
 
     def _knob_rest(self) -> np.ndarray:
