@@ -448,9 +448,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--num-envs", type=positive_int, default=8,
                    help="environments stepped in one batch (default 8, at most --episodes)")
     p.add_argument("--commit", choices=COMMITS, default=None,
-                   help="sequence policies: commit the temporal state from the first "
-                        "denoising pass over pure noise (noise, the default), from a pass "
-                        "over the clean chunk, or from the last denoising pass")
+                   help="sequence policies: commit the temporal state from a pass over "
+                        "fresh noise (noise, the default), from a pass over the clean "
+                        "chunk, or from the last denoising pass")
     p.add_argument("--json", action="store_true")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_eval)

@@ -50,8 +50,13 @@ class TrainPlan:
     lr: float
     """Peak learning rate. At ``tiny`` the held-out error of a single-step
     model after 800 steps was 0.70 of the mean action's at 1e-3 and 0.29
-    at 3e-3. At 1,600 steps (the tiny plan) it is 0.20, and the oracle
-    completes 20 of 20 Relay episodes (15 of 20 after 800)."""
+    at 3e-3; at 1,600 steps 0.20, and the oracle completed 20 of 20 Relay
+    episodes (15 of 20 after 800). The tiny plan's 2,400 steps are for the
+    sequence models: a Gated DeltaNet at context 64 completed 9 of 20 Relay
+    episodes after 1,600 steps (held-out error 0.19) and 16 of 20 after
+    2,400 (0.16), committing fresh noise (:data:`ltbench.model.COMMITS`);
+    committing the clean chunk, 1 of 10 and 13 of 20. Every policy gets
+    the same steps."""
     noise: float
     """Expert action noise. Per-second drift grows as ``noise / sqrt(control_hz)``,
     so 0.03 at 5 Hz drifts like 0.07 at 30 Hz. With 0.1 at 5 Hz the Relay
@@ -64,7 +69,7 @@ class TrainPlan:
 
 
 PLANS = {
-    "tiny": TrainPlan(episodes=60, steps=1600, timesteps=256, lr=3e-3, noise=0.03, heldout=6),
+    "tiny": TrainPlan(episodes=60, steps=2400, timesteps=256, lr=3e-3, noise=0.03, heldout=6),
     "small": TrainPlan(episodes=150, steps=3000, timesteps=512, lr=2e-3, noise=0.05,
                        heldout=10),
     "paper": TrainPlan(episodes=1000, steps=20_000, timesteps=16_384, lr=5e-5, noise=0.1,

@@ -144,11 +144,14 @@ class LearnedPolicy(Policy):
         start = np.zeros((self.num_envs, t), dtype=bool)
         start[:, 0] = True
         start[:, -1] = self._fresh
-        # Each environment draws its own noise, so batching never mixes them.
+        # Each environment draws its own noise, so batching never mixes them;
+        # the noise commit draws a second chunk of it.
         h = self.spec.model.chunk
-        noise = torch.stack([torch.randn(h, 16, generator=g) for g in self._gens])
-        chunk, self.states = self.model.sample(tensors, self.states, torch.as_tensor(start),
-                                               commit=self.commit, noise=noise)
+        draws = 2 if self.model.has_temporal and self.commit == "noise" else 1
+        noise = torch.stack([torch.randn(draws, h, 16, generator=g) for g in self._gens])
+        chunk, self.states = self.model.sample(
+            tensors, self.states, torch.as_tensor(start), commit=self.commit,
+            noise=noise[:, 0], commit_noise=noise[:, 1] if draws == 2 else None)
         self._fresh[:] = False
         return chunk.numpy()
 

@@ -39,17 +39,22 @@ GATE_INIT = 0.001
 COMMITS = ("noise", "clean", "last")
 """How :meth:`PolicyModel.sample` commits the temporal state of a timestep.
 
-``"noise"`` (the default): the update of the first denoising pass, over
-pure noise at tau = 0 (the flow time training sees most often), so the
-state carried forward holds what the timestep observed and nothing of the
-chunk the policy chose; it costs no extra pass. ``"clean"``: a pass over
-the final chunk at tau = 0.999. ``"last"``: the last denoising pass's own
-update. Why the default is
-``"noise"``: a temporal layer that remembers clean chunks learns to copy
-its own last actions (the copycat problem), and closed-loop errors then
-persist instead of being corrected. At ``tiny`` on Relay (context 64,
-20 episodes, one checkpoint) a Gated DeltaNet policy completed 15 episodes
-committing noise, 6 committing the clean chunk."""
+``"noise"`` (the default): one more pass at tau = 0 over a fresh noise
+chunk, drawn apart from the noise the chunk was sampled from (tau = 0 is
+the flow time training sees most often), so the state carried forward
+holds what the timestep observed and nothing of the chunk the policy
+chose. ``"clean"``: one more pass over the final chunk at tau = 0.999.
+``"last"``: the last denoising pass's own update.
+
+Why the default is ``"noise"``: a temporal layer that remembers the chunks
+it chose can learn to copy its own last actions (the copycat problem), and
+closed-loop errors then persist instead of being corrected. Measured at
+``tiny`` on Relay (context 64, 20 evaluation episodes): a Gated DeltaNet
+trained 1,600 steps completed 1 committing the clean chunk and 9
+committing noise; one trained 600 steps more completed 6 (clean), 11
+(last), 15 (noise), and 8 when the noise committed was the chunk's own
+starting noise (which the chosen chunk depends on) rather than a fresh
+draw."""
 DEFAULT_COMMIT = "noise"
 STD_FLOOR = 0.01
 """Normalisation divides by at least this: a feature that never varies in
@@ -380,17 +385,20 @@ class PolicyModel(nn.Module):
     @torch.inference_mode()
     def sample(self, obs: dict[str, Tensor], states: list[Any], episode_start: Tensor,
                generator: torch.Generator | None = None, commit: str = DEFAULT_COMMIT,
-               noise: Tensor | None = None) -> tuple[Tensor, list[Any]]:
+               noise: Tensor | None = None, commit_noise: Tensor | None = None,
+               ) -> tuple[Tensor, list[Any]]:
         """The last timestep of obs (B, T, ...) -> chunk (B, H, 16), new state.
 
         T is 1, or 2 for the history model (the earlier frame, then the
         current one). Denoising passes read the temporal state without
         keeping its update;
-        the state carried forward is the first pass's (``commit="noise"``,
-        over pure noise at tau = 0), one more pass's over the final chunk at
-        tau = 0.999 (``"clean"``) or the last pass's (``"last"``); see
-        :data:`COMMITS`. ``noise`` (B, H, 16) is the starting point (else
-        drawn from ``generator``), so each environment can bring its own.
+        the state carried forward comes from one more pass over fresh
+        noise at tau = 0 (``commit="noise"``; ``commit_noise`` (B, H, 16),
+        else drawn from ``generator``) or over the final chunk at tau =
+        0.999 (``"clean"``), or from the last denoising pass (``"last"``);
+        see :data:`COMMITS`. ``noise`` (B, H, 16) is the starting point
+        (else drawn from ``generator``), so each environment can bring its
+        own.
         """
         if commit not in COMMITS:
             raise ConfigError(f"commit must be one of {COMMITS}, got {commit!r}")
@@ -405,13 +413,16 @@ class PolicyModel(nn.Module):
         new = states
         for i in range(k):
             tau = torch.full((b,), i / k, device=q.device)
-            v, passed = self.velocity(vl, q, x, tau, (b, 1), states, episode_start)
-            if i == 0 or commit != "noise":
-                new = passed
+            v, new = self.velocity(vl, q, x, tau, (b, 1), states, episode_start)
             x = x + v / k
         if self.has_temporal and commit == "clean":
             tau = torch.full((b,), TAU_SCALE, device=q.device)
             _, new = self.velocity(vl, q, x, tau, (b, 1), states, episode_start)
+        elif self.has_temporal and commit == "noise":
+            z = commit_noise.to(q.device) if commit_noise is not None else torch.randn(
+                b, self.cfg.chunk, ACTION_DIM, generator=generator, device=q.device)
+            tau = torch.zeros(b, device=q.device)
+            _, new = self.velocity(vl, q, z, tau, (b, 1), states, episode_start)
         return self.norm_action.inverse(x), new
 
 

@@ -5,10 +5,9 @@
 :class:`robottt.ttt.TTTLayer`, 16 register tokens by default (a ``model``
 override sets another count: the ``tiny`` preset passes 4), context length
 64 unless told, and the commit rule of :meth:`ltbench.model.PolicyModel.sample`
-(:data:`ltbench.model.COMMITS`: ``"noise"``, the default, keeps the first
-denoising pass's update, over pure noise; ``"clean"``: one more pass over
-the final chunk at tau = 0.999 commits the state; ``"last"``: the last
-denoising pass does).
+(:data:`ltbench.model.COMMITS`: ``"noise"``, the default, commits from one
+more pass over fresh noise at tau = 0; ``"clean"``, from one more pass over
+the final chunk at tau = 0.999; ``"last"``, from the last denoising pass).
 
 Decisions fixed here:
 
