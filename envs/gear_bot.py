@@ -964,12 +964,31 @@ class GearBotEnv(LtbenchEnv):
             if turned > math.radians(30):
                 return ArmPlan(p, grip=1.0, turn=np.array([FLIP_RATE, 0.0, 0.0]), route=False)
             return ArmPlan(p, grip=1.0, quat=FLIPPED_QUAT, route=False)
-        layout = self.task_state.layout["chassis"]
-        target_pos = np.array([layout[0], layout[1], REST_Z])
-        delta = target_pos - self.body_pos("chassis")
-        if float(np.linalg.norm(delta)) < 0.002:
+        goal = self._set_down_goal()
+        if float(np.linalg.norm(goal - p)) < 0.0003 and self._chassis_set_down():
             return ArmPlan(p, grip=-1.0, quat=FLIPPED_QUAT, route=False)
-        return ArmPlan(p + delta, grip=1.0, quat=FLIPPED_QUAT, route=False)
+        return ArmPlan(goal, grip=1.0, quat=FLIPPED_QUAT, route=False)
+
+    def _set_down_goal(self) -> np.ndarray:
+        """The right hand's goal that puts the held chassis level on its start
+        spot, pressed 0.3 mm onto the table: from the grasp's relative pose,
+        not from where the chassis hangs (it sags more with more parts on)."""
+        layout = self.task_state.layout["chassis"]
+        target = np.array([layout[0], layout[1], REST_Z - 0.0003])
+        rel_pos, rel_quat = self.welds.relpose(grasp_weld("right", "chassis_handle"))
+        handle_offset, chassis_offset = np.empty(3), np.empty(3)
+        mujoco.mju_rotVecQuat(handle_offset, rel_pos, FLIPPED_QUAT)
+        mujoco.mju_rotVecQuat(chassis_offset,
+                              np.array([-(CHASSIS_HALF[0] + HANDLE_HALF[0]), 0.0, 0.0]),
+                              quat_mul(FLIPPED_QUAT, rel_quat))
+        return target - handle_offset - chassis_offset
+
+    def _chassis_set_down(self) -> bool:
+        """The held chassis lies level on its spot (0.5 mm, 0.5 degrees)."""
+        layout = self.task_state.layout["chassis"]
+        c = self.body_pos("chassis")
+        return (float(np.linalg.norm(c[:2] - layout)) < 0.0005 and abs(c[2] - REST_Z) < 0.0005
+                and abs(self.chassis_up_z()) > math.cos(math.radians(0.5)))
 
     def _retreat_right(self) -> ArmPlan:
         """Off the handle (+x), up, turned back upright, then parked."""
@@ -981,7 +1000,10 @@ class GearBotEnv(LtbenchEnv):
         grip = -1.0
         if p[0] < handle[0] + HANDLE_HALF[0] + GRASP_DEPTH + 0.03 and abs(
                 p[2] - handle[2]) < 0.06 and abs(p[1] - handle[1]) < 0.06:
-            goal = np.array([handle[0] + HANDLE_HALF[0] + GRASP_DEPTH + 0.035, p[1], p[2]])
+            # Out along the handle's axis, not from where the hand let go: that
+            # point sags with the chassis's load (heavier after flip 2), and the
+            # retreat should not tell which flip it follows.
+            goal = handle + np.array([HANDLE_HALF[0] + GRASP_DEPTH + 0.035, 0.0, 0.0])
             return ArmPlan(goal, grip=grip, quat=q, route=False)
         if p[2] < CRUISE_Z - 0.003:
             return ArmPlan(np.array([p[0], p[1], CRUISE_Z]), grip=grip, quat=q, route=False)

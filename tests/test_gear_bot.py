@@ -223,6 +223,20 @@ def test_part_snaps_only_within_its_tolerance(episode: dict[str, Any], event: st
     assert u.result.score == pytest.approx(0.1 * (k + 1 if factor < 1 else k))
 
 
+def _move_chassis(u: GearBotEnv, pos: np.ndarray, quat: np.ndarray) -> None:
+    """Put the chassis at a pose, at rest, its mounted parts moved with it."""
+    old_pos, old_quat = u.body_pos("chassis"), u.data.body("chassis").xquat.copy()
+    inverse = np.array([old_quat[0], -old_quat[1], -old_quat[2], -old_quat[3]])
+    turn = quat_mul(quat, inverse)
+    for part in u.task_state.installed.values():
+        offset = np.empty(3)
+        mujoco.mju_rotVecQuat(offset, u.body_pos(part) - old_pos, turn)
+        set_free_pose(u.model, u.data, part, pos + offset,
+                      quat_mul(turn, u.data.body(part).xquat.copy()))
+    set_free_pose(u.model, u.data, "chassis", pos, quat)
+    mujoco.mj_forward(u.model, u.data)
+
+
 @pytest.mark.parametrize("factor", [0.5, 1.5])
 @pytest.mark.parametrize("event", ["flip_1", "flip_2"])
 def test_flip_counts_only_within_its_tolerance(episode: dict[str, Any], event: str,
@@ -239,8 +253,7 @@ def test_flip_counts_only_within_its_tolerance(episode: dict[str, Any], event: s
     mujoco.mju_axisAngle2Quat(tilt, np.array([1.0, 0, 0]),
                               math.radians(factor * FLAT_TOLERANCE_DEG))
     layout = u.task_state.layout["chassis"]
-    set_free_pose(u.model, u.data, "chassis", (*layout, REST_Z + 0.03), quat_mul(tilt, up))
-    mujoco.mj_forward(u.model, u.data)
+    _move_chassis(u, np.array([*layout, REST_Z + 0.03]), quat_mul(tilt, up))
     gravity = u.model.opt.gravity.copy()
     u.model.opt.gravity[:] = 0.0
     try:
