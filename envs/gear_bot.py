@@ -145,6 +145,11 @@ HANDLE_PRE = 0.05
 FLIP_RATE = 0.6
 """The turn rate (units of ``MAX_ANG_SPEED``) while turning the chassis over."""
 ANGLE_READY = math.radians(2.0)
+ALIGN_DEADBAND = math.radians(3.0)
+"""A held part within this of its socket's orientation, in a hand in its
+usual orientation, is not turned (the snap-fit allows 10 degrees), so that
+micro-radian differences between the sockets of the two sides do not show
+in the hand's pose."""
 PUSH_BACK = 0.045
 """The left hand starts its push on the joystick this far behind the stick (-y)."""
 PUSH_TRAVEL = 0.04
@@ -833,6 +838,8 @@ class GearBotEnv(LtbenchEnv):
             angle = quat_angle(turned, q_site)
             if angle < best_angle:
                 best, best_angle = turned, angle
+        if best_angle < ALIGN_DEADBAND and self._turned(side, NOMINAL_QUAT):
+            return NOMINAL_QUAT  # near enough: the hand keeps its usual orientation
         turn = quat_mul(best, np.array([q_site[0], -q_site[1], -q_site[2], -q_site[3]]))
         return quat_mul(turn, self._mocap_quat(side))
 
