@@ -403,10 +403,6 @@ class GearBotEnv(LtbenchEnv):
     aliased_stage_pairs: ClassVar[tuple[tuple[str, str], ...]] = (
         ("gear_a", "gear_b"), ("flip_2", "head"),
     )
-    timestep: ClassVar[float] = 0.004
-    """Twice the framework's: 8 substeps of 4.2 ms a control step at 30 Hz
-    (the stiff gripper welds are then as stiff as MuJoCo allows at that
-    step). A five-minute episode then costs half as much."""
     leak_object: ClassVar[tuple[str, int]] = ("chassis", 2)
     """The coordinate the stage probe's planted-leak control offsets (the chassis's z)."""
     task_state: GearBotState

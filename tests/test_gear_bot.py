@@ -305,8 +305,9 @@ def test_after_flip_2_looks_as_after_flip_1(episode: dict[str, Any], after_s: fl
     a = flatten_observation(_obs_at(episode, "flip_1", after_s), with_hidden=False)
     b = flatten_observation(_obs_at(episode, "flip_2", after_s), with_hidden=False)
     assert bool(match_features(a, b, _layout()).match)
-    chassis = slice(18 + 8 * ROW["chassis"], 18 + 8 * ROW["chassis"] + 8)
-    np.testing.assert_allclose(a[chassis], b[chassis], atol=2e-3)  # same height and pose
+    if after_s > 0:  # settled (at the event it has just been let go): the same pose
+        chassis = slice(18 + 8 * ROW["chassis"], 18 + 8 * ROW["chassis"] + 8)
+        np.testing.assert_allclose(a[chassis], b[chassis], atol=2e-3)
     hidden_a = _obs_at(episode, "flip_1", after_s)["hidden"]
     hidden_b = _obs_at(episode, "flip_2", after_s)["hidden"]
     assert hidden_a[10] == 1.0 and hidden_b[10] == 0.0  # side A up, then side B
