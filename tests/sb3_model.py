@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import functools
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -18,7 +20,9 @@ def sb3_checkpoint() -> str:
 
     env = gym.wrappers.FilterObservation(ltbench.make("ltbench/Relay-v0"),
                                          ["objects", "phase", "proprio"])
-    path = Path(tempfile.mkdtemp(prefix="ltbench-sb3-")) / "ppo.zip"
+    folder = tempfile.mkdtemp(prefix="ltbench-sb3-")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    path = Path(folder) / "ppo.zip"
     PPO("MultiInputPolicy", env, n_steps=64, batch_size=64, seed=0, device="cpu").save(path)
     env.close()
     return str(path)
