@@ -363,7 +363,20 @@ class GearBotEnv(LtbenchEnv):
     plate); the expert flips first. ``hidden`` (the events done, which side
     is up, the feeder's count) tells them all apart. The expert moves
     smoothly (as Pup Go Car's: gradual speed-ups, braking to rest, slow
-    corners), so that nothing else aliases.
+    corners), so that nothing else aliases; it sets the chassis down level
+    on its spot from the grasp's relative pose, retreats along the handle's
+    axis and leaves a held part that is within 3 degrees of its socket
+    unturned, so that the chassis's load (heavier after flip 2) and the
+    sockets' micro-radian differences do not show in the hands' poses.
+    Measured by the audit at 30 Hz over seeds 0-9: 155 aliased decision
+    points without ``hidden`` (stage pairs ``flip_2|head`` 30, the moment
+    after the last wheel, and ``wheel_a2|wheel_b2`` 125, the last steps of
+    that wheel's placement, whose half-second chunks reach past it), and
+    none with it. The stage probe (12 training, 6 test episodes at 30 Hz):
+    0.55 plain, 1.00 with ``hidden``, 1.00 with the planted leak (the
+    chassis's z lowered 2 mm) for (``gear_a``, ``gear_b``); 0.50, 1.00 and
+    0.50 for (``flip_2``, ``head``), whose aliased points are only the two
+    steps after the last wheel (12 test points), too few for the leak.
 
     ## Starting State
     From ``np_random``: the chassis (side A down, long axis along x), the
@@ -375,7 +388,8 @@ class GearBotEnv(LtbenchEnv):
     ## Episode End
     Success after ``remote``. The time limit (450 s, registered in control
     steps at 30 Hz; ``ltbench.make`` rescales it to ``control_hz``)
-    truncates. The expert needs about five minutes.
+    truncates. The expert needs about five minutes (8841 to 9087 control
+    steps at 30 Hz over seeds 0-19, 295 to 303 s).
 
     ## Perturbations
     ``remove_wheel``: a hand takes the last wheel mounted on the upper face

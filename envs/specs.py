@@ -58,7 +58,7 @@ GEAR_BOT = TaskSpec(
     "from a one-at-a-time feeder, put the head on and drive it with the remote: ten events.",
 )
 
-ALL = [RELAY, PUP_GO_CAR, CIRCUIT]
+ALL = [RELAY, PUP_GO_CAR, CIRCUIT, GEAR_BOT]
 """The registered tasks: those whose scripted expert passes ``ltbench
 verify``. Each task's docstring and the README say how far its aliasing
 proofs (``audit``, ``probe-stage``) hold."""

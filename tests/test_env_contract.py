@@ -25,6 +25,9 @@ from ltbench.registry import task_spec
 from ltbench.types import ACTION_DIM, OBS_MODES
 
 SOAK_STEPS = 10_000
+SOAK_EPISODE_STEPS = SOAK_STEPS // 2
+"""The soak resets after this many steps at the latest, so that a task with a
+longer time limit (Gear Bot's is 13,500 steps) is reset too."""
 FINGERS_CROSSED = 0.01
 """A finger opening below minus this (metres) means the fingers passed through each other."""
 
@@ -273,11 +276,13 @@ def test_random_action_soak(task_id: str) -> None:
     rng = np.random.default_rng(1234)
     episodes = 0
     obs, _ = env.reset(seed=0)
+    since_reset = 0
     try:
         for t in range(SOAK_STEPS):
             obs, reward, terminated, truncated, info = env.step(
                 rng.uniform(-1, 1, ACTION_DIM).astype(np.float32)
             )
+            since_reset += 1
             for key, value in obs.items():
                 if isinstance(value, np.ndarray):
                     assert np.all(np.isfinite(value)), (t, key)
@@ -286,9 +291,11 @@ def test_random_action_soak(task_id: str) -> None:
             assert env.observation_space.contains(obs), (t, obs["proprio"])
             for side in ("left", "right"):  # the fingers touch at 0: never pass through
                 assert u.opening(side) > -FINGERS_CROSSED, (t, side, u.opening(side))
-            if terminated or truncated or t == SOAK_STEPS - 1:
+            if terminated or truncated or since_reset == SOAK_EPISODE_STEPS or (
+                    t == SOAK_STEPS - 1):
                 assert _mujoco_warnings(u.data) == {}, (t, episodes)
                 episodes += 1
+                since_reset = 0
                 obs, _ = env.reset(seed=episodes)
     finally:
         env.close()
