@@ -76,30 +76,40 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------ rollout, verify
 def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
-                    policy_kwargs: dict[str, Any] | None = None) -> list[Any]:
+                    policy_kwargs: dict[str, Any] | None = None,
+                    context_length: int = 1) -> list[Any]:
+    from ltbench.errors import ConfigError
     from ltbench.registry import task_id
     from ltbench.results import append_rows
     from ltbench.runner import episode_json, episode_row, run_episodes
-    from ltbench.vector_eval import run_episodes_vector
+    from ltbench.vector_eval import run_episodes_vector, run_prefix_episodes
 
     task = task_id(args.task)
     configs = _chosen_configs(args, task, episodes)
     if configs is not None:
         episodes = len(configs)
     results = []
-    bar = _progress(episodes, f"{policy} on {task}", enabled=not args.json and episodes > 1)
     common: dict[str, Any] = dict(
-        seed=args.seed, episodes=episodes, mode=args.mode, obs_mode=args.obs_mode,
-        perturb=args.perturb,
+        mode=args.mode, obs_mode=args.obs_mode, perturb=args.perturb,
         env_kwargs={"control_hz": args.control_hz} if args.control_hz else None,
-        policy_kwargs=policy_kwargs, configs=configs,
-        split=args.split if configs is None else None,
+        policy_kwargs=policy_kwargs,
     )
+    draw: dict[str, Any] = dict(seed=args.seed, episodes=episodes, configs=configs,
+                                split=args.split if configs is None else None)
     video = getattr(args, "video", None)
     num_envs = getattr(args, "num_envs", 1)
-    runs = (run_episodes_vector(task, policy, num_envs=num_envs, **common)
-            if num_envs > 1 and video is None else run_episodes(task, policy, video=video,
-                                                                **common))
+    if getattr(args, "prefix_horizon", None) and getattr(args, "expert_prefix", None) is None:
+        raise ConfigError("--prefix-horizon needs --expert-prefix")
+    if getattr(args, "expert_prefix", None) is not None:
+        plan = _prefix_plan(args, task, episodes, configs)
+        episodes = len(plan)
+        runs = run_prefix_episodes(task, policy, plan, num_envs=num_envs,
+                                   horizon=args.prefix_horizon or "stage", **common)
+    elif num_envs > 1 and video is None:
+        runs = run_episodes_vector(task, policy, num_envs=num_envs, **common, **draw)
+    else:
+        runs = run_episodes(task, policy, video=video, **common, **draw)
+    bar = _progress(episodes, f"{policy} on {task}", enabled=not args.json and episodes > 1)
     for r in runs:
         results.append(r)
         if args.json:
@@ -109,12 +119,28 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
                 f"seed {r.seed:>5}  score {r.score:.3f}  success {int(r.success)}  "
                 f"steps {r.steps:>5}  stages {'>'.join(r.stages) or '-'}"
                 + (f"  recovered {r.recovered}" if r.fired else "")
+                + (f"  took over at {r.extra['takeover_stage']} (step "
+                   f"{r.extra['takeover_step']}), completed it "
+                   f"{int(r.extra['takeover_completed'])}" if "prefix" in r.extra else "")
             )
         if getattr(args, "csv", None):
-            append_rows(args.csv, [episode_row(r, args.perturb)])
+            append_rows(args.csv, [episode_row(r, args.perturb, context_length=context_length)])
         bar.update(1)
     bar.close()
     return results
+
+
+def _prefix_plan(args: argparse.Namespace, task: str, episodes: int,
+                 configs: list[int] | None) -> list[Any]:
+    """The takeovers of ``--expert-prefix``: the probe's closed-loop trials over
+    the expert's episodes of the evaluation seeds (``ltbench.probe.prefix_plan``)."""
+    from ltbench.probe import prefix_plan
+    from ltbench.registry import task_spec
+
+    hz = float(args.control_hz or task_spec(task).default_control_hz)
+    return prefix_plan(task, range(args.seed, args.seed + episodes), control_hz=hz,
+                       mode=args.mode, which=args.expert_prefix, configs=configs,
+                       split=args.split or "test")
 
 
 def _config_ids(task: str, split: str | None) -> tuple[int, ...]:
@@ -155,6 +181,15 @@ def _summary(results: Sequence[Any], label: str) -> str:
     ok = sum(r.success for r in results)
     score = bootstrap_interval([r.score for r in results])
     text = f"{label}: {ok}/{n} succeeded, mean score {score.format(3)} (95% bootstrap CI)"
+    prefix = [r for r in results if "prefix" in r.extra]
+    if prefix:
+        stages: dict[str, list[bool]] = {}
+        for r in prefix:
+            stages.setdefault(r.extra["takeover_stage"], []).append(
+                bool(r.extra["takeover_completed"]))
+        text += ("; expert prefix: the policy completed the stage it took over in "
+                 f"{sum(sum(v) for v in stages.values())}/{len(prefix)} ("
+                 + ", ".join(f"{k} {sum(v)}/{len(v)}" for k, v in stages.items()) + ")")
     fired = [r for r in results if r.fired]
     if fired:
         rec = sum(all(r.recovered) for r in fired)
@@ -290,7 +325,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     kwargs: dict[str, Any] = {"checkpoint": args.checkpoint}
     if args.commit is not None:
         kwargs["commit"] = args.commit
-    results = _run_and_report(args, spec.name, args.episodes, kwargs)
+    results = _run_and_report(args, spec.name, args.episodes, kwargs,
+                              context_length=spec.context_length)
     print(_summary(results, f"{spec.name} ({args.checkpoint}) on {args.task}"),
           file=sys.stderr if args.json else sys.stdout)
     return 0
@@ -451,6 +487,17 @@ def build_parser() -> ArgumentParser:
                    help="sequence policies: commit the temporal state from a pass over "
                         "fresh noise (noise, the default), from a pass over the clean "
                         "chunk, or from the last denoising pass")
+    p.add_argument("--expert-prefix", nargs="?", const="all", default=None, metavar="WHICH",
+                   help="expert-prefix episodes: the scripted expert drives each evaluation "
+                        "seed to the start of a stage holding an aliased decision (the "
+                        "audit's, in the expert's own episode of that seed), the policy "
+                        "observes it and takes over there. WHICH: all (the default: one "
+                        "episode per seed and decision stage), first, last, or a stage name "
+                        "(that stage on every seed)")
+    p.add_argument("--prefix-horizon", choices=["stage", "episode"], default=None,
+                   help="with --expert-prefix: the episode ends with the stage the policy "
+                        "took over in (stage, the default; at most twice the expert's steps "
+                        "in it, at least 5 s) or runs to its own end (episode)")
     p.add_argument("--json", action="store_true")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_eval)

@@ -91,6 +91,8 @@ expert's history) and then drives. The trial is *right* when the next stage
 is reached without a broken rule, *wrong* when a rule breaks (Relay: the
 wrong pad or the button out of turn), and a *timeout* after twice the
 expert's steps in that stage (at least 5 s) or at the episode's end.
+``ltbench eval --expert-prefix`` plays the same takeovers as scored
+episodes (:func:`takeover_plan`, :func:`ltbench.vector_eval.run_prefix_episodes`).
 
 Results CSV (``--csv``): one row per decision (``probe = teacher_forced``)
 and one per closed-loop trial (``probe = closed_loop``), columns
@@ -120,7 +122,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ltbench.errors import ConfigError
+from ltbench.errors import ConfigError, UnknownNameError
 from ltbench.policy import Policy, batch_obs
 from ltbench.results import append_rows, read_rows
 from ltbench.stats import Interval, proportion_interval
@@ -246,9 +248,10 @@ def _record(env: Any, task: str, seed: int, config: int | None, chunk_steps: int
     return ProbeEpisode(trajectory, arrays, config)
 
 
-def probe_runs(task: str, mode: str, seeds: Sequence[int],
-               configs: int = DEFAULT_CONFIGS) -> list[tuple[int, int | None]]:
-    """The ``(seed, config)`` of each held-out episode (module docstring)."""
+def probe_runs(task: str, mode: str, seeds: Sequence[int], configs: int = DEFAULT_CONFIGS,
+               split: str = "test") -> list[tuple[int, int | None]]:
+    """The ``(seed, config)`` of each held-out episode (module docstring);
+    ``split`` names another split to draw the configurations from."""
     from ltbench.registry import load_attr, task_spec
 
     if configs < 1:
@@ -256,7 +259,7 @@ def probe_runs(task: str, mode: str, seeds: Sequence[int],
     env_cls = load_attr(task_spec(task).entry_point)
     if not hasattr(env_cls, "config_ids"):
         return [(int(s), None) for s in seeds]
-    ids = tuple(env_cls.config_ids("test"))
+    ids = tuple(env_cls.config_ids(split))
     if mode == "one_shot":
         chosen = ids[:: max(1, len(ids) // configs)][:configs]
         return [(int(s), int(c)) for s in seeds for c in chosen]
@@ -543,12 +546,28 @@ class ClosedLoopTrial:
         return self.outcome == "right"
 
 
+def decision_stages(probe_set: ProbeSet) -> list[tuple[int, int]]:
+    """``(episode, stage)`` of each stage that holds one of an episode's
+    decisions, in episode then stage order: the closed-loop trials, and the
+    takeover points of expert-prefix episodes (:func:`takeover_plan`)."""
+    return sorted({(d.episode, d.stage) for d in probe_set.decisions})
+
+
+def stage_budget(probe_set: ProbeSet, episode: int, stage: int) -> int:
+    """The steps a policy that took over at the start of ``stage`` may take to
+    complete it: :data:`CLOSED_LOOP_FACTOR` times the expert's steps in that
+    stage of ``episode``, and at least :data:`CLOSED_LOOP_MIN_S` seconds."""
+    expert_steps = int((probe_set.episodes[episode].trajectory.stage == stage).sum())
+    return max(round(CLOSED_LOOP_FACTOR * expert_steps),
+               round(CLOSED_LOOP_MIN_S * probe_set.control_hz))
+
+
 def closed_loop(probe_set: ProbeSet, build: PolicyBuilder, *, obs_mode: str,
                 env: Any = None) -> list[ClosedLoopTrial]:
     """One trial per episode and decision stage (module docstring)."""
     import ltbench
 
-    trials = sorted({(d.episode, d.stage) for d in probe_set.decisions})
+    trials = decision_stages(probe_set)
     own_env = env is None
     env = env if env is not None else ltbench.make(
         probe_set.task, obs_mode=obs_mode, control_hz=probe_set.control_hz, mode=probe_set.mode)
@@ -566,9 +585,7 @@ def _trial(env: Any, policy: Policy, probe_set: ProbeSet, ep: int, stage: int,
     options: dict[str, Any] = {"prefix": "expert", "until_stage": int(stage)}
     if episode.config is not None:
         options["config"] = episode.config
-    expert_steps = int((episode.trajectory.stage == stage).sum())
-    budget = max(round(CLOSED_LOOP_FACTOR * expert_steps),
-                 round(CLOSED_LOOP_MIN_S * probe_set.control_hz))
+    budget = stage_budget(probe_set, ep, stage)
     obs, info = env.reset(seed=episode.seed, options=options)
     base = env.unwrapped
     policy.reset(seeds=[episode.seed])
@@ -587,6 +604,87 @@ def _trial(env: Any, policy: Policy, probe_set: ProbeSet, ep: int, stage: int,
         if terminated or truncated:
             break
     return ClosedLoopTrial(ep, stage, takeover, outcome, steps)
+
+
+# ------------------------------------------------------------- expert prefix
+TAKEOVER_RULES = ("all", "first", "last")
+"""Which decision stages of an episode get an expert-prefix episode:
+every one, the first or the last (or a stage named outright)."""
+
+
+@dataclass(frozen=True)
+class Takeover:
+    """One expert-prefix episode: the expert drives ``seed`` (under ``config``)
+    to the start of ``stage``, and the policy takes over there."""
+
+    seed: int
+    config: int | None
+    stage: int
+    stage_name: str
+    step: int
+    """The first step of ``stage`` in the noise-free expert's episode: the
+    step at which the policy takes over."""
+    budget: int
+    """The steps the policy gets to complete the stage (:func:`stage_budget`)."""
+    decision: int | None
+    """The stage's first decision step (``None``: a stage named without one)."""
+    distance: int | None
+    """That decision's disambiguation distance (``None``: never, or no decision)."""
+
+
+def prefix_plan(task: str, seeds: Sequence[int], *, control_hz: float, mode: str = "language",
+                which: str = "all", configs: Sequence[int] | None = None,
+                split: str = "test") -> list[Takeover]:
+    """:func:`takeover_plan` over the noise-free expert's episodes of
+    ``seeds``: under ``configs`` (one per seed) when given, else under the
+    configurations the probe draws from ``split`` (:func:`probe_runs`)."""
+    from ltbench.registry import task_id
+
+    full_id = task_id(task)
+    if configs is not None:
+        if len(configs) != len(seeds):
+            raise ConfigError(f"configs has {len(configs)} entries for {len(seeds)} seeds")
+        runs: list[tuple[int, int | None]] = [(int(s), int(c))
+                                              for s, c in zip(seeds, configs, strict=True)]
+    else:
+        runs = probe_runs(full_id, mode, seeds, split=split)
+    episodes = collect_episodes(full_id, runs, control_hz=control_hz, mode=mode)
+    return takeover_plan(ProbeSet.from_episodes(full_id, mode, control_hz, episodes), which)
+
+
+def takeover_plan(probe_set: ProbeSet, which: str = "all") -> list[Takeover]:
+    """The expert-prefix episodes of ``probe_set``'s episodes, in episode then
+    stage order: one per episode and stage holding a decision
+    (:func:`decision_stages`, the closed loop's trials) with ``which="all"``,
+    its first or last such stage with ``first`` or ``last``, or, given a
+    stage name, that stage in every episode (whether or not it holds a
+    decision: DESIGN 3.4's ``until_stage``)."""
+    names = probe_set.stage_names
+    if which not in TAKEOVER_RULES and which not in names:
+        raise UnknownNameError("expert-prefix rule or stage", which, [*TAKEOVER_RULES, *names],
+                               where=probe_set.task)
+    held: dict[int, list[int]] = defaultdict(list)
+    for ep, stage in decision_stages(probe_set):
+        held[ep].append(stage)
+    first: dict[tuple[int, int], Decision] = {}
+    for decision in probe_set.decisions:  # in episode and time order
+        first.setdefault((decision.episode, decision.stage), decision)
+    plan = []
+    for ep, episode in enumerate(probe_set.episodes):
+        stages = ([names.index(which)] if which not in TAKEOVER_RULES else
+                  {"all": held[ep], "first": held[ep][:1], "last": held[ep][-1:]}[which])
+        for stage in stages:
+            entered = np.flatnonzero(episode.trajectory.stage >= stage)
+            if not entered.size:
+                raise ConfigError(f"the expert never reaches stage {names[stage]!r} of "
+                                  f"{probe_set.task} on seed {episode.seed}")
+            d = first.get((ep, stage))
+            plan.append(Takeover(
+                seed=episode.seed, config=episode.config, stage=stage, stage_name=names[stage],
+                step=int(entered[0]), budget=stage_budget(probe_set, ep, stage),
+                decision=None if d is None else d.timestep,
+                distance=None if d is None else d.distance))
+    return plan
 
 
 # ------------------------------------------------------------------- summary
@@ -780,7 +878,6 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
     :data:`~ltbench.data.EVAL_SEED_START`) is the first evaluation seed.
     """
     from ltbench.data import EVAL_SEED_START, check_eval_seeds
-    from ltbench.errors import UnknownNameError
     from ltbench.learned import read_spec
     from ltbench.registry import policy_entry_points, task_id, task_spec
 

@@ -2,7 +2,9 @@
 
 Reads one or more results CSVs (one row per episode, :mod:`ltbench.results`),
 groups the episodes by task, configuration split, mode, perturbation, policy
-and context length, and for each group gives
+and context length (an expert-prefix episode's mode reads
+``<mode>+prefix@<takeover stage>``, so it is never pooled with full
+episodes), and for each group gives
 
 - the mean score with a 95% percentile bootstrap interval, resampling
   training seeds and then episodes (:func:`ltbench.stats.bootstrap_interval`);
@@ -44,7 +46,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from ltbench.errors import LtbenchError
-from ltbench.results import COLUMNS, read_rows, row_key
+from ltbench.results import ADDED_COLUMNS, COLUMNS, read_rows, row_key
 from ltbench.stats import DEFAULT_RESAMPLES, Interval, bootstrap_interval, proportion_interval
 
 if TYPE_CHECKING:
@@ -157,7 +159,7 @@ def _read_file(path: Path) -> list[dict[str, str]]:
         header = next(csv.reader(f), None)
     if not header:
         raise ResultsError(f"results file {path} is empty (no header, no rows)")
-    missing = [c for c in COLUMNS if c not in header]
+    missing = [c for c in COLUMNS if c not in header and c not in ADDED_COLUMNS]
     unexpected = [c for c in header if c not in COLUMNS]
     if missing or unexpected:
         raise ResultsError(f"{path} is not an ltbench results CSV: missing columns {missing}, "
@@ -188,7 +190,8 @@ def _parse(row: Mapping[str, str], where: str) -> Episode:
         raise ResultsError(f"{where}: success {row['success']!r} must be 0 or 1")
     fired = _json_list(row["fired"], "fired", where)
     recovered = _json_list(row["recovered"], "recovered", where)
-    key = GroupKey(row["task"], row["split"], row["mode"], row["perturbation"], row["policy"],
+    mode = row["mode"] + (f"+prefix@{row['takeover_stage']}" if row["prefix"] else "")
+    key = GroupKey(row["task"], row["split"], mode, row["perturbation"], row["policy"],
                    context_length)
     return Episode(key, row["train_seed"], score, row["success"] == "1", bool(fired),
                    bool(fired) and all(bool(r) for r in recovered), row.get("preset", ""))

@@ -5,6 +5,17 @@ file opened with ``O_APPEND`` under an exclusive ``flock``, then flushed to
 disk, so concurrent writers never interleave and a killed writer leaves
 either the whole row or none of it. :func:`read_rows` skips a torn last line
 (a writer killed mid-``write`` on an unusual filesystem) rather than fail.
+
+Expert-prefix episodes (``ltbench eval --expert-prefix``,
+:func:`ltbench.vector_eval.run_prefix_episodes`) fill four columns that full
+episodes leave empty: ``prefix`` (``expert``), ``takeover_stage`` (the stage
+at whose start the policy took over; both are part of an episode's key, so
+a prefix episode never stands in for the full episode of the same seed),
+``takeover_step`` (the episode step at which it took over) and
+``takeover_completed`` (1 when the policy completed that stage). They came
+after the first schema (:data:`ADDED_COLUMNS`): a file written before them
+still reads (they read as empty) and still takes rows that leave them
+empty, in its own column order.
 """
 
 from __future__ import annotations
@@ -21,15 +32,20 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from ltbench.errors import ConfigError
+
 COLUMNS = (
-    "task", "config", "split", "mode", "perturbation", "policy", "context_length",
-    "train_seed", "eval_seed", "score", "success", "stages", "steps", "wall_s",
-    "latency_ms_mean", "latency_ms_p95", "fired", "recovered", "sha256",
+    "task", "config", "split", "mode", "perturbation", "prefix", "takeover_stage", "policy",
+    "context_length", "train_seed", "eval_seed", "score", "success", "stages", "steps",
+    "takeover_step", "takeover_completed", "wall_s", "latency_ms_mean", "latency_ms_p95",
+    "fired", "recovered", "sha256",
     "ltbench_version", "code_revision", "mujoco_version", "renderer", "hostname",
 )
-KEY_COLUMNS = ("task", "config", "split", "mode", "perturbation", "policy", "context_length",
-               "train_seed", "eval_seed")
+KEY_COLUMNS = ("task", "config", "split", "mode", "perturbation", "prefix", "takeover_stage",
+               "policy", "context_length", "train_seed", "eval_seed")
 """The columns that identify an episode: a rerun skips rows whose key exists."""
+ADDED_COLUMNS = ("prefix", "takeover_stage", "takeover_step", "takeover_completed")
+"""Columns added after the first schema: a file may lack them (module docstring)."""
 
 
 @cache
@@ -87,10 +103,14 @@ def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]],
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     rows = list(rows)
-    lines = [format_row(r, columns) for r in rows]
+    for r in rows:
+        format_row(r, columns)  # unknown columns raise before the file is touched
     fd = os.open(p, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
+        written = _file_columns(p, columns, rows)
+        lines = [format_row({k: v for k, v in r.items() if k in written}, written)
+                 for r in rows]
         if key_columns is not None:
             seen = {row_key(r, key_columns) for r in read_rows(p, columns)}
             kept = []
@@ -110,17 +130,51 @@ def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]],
     return len(lines)
 
 
+def _file_columns(path: Path, columns: tuple[str, ...],
+                  rows: list[Mapping[str, Any]]) -> tuple[str, ...]:
+    """The columns to write rows in: ``columns``, or those of the file's header
+    when it was written before :data:`ADDED_COLUMNS` (the rows must leave the
+    columns it lacks empty)."""
+    header = file_header(path)
+    if header is None or header == columns:
+        return columns
+    lacking = [c for c in columns if c not in header]
+    if set(header) - set(columns) or set(lacking) - set(ADDED_COLUMNS):
+        raise ConfigError(f"{path} has columns {list(header)}, not those of this table "
+                          f"({list(columns)})")
+    filled = sorted({c for r in rows for c in lacking if _cell(r.get(c)) != ""})
+    if filled:
+        raise ConfigError(f"{path} was written before the columns {filled}, which these "
+                          f"rows fill: write them to a new file")
+    return header
+
+
+def file_header(path: str | os.PathLike[str]) -> tuple[str, ...] | None:
+    """The column names of a CSV's header line (``None``: no file, or empty)."""
+    p = Path(path)
+    if not p.exists():
+        return None
+    with p.open(newline="") as f:
+        header = next(csv.reader(f), None)
+    return tuple(header) if header else None
+
+
 def read_rows(path: str | os.PathLike[str],
               columns: tuple[str, ...] = COLUMNS) -> list[dict[str, str]]:
-    """Every complete row of a results CSV (a torn last line is skipped)."""
+    """Every complete row of a results CSV (a torn last line is skipped), with
+    every one of ``columns``: those the file lacks (:data:`ADDED_COLUMNS`, in a
+    file written before them) read as empty."""
     p = Path(path)
     if not p.exists():
         return []
     text = p.read_text()
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
-    rows = list(csv.DictReader(io.StringIO(text)))
-    return [r for r in rows if None not in r and len(r) == len(columns)]
+    reader = csv.DictReader(io.StringIO(text))
+    rows = [r for r in reader if None not in r and None not in r.values()]
+    lacking = [c for c in columns if c not in (reader.fieldnames or ())]
+    return [{c: r.get(c, "") for c in columns} if lacking else r for r in rows
+            if len(r) == len(columns) - len(lacking)]
 
 
 def row_key(row: Mapping[str, Any],

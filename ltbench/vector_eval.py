@@ -29,15 +29,48 @@ every environment).
 Timing differs from the sequential runner by construction: ``wall_s`` is
 the episode's wall-clock time with its neighbours stepping beside it, and
 each latency is that of one batched ``act`` call.
+
+Expert-prefix episodes (:func:`run_prefix_episodes`, ``ltbench eval
+--expert-prefix``; DESIGN 3.4 and 6). The takeover points are the memory
+probe's closed-loop trials (:func:`ltbench.probe.takeover_plan`): the
+aliasing audit's decisions in the noise-free expert's episodes of the same
+seeds, and the start of each stage that holds one. The episode is reset
+plainly, with its seed, and the scripted expert drives it, live, until the
+rubric enters that stage: each step the policy is called on every
+environment's observation as usual, and for an environment still in its
+prefix the expert's action (``expert_action()``, the same call, in the same
+loop, as the reset option ``{"prefix": "expert", "until_stage": k}``) is
+stepped in place of the policy's. So the policy observes every step of the
+prefix through its ``act`` path, in order, and its temporal state holds the
+expert's history when it takes over, as in the probe's closed-loop trials
+(a test checks the observations against the reset option's
+``prefix_trajectory``). The reset option itself does not fit a batch: it
+plays the whole prefix inside ``reset``, and feeding its observations to
+the policy afterwards would step the memory of every other environment in
+the batch as well. Driving it live also keeps the episode's time limit
+counted from its first step, as for a full episode.
+
+From the takeover the policy drives. With ``horizon="stage"`` (the
+default) the episode ends when the policy completes the stage it took over
+in (the rubric enters the next one), breaks a rule, runs out of the
+stage's budget (:func:`ltbench.probe.stage_budget`: twice the expert's
+steps in that stage, at least 5 s) or reaches the time limit: short
+episodes that isolate one aliased decision, as DESIGN 3.4 describes them,
+and the probe's closed-loop trial. With ``horizon="episode"`` the policy
+drives to the episode's own end. Either way the score is the rubric's for
+the whole episode (the prefix's milestones included), ``steps`` counts the
+prefix, ``takeover_step`` says where the policy took over,
+``takeover_completed`` whether it completed that stage, and the latency
+figures cover the steps the policy drove.
 """
 
 from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,18 +79,47 @@ from ltbench.policy import Policy, make_policy
 from ltbench.runner import StreamHash, make_env
 from ltbench.types import EpisodeResult
 
+if TYPE_CHECKING:
+    from ltbench.probe import Takeover
+
+HORIZONS = ("stage", "episode")
+"""How long the policy drives an expert-prefix episode (module docstring)."""
+
+PolicyArg = str | Callable[[Any, int], Policy]
+"""A registered policy name, or ``build(vector_env, num_envs) -> Policy``."""
+
+
+@dataclass(frozen=True)
+class _Planned:
+    """One episode to play: its seed, its reset options and its takeover."""
+
+    seed: int
+    options: dict[str, Any]
+    takeover: Takeover | None = None
+
 
 @dataclass
 class _Slot:
     """What one sub-environment is running: an episode, or filler (``index`` None)."""
 
     index: int | None
-    seed: int
-    options: dict[str, Any]
+    plan: _Planned
     hash: StreamHash = field(default_factory=StreamHash)
     latencies: list[float] = field(default_factory=list)
     steps: int = 0
     start: float = field(default_factory=time.perf_counter)
+    takeover_step: int | None = None
+    """The step at which the policy took over (``None``: not yet)."""
+    completed: bool = False
+    """Whether the policy completed the stage it took over in."""
+
+    @property
+    def seed(self) -> int:
+        return self.plan.seed
+
+    @property
+    def in_prefix(self) -> bool:
+        return self.plan.takeover is not None and self.takeover_step is None
 
 
 def make_vector_env(task: str, num_envs: int, *, mode: str = "language",
@@ -72,7 +134,7 @@ def make_vector_env(task: str, num_envs: int, *, mode: str = "language",
 
 def run_episodes_vector(
     task: str,
-    policy: str,
+    policy: PolicyArg,
     *,
     seed: int,
     episodes: int = 1,
@@ -88,84 +150,189 @@ def run_episodes_vector(
 ) -> Iterator[EpisodeResult]:
     """Yield one :class:`EpisodeResult` per episode, in episode order, running
     ``min(num_envs, episodes)`` environments side by side (arguments as
-    :func:`ltbench.runner.run_episodes`; no video)."""
+    :func:`ltbench.runner.run_episodes`; no video). ``policy`` may also be a
+    builder, ``build(vector_env, num_envs)``, of a policy that is not
+    registered (``policy_kwargs`` are then not used)."""
     if configs is not None and len(configs) != episodes:
         raise ConfigError(f"configs has {len(configs)} entries for {episodes} episodes")
-    if num_envs < 1:
-        raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
-    base = dict(options or {})
-    if perturb is not None:
-        base["perturbations"] = [perturb]
+    base = _base_options(perturb, options)
 
-    def episode_options(i: int) -> dict[str, Any]:
+    def planned(i: int) -> _Planned:
         opts = dict(base)
         if configs is not None:
             opts["config"] = int(configs[i])
         elif split is not None:
             opts["split"] = split
-        return opts
+        return _Planned(seed + i, opts)
 
-    envs = make_vector_env(task, min(num_envs, episodes), mode=mode, obs_mode=obs_mode,
+    yield from _play(task, policy, [planned(i) for i in range(episodes)], seed=seed,
+                     num_envs=num_envs, mode=mode, obs_mode=obs_mode, env_kwargs=env_kwargs,
+                     policy_kwargs=policy_kwargs)
+
+
+def run_prefix_episodes(
+    task: str,
+    policy: PolicyArg,
+    plan: Sequence[Takeover],
+    *,
+    num_envs: int = 4,
+    horizon: str = "stage",
+    mode: str = "language",
+    obs_mode: str = "state",
+    perturb: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    policy_kwargs: dict[str, Any] | None = None,
+    options: dict[str, Any] | None = None,
+) -> Iterator[EpisodeResult]:
+    """Yield one expert-prefix episode per takeover of ``plan``
+    (:func:`ltbench.probe.takeover_plan`), in plan order (module docstring).
+
+    Each runs on its takeover's seed and configuration; the policy's root
+    seed is the first takeover's. ``horizon`` is ``stage`` (the episode ends
+    with the stage the policy took over in) or ``episode``. Each result's
+    ``extra`` holds ``prefix`` (``"expert"``), ``takeover_stage``,
+    ``takeover_step`` and ``takeover_completed``. ``env_kwargs`` should give
+    the ``control_hz`` the plan was made at.
+    """
+    if horizon not in HORIZONS:
+        raise ConfigError(f"horizon must be one of {', '.join(HORIZONS)}, got {horizon!r}")
+    if not plan:
+        raise ConfigError("the expert-prefix plan is empty: no aliased decision points "
+                          "in the expert's episodes of these seeds")
+    base = _base_options(perturb, options)
+    planned = [_Planned(t.seed, base if t.config is None else {**base, "config": t.config}, t)
+               for t in plan]
+    yield from _play(task, policy, planned, seed=plan[0].seed, num_envs=num_envs, mode=mode,
+                     obs_mode=obs_mode, env_kwargs=env_kwargs, policy_kwargs=policy_kwargs,
+                     horizon=horizon)
+
+
+def _base_options(perturb: str | None, options: dict[str, Any] | None) -> dict[str, Any]:
+    base = dict(options or {})
+    if perturb is not None:
+        base["perturbations"] = [perturb]
+    return base
+
+
+def _play(task: str, policy: PolicyArg, plan: list[_Planned], *, seed: int, num_envs: int,
+          mode: str, obs_mode: str, env_kwargs: dict[str, Any] | None,
+          policy_kwargs: dict[str, Any] | None, horizon: str = "stage",
+          ) -> Iterator[EpisodeResult]:
+    if num_envs < 1:
+        raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
+    envs = make_vector_env(task, min(num_envs, len(plan)), mode=mode, obs_mode=obs_mode,
                            **(env_kwargs or {}))
     try:
-        pol = make_policy(policy, envs, seed=seed, **(policy_kwargs or {}))
-        yield from _run(envs, pol, policy, mode, seed, episodes, episode_options)
+        if isinstance(policy, str):
+            pol = make_policy(policy, envs, seed=seed, **(policy_kwargs or {}))
+            name = policy
+        else:
+            pol = policy(envs, envs.num_envs)
+            name = pol.metadata.name
+        yield from _Loop(envs, pol, name, mode, plan, horizon).run()
     finally:
         envs.close()
 
 
-def _run(envs: Any, pol: Policy, policy: str, mode: str, seed: int, episodes: int,
-         episode_options: Any) -> Iterator[EpisodeResult]:
-    n = envs.num_envs
-    slots = [_Slot(i, seed + i, episode_options(i)) for i in range(n)]
-    obs = _reset(envs, pol, slots, np.ones(n, bool), first=True)
-    upcoming = iter(range(n, episodes))
-    finished: dict[int, EpisodeResult] = {}
-    emitted = 0
-    while any(s.index is not None for s in slots):
-        t0 = time.perf_counter()
-        actions = pol.act(obs)
-        latency = time.perf_counter() - t0
-        for i, slot in enumerate(slots):
-            slot.latencies.append(latency)
-            slot.hash.action(actions[i])
-        obs, _, terminated, truncated, infos = envs.step(actions)
-        done = np.logical_or(terminated, truncated)
-        for i, slot in enumerate(slots):
-            slot.hash.obs(_row(obs, i))
-            slot.steps += 1
-            if done[i] and slot.index is not None:
-                finished[slot.index] = _result(envs, i, slot, _info_row(infos, i), policy, mode)
-        for i in map(int, np.flatnonzero(done)):
-            nxt = next(upcoming, None)
-            slots[i] = (_Slot(nxt, seed + nxt, episode_options(nxt)) if nxt is not None
-                        else _Slot(None, slots[i].seed, slots[i].options))
-        if done.any() and any(s.index is not None for s in slots):
-            obs = _reset(envs, pol, slots, done)
-        while emitted in finished:
-            yield finished.pop(emitted)
-            emitted += 1
+class _Loop:
+    """The batched episode loop: slots refilled from ``plan`` as episodes end."""
+
+    def __init__(self, envs: Any, pol: Policy, policy: str, mode: str, plan: list[_Planned],
+                 horizon: str) -> None:
+        self.envs, self.pol, self.policy, self.mode = envs, pol, policy, mode
+        self.plan, self.horizon = plan, horizon
+
+    def run(self) -> Iterator[EpisodeResult]:
+        envs, n = self.envs, self.envs.num_envs
+        slots = [_Slot(i, self.plan[i]) for i in range(n)]
+        obs = self._reset(slots, np.ones(n, bool), first=True)
+        upcoming = iter(range(n, len(self.plan)))
+        finished: dict[int, EpisodeResult] = {}
+        emitted = 0
+        while any(s.index is not None for s in slots):
+            t0 = time.perf_counter()
+            actions = np.array(self.pol.act(obs))
+            latency = time.perf_counter() - t0
+            for i, slot in enumerate(slots):
+                if slot.in_prefix:  # the policy observed; the expert drives
+                    actions[i] = _base_env(envs, i).expert_action()
+                else:
+                    slot.latencies.append(latency)
+                slot.hash.action(actions[i])
+            obs, _, terminated, truncated, infos = envs.step(actions)
+            done = np.logical_or(terminated, truncated)
+            for i, slot in enumerate(slots):
+                slot.hash.obs(_row(obs, i))
+                slot.steps += 1
+                if slot.plan.takeover is not None:
+                    done[i] |= self._track(i, slot, bool(done[i]))
+                if done[i] and slot.index is not None:
+                    finished[slot.index] = self._result(i, slot, _info_row(infos, i))
+            for i in map(int, np.flatnonzero(done)):
+                nxt = next(upcoming, None)
+                slots[i] = (_Slot(nxt, self.plan[nxt]) if nxt is not None
+                            else _Slot(None, slots[i].plan))
+            if done.any() and any(s.index is not None for s in slots):
+                obs = self._reset(slots, done)
+            while emitted in finished:
+                yield finished.pop(emitted)
+                emitted += 1
+
+    def _track(self, i: int, slot: _Slot, done: bool) -> bool:
+        """Follow an expert-prefix episode after a step: the takeover, then the
+        policy's stage; ``True`` when the horizon ends the episode."""
+        takeover = slot.plan.takeover
+        assert takeover is not None
+        result = _base_env(self.envs, i).result
+        if slot.takeover_step is None:
+            if result.stage >= takeover.stage:
+                slot.takeover_step = slot.steps
+            elif done and slot.index is not None:
+                raise RuntimeError(
+                    f"the expert did not reach stage {takeover.stage_name!r} on seed "
+                    f"{slot.seed} (stopped at {result.stage_name!r} after {slot.steps} steps)")
+            return False
+        slot.completed |= result.stage > takeover.stage
+        return self.horizon == "stage" and (
+            slot.completed or slot.steps - slot.takeover_step >= takeover.budget)
+
+    def _reset(self, slots: list[_Slot], mask: np.ndarray, first: bool = False) -> Any:
+        """Reset the masked environments, each with its slot's seed and options,
+        and the policy's memory of them; hash their first observations."""
+        envs = self.envs
+        seeds: list[int | None] = [s.seed if m else None
+                                   for s, m in zip(slots, mask, strict=True)]
+        obs = None
+        if first:  # every environment at once, then those whose options differ from the first's
+            obs, _ = envs.reset(seed=seeds, options=dict(slots[0].plan.options))
+            mask = np.array([s.plan.options != slots[0].plan.options for s in slots])
+        for i in map(int, np.flatnonzero(mask)):
+            one = np.zeros(len(slots), bool)
+            one[i] = True
+            obs, _ = envs.reset(seed=seeds, options={**slots[i].plan.options, "reset_mask": one})
+        assert obs is not None, "reset an empty mask"
+        self.pol.reset(np.array([s is not None for s in seeds]), seeds)
+        for i, (slot, seed) in enumerate(zip(slots, seeds, strict=True)):
+            if seed is not None:
+                slot.hash.obs(_row(obs, i))
+                takeover = slot.plan.takeover
+                if takeover is not None and _base_env(envs, i).result.stage >= takeover.stage:
+                    slot.takeover_step = 0  # a takeover at the start: no prefix
+        return obs
+
+    def _result(self, i: int, slot: _Slot, info: dict[str, Any]) -> EpisodeResult:
+        result = _result(self.envs, i, slot, info, self.policy, self.mode)
+        takeover = slot.plan.takeover
+        if takeover is not None:
+            result.extra.update(prefix="expert", takeover_stage=takeover.stage_name,
+                                takeover_step=slot.takeover_step,
+                                takeover_completed=slot.completed)
+        return result
 
 
-def _reset(envs: Any, pol: Policy, slots: list[_Slot], mask: np.ndarray,
-           first: bool = False) -> Any:
-    """Reset the masked environments, each with its slot's seed and options, and
-    the policy's memory of them; hash their first observations."""
-    seeds: list[int | None] = [s.seed if m else None for s, m in zip(slots, mask, strict=True)]
-    obs = None
-    if first:  # every environment at once, then those whose options differ from the first's
-        obs, _ = envs.reset(seed=seeds, options=dict(slots[0].options))
-        mask = np.array([s.options != slots[0].options for s in slots])
-    for i in map(int, np.flatnonzero(mask)):
-        one = np.zeros(len(slots), bool)
-        one[i] = True
-        obs, _ = envs.reset(seed=seeds, options={**slots[i].options, "reset_mask": one})
-    assert obs is not None, "reset an empty mask"
-    pol.reset(np.array([s is not None for s in seeds]), seeds)
-    for i, (slot, seed) in enumerate(zip(slots, seeds, strict=True)):
-        if seed is not None:
-            slot.hash.obs(_row(obs, i))
-    return obs
+def _base_env(envs: Any, i: int) -> Any:
+    """The ``i``-th environment itself (the expert reads its simulator state)."""
+    return envs.envs[i].unwrapped
 
 
 def _row(obs: dict[str, Any], i: int) -> dict[str, Any]:
@@ -194,7 +361,7 @@ def _result(envs: Any, i: int, slot: _Slot, info: dict[str, Any], policy: str,
             mode: str) -> EpisodeResult:
     assert slot.index is not None
     fired = list(info.get("fired", []))
-    lat = np.array(slot.latencies) * 1e3
+    lat = np.array(slot.latencies or [0.0]) * 1e3  # none: the episode ended at the takeover
     return EpisodeResult(
         task=str(_attr(envs, "task_id", i, "")), config=int(_attr(envs, "config", i, 0) or 0),
         seed=slot.seed, score=float(info["score"]), success=bool(info["success"]),
