@@ -115,12 +115,18 @@ class ModelConfig:
 
 
 def instruction_features(texts: Sequence[str], buckets: int) -> Tensor:
-    """A bag of hashed words (stable across processes), (N, buckets)."""
-    out = torch.zeros(len(texts), buckets)
-    for i, text in enumerate(texts):
+    """A bag of hashed words (stable across processes), (N, buckets).
+
+    Each distinct text is hashed once: a training batch repeats one
+    instruction at every timestep, and hashing it per timestep cost a
+    quarter of a tiny training step."""
+    unique = list(dict.fromkeys(texts))
+    bags = torch.zeros(len(unique), buckets)
+    for i, text in enumerate(unique):
         for word in text.lower().replace(",", " ").split():
-            out[i, zlib.crc32(word.encode()) % buckets] += 1.0
-    return out
+            bags[i, zlib.crc32(word.encode()) % buckets] += 1.0
+    row = {text: i for i, text in enumerate(unique)}
+    return bags[torch.tensor([row[text] for text in texts], dtype=torch.long)]
 
 
 # --------------------------------------------------------------------- encoder

@@ -112,6 +112,11 @@ def test_instruction_features_are_stable_bags_of_words() -> None:
     a = instruction_features(["tap pad A, then pad B"], 32)
     b = instruction_features(["tap pad a then pad b"], 32)
     assert torch.equal(a, b) and a.sum() == 6
+    texts = ["press the button", "tap pad A, then pad B", "press the button"]
+    mixed = instruction_features(texts, 32)  # each distinct text hashed once
+    assert all(torch.equal(mixed[i], instruction_features([t], 32)[0])
+               for i, t in enumerate(texts))
+    assert instruction_features([], 32).shape == (0, 32)
 
 
 def test_the_flow_head_samples_both_modes_of_a_bimodal_target() -> None:
