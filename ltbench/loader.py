@@ -129,6 +129,11 @@ class SequenceBatch:
     """``(B, T)``."""
     valid: BoolArray
     """``(B, T)``."""
+    start_step: IntArray | None = None
+    """``(B,)``: the episode timestep of each sequence's first step (0 where
+    the sequence starts its episode, or starts with a paired video). A
+    temporal layer that counts timesteps since the episode's start (the TTT
+    layer's RoPE index) starts its count there, as it would at inference."""
 
     @property
     def instruction(self) -> list[str]:
@@ -351,6 +356,7 @@ class SequenceLoader:
         episode_start = np.zeros((B, T), bool)
         stage = np.zeros((B, T), np.int64)
         valid = np.zeros((B, T), bool)
+        start_step = np.zeros(B, np.int64)
         instructions = []
         offsets = np.arange(H)
         for b, pieces in enumerate(rows):
@@ -373,11 +379,12 @@ class SequenceLoader:
                 valid[b, window] = True
                 t += piece.length
             episode_start[b, 0] = True
+            start_step[b] = pieces[0].source.lo + pieces[0].start
             instructions.append(self.episodes[pieces[-1].source.episode].instruction)
         obs["instruction"] = instructions
         return SequenceBatch(obs=obs, actions=actions, action_mask=action_mask,
                              loss_mask=loss_mask, episode_start=episode_start, stage=stage,
-                             valid=valid)
+                             valid=valid, start_step=start_step)
 
     @classmethod
     def from_datasets(cls, paths: Sequence[str | os.PathLike[str]], **kwargs: Any

@@ -121,7 +121,34 @@ def batch_tensors(batch: Any, model: PolicyModel, device: str = "cpu") -> dict[s
         "action_mask": torch.as_tensor(batch.action_mask, device=device),
         "loss_mask": torch.as_tensor(batch.loss_mask & batch.valid, device=device),
         "episode_start": torch.as_tensor(batch.episode_start, device=device),
+        "start_step": (None if getattr(batch, "start_step", None) is None
+                       else torch.as_tensor(batch.start_step, device=device)),
     }
+
+
+def starting_state(model: PolicyModel, t: dict[str, Any]) -> tuple[Any, Any]:
+    """The temporal state and episode-start mask a batch's first segment begins with.
+
+    A sequence cut from the middle of an episode starts from the initial
+    state (the TTT layer's ``W0``), but a layer that counts timesteps since
+    the episode's start (its ``pos``, the RoPE index) counts from the
+    sequence's true ``start_step``, as it will at inference; its first step
+    then no longer resets that count. Without ``start_step``, or for layers
+    without a count, the batch's own mask and a fresh state (``None``)."""
+    first = t.get("start_step")
+    if first is None or not bool((first > 0).any()):
+        return None, t["episode_start"]
+    states = model.initial_state(int(first.shape[0]))
+    counted = False
+    for state in states:
+        if isinstance(state, dict) and "pos" in state:
+            state["pos"] = first.to(state["pos"].dtype)
+            counted = True
+    if not counted:
+        return None, t["episode_start"]
+    episode_start = t["episode_start"].clone()
+    episode_start[:, 0] &= first == 0
+    return states, episode_start
 
 
 class LossModule(torch.nn.Module):
@@ -151,7 +178,7 @@ def sequence_loss(model: PolicyModel, t: dict[str, Any], cfg: TrainConfig,
     seg = cfg.segment or total_t
     weight_all = t["loss_mask"].float().sum().clamp(min=1.0)
     loss_fn = ddp if ddp is not None else model.loss
-    states = None
+    states, episode_start = starting_state(model, t)
     total = 0.0
     for s0 in range(0, total_t, seg):
         sl = slice(s0, s0 + seg)
@@ -160,7 +187,7 @@ def sequence_loss(model: PolicyModel, t: dict[str, Any], cfg: TrainConfig,
         sync = ddp.no_sync() if ddp is not None and not last else contextlib.nullcontext()
         with sync:
             loss, states = loss_fn(obs, t["actions"][:, sl], t["action_mask"][:, sl],
-                                   t["loss_mask"][:, sl], t["episode_start"][:, sl], states,
+                                   t["loss_mask"][:, sl], episode_start[:, sl], states,
                                    shared_tau=cfg.shared_tau, generator=generator)
             w = t["loss_mask"][:, sl].float().sum() / weight_all
             if backward and (w > 0 or ddp is not None):

@@ -61,6 +61,8 @@ def test_sequences_are_contiguous_and_chunks_reach_past_the_window_not_the_episo
         assert batch.action_mask[b, n - 1].tolist() == [last + h < length for h in range(4)]
         assert batch.actions[b, n - 1, 0, 0] == last
     assert {int(s) for s in batch.obs["step"][:, 0]} > {0}  # starts vary
+    # each sequence says which episode step it starts at
+    assert np.array_equal(batch.start_step, batch.obs["step"][:, 0].astype(np.int64))
 
 
 def test_sampling_is_seeded_and_deterministic() -> None:

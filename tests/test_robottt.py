@@ -240,6 +240,48 @@ def test_positions_count_timesteps_since_the_episode_start() -> None:
     assert positions(torch.tensor([5, 9]), start).tolist() == [[5, 6, 0, 1], [0, 1, 2, 3]]
 
 
+def test_a_sequence_cut_from_mid_episode_trains_at_the_positions_inference_uses(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loader cuts training sequences anywhere in an episode; the RoPE
+    index must then count from the sequence's true start step (inference
+    counts from the episode's start), across truncated-BPTT segments too,
+    while the fast weights still start from ``W0``."""
+    import robottt.ttt as ttt_module
+    from ltbench.train import TrainConfig, sequence_loss, starting_state
+
+    cfg = ModelConfig(**SMALL, temporal=temporal_name())
+    torch.manual_seed(0)
+    model = PolicyModel(cfg, ttt_factory)
+    b, t = 2, 6
+    batch = {"obs": fake_obs(b, t, cfg), "actions": torch.randn(b, t, cfg.chunk, 16),
+             "action_mask": torch.ones(b, t, cfg.chunk, dtype=torch.bool),
+             "loss_mask": torch.ones(b, t, dtype=torch.bool), "episode_start": starts(b, t),
+             "start_step": torch.tensor([0, 40])}
+    seen: list[list[list[int]]] = []
+    real = ttt_module.positions
+
+    def recording(pos0: torch.Tensor, episode_start: torch.Tensor) -> torch.Tensor:
+        out = real(pos0, episode_start)
+        seen.append(out.tolist())
+        return out
+
+    monkeypatch.setattr(ttt_module, "positions", recording)
+    sequence_loss(model, batch, TrainConfig(steps=1, segment=3), backward=False)
+    per_layer = len(seen) // 2  # two segments, every block's layer once each
+    first, second = seen[0], seen[per_layer]
+    assert first == [[0, 1, 2], [40, 41, 42]] and second == [[3, 4, 5], [43, 44, 45]]
+    # the mid-episode row still starts from W0, like the row that starts its episode
+    states, start = starting_state(model, batch)
+    fresh = model.initial_state(b)
+    assert start[:, 0].tolist() == [True, False]
+    for got, want in zip(states, fresh, strict=True):
+        assert all(torch.equal(got[k], want[k]) for k in got if k != "pos")
+    seen.clear()
+    sequence_loss(model, {**batch, "start_step": None}, TrainConfig(steps=1, segment=3),
+                  backward=False)
+    assert seen[0] == [[0, 1, 2], [0, 1, 2]]  # without start steps, every row counts from 0
+
+
 @pytest.mark.parametrize("tokens", ["state", "state+action"])
 def test_tokens_outside_the_set_neither_update_nor_read(tokens: str) -> None:
     registers, chunk = 2, 3
