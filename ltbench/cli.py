@@ -16,11 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
 from ltbench.data import EVAL_SEED_START, register_collect, register_merge
+from ltbench.demo import DEMO_EPISODES, DEMO_STEPS
 from ltbench.errors import LtbenchError
 from ltbench.loader import MODES
 from ltbench.model import COMMITS
@@ -263,9 +265,15 @@ def cmd_probe_stage(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from ltbench.demo import run_demo
 
-    paths = run_demo(Path(args.out), seeds=args.seeds)
+    start = time.perf_counter()
+    paths = run_demo(Path(args.out), steps=args.steps, episodes=args.episodes,
+                     workers=args.workers, cache=args.cache, progress=not args.no_progress)
+    comparison = Path(args.out) / "paper_comparison.md"
+    if comparison.exists():
+        print(comparison.read_text())
+    print(f"demo finished in {(time.perf_counter() - start) / 60:.1f} min")
     for label, path in paths.items():
-        print(f"{label}: {path}")
+        print(f"{label + ':':<12}{path}")
     return 0
 
 
@@ -436,9 +444,18 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--seeds", type=positive_int, default=12, help="training seeds")
     p.set_defaults(func=cmd_probe_stage)
 
-    p = sub.add_parser("demo", help="the main job: expert episodes, a results CSV and a picture")
+    p = sub.add_parser("demo", help="the main job: a tiny context sweep on Relay (GDN at "
+                                    "contexts 4, 16, 64 and single-step): results CSV, report, "
+                                    "plots")
     p.add_argument("--out", default="demo_out")
-    p.add_argument("--seeds", type=positive_int, default=3)
+    p.add_argument("--steps", type=positive_int, default=DEMO_STEPS,
+                   help="training steps per policy")
+    p.add_argument("--episodes", type=positive_int, default=DEMO_EPISODES,
+                   help="evaluation episodes per cell")
+    p.add_argument("--workers", type=positive_int, default=2)
+    p.add_argument("--cache", default=None, help="checkpoint and dataset cache (default "
+                                                 "$LTBENCH_CACHE)")
+    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("soak", help="random-action soak: finite state, no MuJoCo warnings")

@@ -1,9 +1,15 @@
-"""``make demo`` and ``make soak``: the main job for now, and the random soak.
+"""``make demo`` and ``make soak``: the main job, and the random soak.
 
-The demo runs the scripted expert and the random policy on Relay for a few
-seeds and the expert once on every other registered task, writes one
-results-CSV row per episode, and draws Relay's expert episode at its key
-moments (a PNG a person can look at).
+The demo is a part of the tiny context-scaling experiment (``ltbench
+reproduce scaling --preset tiny``) on Relay: Gated DeltaNet trained at
+context lengths 4, 16 and 64 beside single-step, with the expert and the
+random policy as references, each scored closed loop and by the memory
+probe. It writes the results CSV (one row per episode), the report with its
+intervals, and the plots (closed-loop score and probe accuracy against
+context length), and prints where they are. It trains fewer steps than the
+preset (``DEMO_STEPS``) to finish in minutes on a laptop CPU, so its
+closed-loop scores are a smoke test; the probe already separates memory
+from none at these steps.
 """
 
 from __future__ import annotations
@@ -14,33 +20,32 @@ from typing import Any
 
 import numpy as np
 
-from ltbench.results import append_rows
-from ltbench.runner import episode_row, make_env, run_episodes
+from ltbench.runner import make_env
 
 DEMO_TASK = "ltbench/Relay-v0"
+DEMO_POLICIES = ("gdn", "single_step", "expert", "random")
+DEMO_CONTEXTS = (4, 16, 64)
+DEMO_STEPS = 800
+DEMO_EPISODES = 10
 
 
-def run_demo(out: Path, seeds: int = 3) -> dict[str, Path]:
-    """Write ``results.csv`` and ``relay_expert.png`` under ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "results.csv"
-    csv_path.unlink(missing_ok=True)
-    lines = []
-    from ltbench.registry import task_specs
+def run_demo(out: Path, *, steps: int = DEMO_STEPS, episodes: int = DEMO_EPISODES,
+             contexts: tuple[int, ...] = DEMO_CONTEXTS, workers: int = 2,
+             cache: str | None = None, progress: bool = True) -> dict[str, Path]:
+    """Run the demo sweep into ``out``; returns its files (results, report, plots)."""
+    from ltbench.reproduce import Overrides, reproduce
 
-    runs = [(DEMO_TASK, policy, seeds) for policy in ("expert", "random")]
-    runs += [(task, "expert", 1) for task in sorted(task_specs()) if task != DEMO_TASK]
-    for task, policy, n in runs:
-        results = list(run_episodes(task, policy, seed=0, episodes=n))
-        append_rows(csv_path, [episode_row(r) for r in results])
-        ok = sum(r.success for r in results)
-        mean = float(np.mean([r.score for r in results]))
-        lines.append(f"{task:<22} {policy:<7} {ok}/{len(results)} succeeded, "
-                     f"mean score {mean:.3f}")
-    print("\n".join(lines))
-    png = out / "relay_expert.png"
-    draw_key_moments(DEMO_TASK, seed=0, path=png)
-    return {"results": csv_path, "picture": png}
+    overrides = Overrides(steps=steps, episodes=episodes, context_lengths=contexts,
+                          policies=DEMO_POLICIES)
+    result = reproduce("scaling", "tiny", out, overrides=overrides, workers=workers,
+                       cache=cache, progress=progress)
+    if result.failed:
+        raise RuntimeError("demo cells failed: " + "; ".join(result.failed))
+    files = {"results": result.results, "report": result.files["report"],
+             "plot": result.files["context_scaling_png"]}
+    if "probe_scaling_png" in result.files:
+        files["probe plot"] = result.files["probe_scaling_png"]
+    return files
 
 
 def draw_key_moments(task: str, seed: int, path: Path, only: set[str] | None = None,

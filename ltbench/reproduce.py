@@ -80,6 +80,9 @@ class Overrides:
 
     steps: int | None = None
     episodes: int | None = None
+    policies: tuple[str, ...] | None = None
+    """Run only these of the experiment's policies (``make demo``: GDN and
+    single-step of the scaling experiment)."""
     demo_episodes: int | None = None
     context_lengths: tuple[int, ...] | None = None
     train_seeds: tuple[int, ...] | None = None
@@ -108,6 +111,15 @@ class Setup:
     def spec(self, policies: Sequence[str], tasks: Sequence[str], **kwargs: Any) -> SweepSpec:
         """A sweep with the overrides applied."""
         o = self.overrides
+        if o.policies is not None:
+            unknown = sorted(set(o.policies) - set(policies))
+            if unknown:
+                self.gaps.append(f"policies {unknown} are not part of this sweep of "
+                                 f"{self.experiment}; not run")
+            policies = [p for p in policies if p in o.policies]
+            if not policies:
+                raise ConfigError(f"{self.experiment}: none of the policies {list(o.policies)} "
+                                  f"is part of it")
         data = kwargs.pop("data", DataSpec())
         if o.demo_episodes is not None:
             data = replace(data, episodes=o.demo_episodes,
@@ -634,6 +646,8 @@ def register_reproduce(subparsers: Any) -> None:
     g = p.add_argument_group("shrinking (smoke runs; each keeps the preset's by default)")
     g.add_argument("--steps", type=positive_int, default=None, help="training steps")
     g.add_argument("--episodes", type=positive_int, default=None, help="per cell")
+    g.add_argument("--policies", type=csv_list(str), default=None, metavar="A,B",
+                   help="only these of the experiment's policies")
     g.add_argument("--demo-episodes", type=positive_int, default=None,
                    help="expert demonstrations per training (at least 2)")
     g.add_argument("--context-lengths", type=csv_list(int), default=None, metavar="4,16")
@@ -650,6 +664,7 @@ def register_reproduce(subparsers: Any) -> None:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     overrides = Overrides(steps=args.steps, episodes=args.episodes,
+                          policies=None if args.policies is None else tuple(args.policies),
                           demo_episodes=args.demo_episodes, context_lengths=args.context_lengths,
                           train_seeds=args.train_seeds, probe=args.probe,
                           probe_episodes=args.probe_episodes,

@@ -81,15 +81,23 @@ def test_a_wrong_argument_prints_one_line_and_exits_2(
     assert re.search(message, err), err
 
 
-def test_demo_writes_results_and_a_picture(tmp_path: Path) -> None:
-    from ltbench.registry import task_specs
+def test_demo_runs_a_context_sweep_and_writes_results_report_and_plots(tmp_path: Path) -> None:
+    """``make demo``'s command, shrunk to one training step and one episode a cell."""
+    from ltbench.demo import DEMO_CONTEXTS, DEMO_POLICIES
+    from ltbench.results import read_rows
 
-    out = ltbench("demo", "--out", str(tmp_path), "--seeds", "1").stdout
-    rows = (tmp_path / "results.csv").read_text().count("\n") - 1
-    assert rows == 2 + len(task_specs()) - 1  # Relay expert and random, then each task once
-    png = tmp_path / "relay_expert.png"
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
-    assert str(png) in out
+    out = tmp_path / "demo"
+    printed = ltbench("demo", "--out", str(out), "--steps", "1", "--episodes", "1",
+                      "--cache", str(tmp_path / "cache"), "--no-progress").stdout
+    rows = read_rows(out / "results.csv")
+    assert {r["policy"] for r in rows} == set(DEMO_POLICIES)
+    assert sorted(int(r["context_length"]) for r in rows if r["policy"] == "gdn") == sorted(
+        DEMO_CONTEXTS)
+    for name in ("context_scaling.png", "probe_scaling.png"):
+        png = out / "report" / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+        assert str(png) in printed
+    assert str(out / "results.csv") in printed and "demo finished in" in printed
 
 
 def test_soak_cli_reports_finite_state_without_warnings() -> None:

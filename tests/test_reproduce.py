@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 
+from ltbench.errors import ConfigError
 from ltbench.reproduce import (
     EXPERIMENTS,
     PAPER_NUMBERS,
@@ -76,6 +77,19 @@ def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
     robottt = next(c for c in compare("main", result_summaries(out), "tiny")
                    if c.policy == "robottt" and c.what == "mean score")
     assert robottt.ours != "not run" and "Relay-v0" in robottt.where
+
+
+def test_policies_narrow_an_experiment_and_unknown_ones_are_said(tmp_path: Path,
+                                                                  cache: Path) -> None:
+    result = reproduce("scaling", "tiny", tmp_path / "narrow", cache=str(cache), progress=False,
+                       overrides=replace(SHRUNK, probe=False,
+                                         policies=("single_step", "random", "sarsa")))
+    rows = read_rows(tmp_path / "narrow" / "results.csv")
+    assert Counter(r["policy"] for r in rows) == {"single_step": 1, "random": 1}
+    assert any("sarsa" in gap for gap in result.gaps)
+    with pytest.raises(ConfigError, match="none of the policies"):
+        reproduce("scaling", "tiny", tmp_path / "none", cache=str(cache), progress=False,
+                  overrides=replace(SHRUNK, probe=False, policies=("sarsa",)))
 
 
 def result_summaries(out: Path) -> list[Any]:
