@@ -302,6 +302,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.policy, args.task, context_length=args.context_length, preset_name=args.preset,
         obs_mode=args.obs_mode, data=args.data, init=args.init, seed=args.seed, out=args.out,
         steps=args.steps, workers=args.workers, progress=not args.json,
+        model=None if args.registers is None else {"registers": args.registers},
         loader_options={"mode": args.loader_mode, "pair_video": args.pair_video},
     )
     if not distributed.is_main():
@@ -481,6 +482,11 @@ def build_parser() -> ArgumentParser:
                    help="one-shot training: each sequence is a demonstration video, then a "
                         "robot episode of the same configuration")
     p.add_argument("--init", default=None, metavar="DIR", help="start from a checkpoint")
+    p.add_argument("--registers", type=nonnegative_int, default=None, metavar="N",
+                   help="register tokens per timestep (default: the preset's for sequence "
+                        "policies, none for single_step, history and oracle_stage); on "
+                        "single_step, the single-step + registers ablation and the base a "
+                        "RoboTTT with the preset's registers starts from (--init)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=None, help="override the preset's steps")
     p.add_argument("--workers", type=positive_int, default=1, help="collection workers")
@@ -578,6 +584,14 @@ def positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """An argparse type: an integer of at least 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
 
 

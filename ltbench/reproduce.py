@@ -116,10 +116,13 @@ class Setup:
             if unknown:
                 self.gaps.append(f"policies {unknown} are not part of this sweep of "
                                  f"{self.experiment}; not run")
-            policies = [p for p in policies if p in o.policies]
-            if not policies:
+            kept = [p for p in policies if p in o.policies]
+            if not kept:
                 raise ConfigError(f"{self.experiment}: none of the policies {list(o.policies)} "
                                   f"is part of it")
+            variants = kwargs.get("variants", {})
+            parents = [variants[p].init for p in kept if p in variants and variants[p].init]
+            policies = [p for p in policies if p in kept or p in parents]  # bases stay
         data = kwargs.pop("data", DataSpec())
         if o.demo_episodes is not None:
             data = replace(data, episodes=o.demo_episodes,
@@ -207,6 +210,20 @@ TRAINING_GAPS = (
 )
 
 
+def base_variants(preset_name: str) -> dict[str, Variant]:
+    """RoboTTT as the paper trains it: initialised from a trained single-step
+    model with the same token set (``single_step+registers``, trained once per
+    task and seed), then trained with its TTT layers. Measured at ``tiny`` on
+    Relay (context 64, 20 episodes): from scratch 10/20 (commit ``noise``),
+    from the single-step base 20/20."""
+    from ltbench.presets import preset
+
+    registers = preset(preset_name).registers
+    return {"single_step+registers": Variant("single_step+registers", "single_step",
+                                             model={"registers": registers}),
+            "robottt": Variant("robottt", "robottt", init="single_step+registers")}
+
+
 def _scaling(s: Setup) -> None:
     tasks = s.default_tasks()
     s.gaps.extend(TRAINING_GAPS)
@@ -219,15 +236,19 @@ def _scaling(s: Setup) -> None:
         s.gaps.append("tiny: each sequence policy is trained at its context length and "
                       "scored as trained (no post-training stage), so the curve's axis is "
                       "the training context")
-    policies = [*SEQUENCE, *BASELINES, "oracle_stage", "expert", "random"]
-    s.run(s.spec(policies, tasks, post_training_context=post))
+    variants = base_variants(s.preset)
+    policies = [*SEQUENCE, *variants, *BASELINES, "oracle_stage", "expert", "random"]
+    s.run(s.spec(list(dict.fromkeys(policies)), tasks, post_training_context=post,
+                 variants=variants))
 
 
 def _main(s: Setup) -> None:
     tasks = s.default_tasks()
     s.gaps.extend(TRAINING_GAPS)
-    policies = [*SEQUENCE, *BASELINES, "expert", "random"]
-    s.run(s.spec(policies, tasks, context_lengths=(s.post_context(),)))
+    variants = base_variants(s.preset)
+    policies = [*SEQUENCE, *variants, *BASELINES, "expert", "random"]
+    s.run(s.spec(list(dict.fromkeys(policies)), tasks, context_lengths=(s.post_context(),),
+                 variants=variants))
 
 
 def _one_shot(s: Setup) -> None:

@@ -440,7 +440,11 @@ class SweepSpec:
             obs_mode=v.observation_mode, steps=self.steps or PLANS[self.preset].steps,
             data=v.data or self.data, code_version=code_version(), options=options, init=init)
         post = self.post_training_context
-        if post is None or not v.sequence or post == length or init is not None:
+        # A fine-tune of a sequence policy (DAgger arms) trains once; a
+        # sequence policy started from a single-step base is pretrained at
+        # ``length`` and then post-trained like one trained from scratch.
+        tuned = v.init is not None and self.variant(v.init).sequence
+        if post is None or not v.sequence or post == length or tuned:
             return base
         return replace(base, context_length=post, init=base, post_training_context=post)
 

@@ -122,6 +122,16 @@ def test_train_then_eval_a_learned_policy_end_to_end(tmp_path: Path) -> None:
     record = json.loads(out)
     assert record["policy"] == "single_step" and record["seed"] == 1_000_000
     assert 1 <= record["steps"] <= 160  # the time limit is 32 s at the checkpoint's 5 Hz
+    # a single-step base with registers, then RoboTTT started from it (the paper's recipe)
+    base, robottt = tmp_path / "base", tmp_path / "robottt"
+    ltbench("train", "--policy", "single_step", "--registers", "4", "--task", "Relay-v0",
+            "--data", data.path, "--steps", "2", "--out", str(base), "--json")
+    assert json.loads((base / "config.json").read_text())["model"]["registers"] == 4
+    ltbench("train", "--policy", "robottt", "--init", str(base), "--task", "Relay-v0",
+            "--context-length", "8", "--data", data.path, "--steps", "2", "--out", str(robottt),
+            "--json")
+    config = json.loads((robottt / "config.json").read_text())
+    assert config["name"] == "robottt" and config["model"]["registers"] == 4
 
 
 def test_rollout_video_writes_the_named_file_or_one_per_episode(tmp_path: Path) -> None:

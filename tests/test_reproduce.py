@@ -17,6 +17,7 @@ from ltbench.reproduce import (
     EXPERIMENTS,
     PAPER_NUMBERS,
     Overrides,
+    base_variants,
     compare,
     paper_numbers,
     reproduce,
@@ -63,8 +64,8 @@ def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
     assert not result.failed
     rows = read_rows(out / "results.csv")
     assert Counter(r["policy"] for r in rows) == {
-        p: 1 for p in ("robottt", "gdn", "single_step", "history", "oracle_stage", "expert",
-                       "random")}
+        p: 1 for p in ("robottt", "gdn", "single_step+registers", "single_step", "history",
+                       "oracle_stage", "expert", "random")}
     assert {r["task"] for r in rows} == {"ltbench/Relay-v0"}
     assert all(int(r["eval_seed"]) >= 1_000_000 for r in rows)
     assert {r["context_length"] for r in rows if r["policy"] in ("robottt", "gdn")} == {"4"}
@@ -79,6 +80,27 @@ def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
     assert robottt.ours != "not run" and "Relay-v0" in robottt.where
 
 
+def test_robottt_starts_from_a_single_step_base_and_is_still_post_trained() -> None:
+    from ltbench.presets import preset
+    from ltbench.sweep import SweepSpec
+
+    for name in ("tiny", "small"):
+        p = preset(name)
+        variants = base_variants(name)
+        spec = SweepSpec(policies=("robottt", "single_step+registers"), tasks=("Relay-v0",),
+                         preset=name, variants=variants,
+                         post_training_context=None if name == "tiny" else
+                         p.post_training_context)
+        t = spec.training(spec.variant("robottt"), "Relay-v0", 16, 0)
+        if name == "small":  # pretrained at 16 from the base, then post-trained at 64
+            assert t.context_length == p.post_training_context and t.init is not None
+            t = t.init
+        assert t.context_length == 16 and t.policy == "robottt"
+        assert t.init is not None and t.init.policy == "single_step"
+        assert t.init.context_length == 1
+        assert dict(dict(t.init.options)["model"]) == {"registers": p.registers}
+
+
 def test_policies_narrow_an_experiment_and_unknown_ones_are_said(tmp_path: Path,
                                                                   cache: Path) -> None:
     result = reproduce("scaling", "tiny", tmp_path / "narrow", cache=str(cache), progress=False,
@@ -86,6 +108,11 @@ def test_policies_narrow_an_experiment_and_unknown_ones_are_said(tmp_path: Path,
                                          policies=("single_step", "random", "sarsa")))
     rows = read_rows(tmp_path / "narrow" / "results.csv")
     assert Counter(r["policy"] for r in rows) == {"single_step": 1, "random": 1}
+    # a kept policy's base comes along: RoboTTT starts from single_step+registers
+    reproduce("scaling", "tiny", tmp_path / "base", cache=str(cache), progress=False,
+              overrides=replace(SHRUNK, probe=False, policies=("robottt",)))
+    rows = read_rows(tmp_path / "base" / "results.csv")
+    assert Counter(r["policy"] for r in rows) == {"robottt": 1, "single_step+registers": 1}
     assert any("sarsa" in gap for gap in result.gaps)
     with pytest.raises(ConfigError, match="none of the policies"):
         reproduce("scaling", "tiny", tmp_path / "none", cache=str(cache), progress=False,
