@@ -832,8 +832,14 @@ _WORKER: _Worker | None = None
 def _init_worker(job: _Job, parent: int) -> None:
     global _WORKER
     _WORKER = _Worker(job)
+    exit_with_parent(parent)
 
-    def watch() -> None:  # exit when the parent is gone (e.g. SIGKILLed)
+
+def exit_with_parent(parent: int) -> None:
+    """In a pool worker: exit when the parent process is gone (e.g. SIGKILLed),
+    so no orphan keeps working."""
+
+    def watch() -> None:
         while os.getppid() == parent:
             time.sleep(0.5)
         os._exit(1)

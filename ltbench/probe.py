@@ -194,26 +194,65 @@ class ProbeEpisode:
 
 def collect_episodes(task: str, runs: Sequence[tuple[int, int | None]], *,
                      control_hz: float, mode: str = "language", images: bool = False,
-                     chunk_seconds: float = CHUNK_SECONDS) -> list[ProbeEpisode]:
+                     chunk_seconds: float = CHUNK_SECONDS,
+                     workers: int = 1) -> list[ProbeEpisode]:
     """Record the noise-free expert once per ``(seed, config)``.
 
     The trajectories are those of
     :func:`~ltbench.aliasing.collect_expert_trajectories`; ``images`` adds
     the four cameras' frames (``rgb_<camera>``, at the env's ``image_size``).
+    With ``workers > 1`` the episodes are recorded in a ``spawn`` process
+    pool (each worker builds one env), in the same order and with the same
+    content: a long task's held-out episodes (Gear Bot's are about 300 s of
+    simulated time each) dominate a probe's wall time.
     """
-    import ltbench
     from ltbench import aliasing
     from ltbench.registry import task_id
 
     full_id = task_id(task)
     if chunk_seconds <= 0:
         raise ConfigError(f"chunk_seconds must be > 0, got {chunk_seconds}")
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     steps = aliasing.chunk_steps_for(control_hz, chunk_seconds)
-    env = ltbench.make(full_id, obs_mode="privileged", control_hz=control_hz, mode=mode)
-    try:
-        return [_record(env, full_id, int(seed), config, steps, images) for seed, config in runs]
-    finally:
-        env.close()
+    job = (full_id, float(control_hz), mode, steps, images)
+    if workers == 1 or len(runs) < 2:
+        env = _probe_env(job)
+        try:
+            return [_record(env, full_id, int(seed), config, steps, images)
+                    for seed, config in runs]
+        finally:
+            env.close()
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(min(workers, len(runs)), initializer=_init_recorder,
+                  initargs=(job, os.getpid())) as pool:
+        return pool.map(_record_in_worker, [(int(s), c) for s, c in runs], chunksize=1)
+
+
+_RECORDER: tuple[Any, tuple[Any, ...]] | None = None
+
+
+def _probe_env(job: tuple[Any, ...]) -> Any:
+    import ltbench
+
+    full_id, control_hz, mode, _, _ = job
+    return ltbench.make(full_id, obs_mode="privileged", control_hz=control_hz, mode=mode)
+
+
+def _init_recorder(job: tuple[Any, ...], parent: int) -> None:
+    from ltbench.data import exit_with_parent
+
+    global _RECORDER
+    _RECORDER = (_probe_env(job), job)
+    exit_with_parent(parent)
+
+
+def _record_in_worker(run: tuple[int, int | None]) -> ProbeEpisode:
+    assert _RECORDER is not None, "the recorder pool was not initialised"
+    env, (full_id, _, _, steps, images) = _RECORDER
+    return _record(env, full_id, run[0], run[1], steps, images)
 
 
 def _record(env: Any, task: str, seed: int, config: int | None, chunk_steps: int,
@@ -307,14 +346,16 @@ class ProbeSet:
     @classmethod
     def collect(cls, task: str, seeds: Sequence[int], *, control_hz: float,
                 mode: str = "language", configs: int = DEFAULT_CONFIGS,
-                images: bool = False,
-                action_threshold: float | None = None) -> ProbeSet:
-        """Record the episodes (:func:`probe_runs`) and find their decisions."""
+                images: bool = False, action_threshold: float | None = None,
+                workers: int = 1) -> ProbeSet:
+        """Record the episodes (:func:`probe_runs`, ``workers`` processes) and
+        find their decisions."""
         from ltbench.registry import task_id
 
         full_id = task_id(task)
         episodes = collect_episodes(full_id, probe_runs(full_id, mode, seeds, configs),
-                                    control_hz=control_hz, mode=mode, images=images)
+                                    control_hz=control_hz, mode=mode, images=images,
+                                    workers=workers)
         return cls.from_episodes(full_id, mode, control_hz, episodes, action_threshold)
 
     @classmethod
@@ -869,7 +910,7 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
               mode: str = "language", obs_mode: str | None = None,
               control_hz: float | None = None, episodes: int = 20, seed: int | None = None,
               configs: int = DEFAULT_CONFIGS, closed: bool = False,
-              train_seed: int | None = None) -> ProbeResult:
+              train_seed: int | None = None, workers: int = 1) -> ProbeResult:
     """The whole ``ltbench probe`` run: held-out episodes, decisions, scores.
 
     Exactly one of ``policy`` (a registered name) and ``checkpoint`` (a
@@ -910,7 +951,8 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
     if hz <= 0:
         raise ConfigError(f"control_hz must be > 0, got {hz}")
     probe_set = ProbeSet.collect(full_id, range(seed, seed + episodes), control_hz=hz,
-                                 mode=mode, configs=configs, images="rgb" in obs_mode)
+                                 mode=mode, configs=configs, images="rgb" in obs_mode,
+                                 workers=workers)
     collected = time.perf_counter()
     result = probe_policy(probe_set, registered_builder(name, checkpoint, seed),
                           RunInfo(name, obs_mode, context_length, train_seed, checkpoint or ""),
@@ -1134,6 +1176,8 @@ def register_probe(subparsers: Any) -> None:
                    help="also run the expert-prefix closed-loop trials")
     p.add_argument("--csv", default=None, metavar="PATH",
                    help="append one row per decision (and closed-loop trial)")
+    p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
+                   help="processes recording the held-out expert episodes (default: up to 2)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=cmd_probe)
 
@@ -1177,7 +1221,8 @@ def cmd_probe(args: argparse.Namespace) -> int:
     result = run_probe(args.task, policy=args.policy, checkpoint=args.checkpoint,
                        mode=args.mode, obs_mode=args.obs_mode, control_hz=args.control_hz,
                        episodes=args.episodes, seed=args.seed, configs=args.configs,
-                       closed=args.closed_loop, train_seed=args.train_seed)
+                       closed=args.closed_loop, train_seed=args.train_seed,
+                       workers=args.workers)
     doc = dict(result.document)
     text = human_summary(doc)
     if args.csv:

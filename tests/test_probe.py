@@ -95,6 +95,19 @@ def relay() -> probe.ProbeSet:
     return probe.ProbeSet.collect(TASK, SEEDS, control_hz=HZ)
 
 
+def test_worker_processes_record_the_same_episodes_in_order(relay: probe.ProbeSet) -> None:
+    pooled = probe.ProbeSet.collect(TASK, SEEDS, control_hz=HZ, workers=2)
+    assert [e.seed for e in pooled.episodes] == [e.seed for e in relay.episodes]
+    for a, b in zip(pooled.episodes, relay.episodes, strict=True):
+        assert np.array_equal(a.trajectory.features, b.trajectory.features)
+        assert np.array_equal(a.trajectory.actions, b.trajectory.actions)
+        assert a.obs.keys() == b.obs.keys()
+        assert all(np.array_equal(a.obs[k], b.obs[k]) for k in a.obs)
+    assert pooled.decisions == relay.decisions
+    with pytest.raises(ConfigError, match="workers"):
+        probe.collect_episodes(TASK, [(1_000_000, None)], control_hz=HZ, workers=0)
+
+
 def _score(ps: probe.ProbeSet, window: int, with_hidden: bool = False,
            ) -> list[probe.DecisionScore]:
     policy = LookupPolicy(ps, window=window, with_hidden=with_hidden, num_envs=len(ps.episodes))
