@@ -213,7 +213,23 @@ def env_shapes(env: Any) -> dict[str, Any]:
         "cameras": tuple(k[4:] for k in spaces if k.startswith("rgb_")),
         "control_hz": float(getattr(base, "control_hz", 30)),
         "obs_mode": getattr(base, "obs_mode", "state"),
+        "task_id": getattr(base, "task_id", None),
     }
+
+
+def check_fits(spec: PolicySpec, env: Any, where: str) -> None:
+    """Refuse a checkpoint whose observation shapes are not the task's (a Relay
+    policy on Gear Bot), with a clear message instead of a shape error
+    deep in the model."""
+    shapes = env_shapes(env)
+    task = shapes["task_id"] or "this task"
+    if spec.model.n_objects != shapes["n_objects"]:
+        raise ConfigError(f"checkpoint {where} reads {spec.model.n_objects} object rows "
+                          f"(trained on {spec.trained_on or 'another task'}); {task} has "
+                          f"{shapes['n_objects']}")
+    if tuple(spec.model.cameras) != tuple(shapes["cameras"]):
+        raise ConfigError(f"checkpoint {where} reads cameras {list(spec.model.cameras)}; "
+                          f"{task} here gives {list(shapes['cameras'])}")
 
 
 def build_policy(name: str, env: Any, *, seed: int | None, checkpoint: str | Path | None,
@@ -229,6 +245,8 @@ def build_policy(name: str, env: Any, *, seed: int | None, checkpoint: str | Pat
         model, spec = load_checkpoint(checkpoint, temporal_factory)
         if spec.name != name:
             raise ConfigError(f"checkpoint {checkpoint} holds policy {spec.name!r}, not {name!r}")
+        if env is not None:
+            check_fits(spec, env, str(checkpoint))
         return LearnedPolicy(model, spec, n, seed=seed, commit=commit)
     shapes = env_shapes(env) if env is not None else {}
     cfg_kwargs: dict[str, Any] = {k: shapes[k] for k in ("n_objects", "cameras") if k in shapes}

@@ -950,6 +950,15 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
     hz = float(control_hz or task_spec(full_id).default_control_hz)
     if hz <= 0:
         raise ConfigError(f"control_hz must be > 0, got {hz}")
+    if checkpoint is not None:  # fail before recording long expert episodes
+        import ltbench
+        from ltbench.learned import check_fits
+
+        env = ltbench.make(full_id, obs_mode=obs_mode, control_hz=hz, mode=mode)
+        try:
+            check_fits(spec, env, checkpoint)
+        finally:
+            env.close()
     probe_set = ProbeSet.collect(full_id, range(seed, seed + episodes), control_hz=hz,
                                  mode=mode, configs=configs, images="rgb" in obs_mode,
                                  workers=workers)
