@@ -264,16 +264,16 @@ def cmd_probe_stage(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------- demo, soak
 def cmd_demo(args: argparse.Namespace) -> int:
     from ltbench.demo import run_demo
+    from ltbench.reproduce import probe_rows, render_probes
 
     start = time.perf_counter()
     paths = run_demo(Path(args.out), steps=args.steps, episodes=args.episodes,
                      workers=args.workers, cache=args.cache, progress=not args.no_progress)
     report = paths["report"].read_text() if paths["report"].exists() else ""
     print("\n".join(line for line in report.splitlines() if line.startswith("|")))
-    comparison = Path(args.out) / "paper_comparison.md"
-    probes = comparison.read_text().partition("## Memory probe")[2] if comparison.exists() else ""
+    probes = probe_rows(Path(args.out))
     if probes:
-        print("\nMemory probe" + probes.rstrip())
+        print("\n" + render_probes(probes).rstrip())
     print(f"demo finished in {(time.perf_counter() - start) / 60:.1f} min")
     for label, path in paths.items():
         print(f"{label + ':':<12}{path}")

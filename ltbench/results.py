@@ -44,7 +44,9 @@ COLUMNS = (
 KEY_COLUMNS = ("task", "config", "split", "mode", "perturbation", "prefix", "takeover_stage",
                "policy", "context_length", "train_seed", "eval_seed")
 """The columns that identify an episode: a rerun skips rows whose key exists."""
-ADDED_COLUMNS = ("prefix", "takeover_stage", "takeover_step", "takeover_completed")
+PREFIX_COLUMNS = ("prefix", "takeover_stage", "takeover_step", "takeover_completed")
+"""What an expert-prefix episode fills and a full episode leaves empty."""
+ADDED_COLUMNS = PREFIX_COLUMNS
 """Columns added after the first schema: a file may lack them (module docstring)."""
 
 

@@ -6,7 +6,7 @@ observation and action stream, so two runs can be compared bit for bit.
 Expert-prefix episodes run in the batched loop only
 (:func:`ltbench.vector_eval.run_prefix_episodes`, on one environment or
 several); this runner formats their JSON records and results rows
-(:data:`PREFIX_FIELDS`).
+(:data:`ltbench.results.PREFIX_COLUMNS`).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 
 from ltbench.errors import ConfigError
 from ltbench.policy import batch_obs, make_policy
+from ltbench.results import PREFIX_COLUMNS
 from ltbench.types import EpisodeResult
 
 
@@ -160,20 +161,17 @@ def _episode(env: Any, pol: Any, task: str, policy: str, seed: int, mode: str,
     )
 
 
-PREFIX_FIELDS = ("prefix", "takeover_stage", "takeover_step", "takeover_completed")
-"""What an expert-prefix episode (:func:`ltbench.vector_eval.run_prefix_episodes`)
-adds to its ``extra``, its JSON record and its results row."""
 
 
 def episode_json(r: EpisodeResult) -> dict[str, Any]:
-    """The JSON-lines record of DESIGN 5 (plus :data:`PREFIX_FIELDS` for an
+    """The JSON-lines record of DESIGN 5 (plus :data:`PREFIX_COLUMNS` for an
     expert-prefix episode)."""
     return {
         "task": r.task, "config": r.config, "seed": r.seed, "policy": r.policy, "mode": r.mode,
         "score": r.score, "success": r.success, "stages": r.stages, "fired": r.fired,
         "recovered": r.recovered, "steps": r.steps, "sha256": r.sha256,
         "broken": r.extra.get("broken"), "wall_s": round(r.wall_s, 4),
-        **{k: r.extra[k] for k in PREFIX_FIELDS if k in r.extra},
+        **{k: r.extra[k] for k in PREFIX_COLUMNS if k in r.extra},
     }
 
 
@@ -189,5 +187,5 @@ def episode_row(r: EpisodeResult, perturbation: str | None = None,
         "latency_ms_mean": round(r.latency_ms_mean, 4),
         "latency_ms_p95": round(r.latency_ms_p95, 4),
         "fired": [f["hook"] for f in r.fired], "recovered": r.recovered, "sha256": r.sha256,
-        **{k: r.extra.get(k) for k in PREFIX_FIELDS},  # empty for a full episode
+        **{k: r.extra.get(k) for k in PREFIX_COLUMNS},  # empty for a full episode
     }
