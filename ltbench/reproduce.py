@@ -72,6 +72,14 @@ SEQUENCE = ("robottt", "gdn")
 BASELINES = ("single_step", "history")
 DAGGER_DRIVERS = ("robottt", "single_step")
 """The paper's two DAgger base policies (RoboTTT and GR00T N1.7)."""
+REPRODUCE_STEPS = {"tiny": 1000}
+"""Training steps of every cell of ``ltbench reproduce`` at a preset named
+here, unless ``--steps`` says otherwise (others train their preset's plan,
+``ltbench.experiment.PLANS``). ``tiny`` is a smoke test that must finish the
+scaling experiment (ten trained cells) in 20 minutes on a 2-core CPU, so it
+trains 1,000 of the tiny plan's 2,400 steps: RoboTTT from its single-step
+base at context 64 then completed 16 of 20 Relay episodes (seed 0, 3.3
+minutes of training on one thread), against 20 of 20 after 2,400."""
 
 
 @dataclass(frozen=True)
@@ -131,8 +139,9 @@ class Setup:
             kwargs["context_lengths"] = o.context_lengths
         if o.train_seeds is not None:
             kwargs["train_seeds"] = o.train_seeds
+        steps = o.steps if o.steps is not None else REPRODUCE_STEPS.get(self.preset)
         return SweepSpec(policies=tuple(policies), tasks=tuple(tasks), preset=self.preset,
-                         steps=o.steps, episodes=o.episodes, data=data,
+                         steps=steps, episodes=o.episodes, data=data,
                          probe=probe_available() if o.probe is None else o.probe,
                          probe_episodes=o.probe_episodes, **kwargs)
 
@@ -665,7 +674,9 @@ def register_reproduce(subparsers: Any) -> None:
                    help="narrow the experiment to these tasks")
     add_run_flags(p)
     g = p.add_argument_group("shrinking (smoke runs; each keeps the preset's by default)")
-    g.add_argument("--steps", type=positive_int, default=None, help="training steps")
+    g.add_argument("--steps", type=positive_int, default=None,
+                   help=f"training steps (default: {REPRODUCE_STEPS['tiny']:,} at tiny, "
+                        "the preset's plan otherwise)")
     g.add_argument("--episodes", type=positive_int, default=None, help="per cell")
     g.add_argument("--policies", type=csv_list(str), default=None, metavar="A,B",
                    help="only these of the experiment's policies")

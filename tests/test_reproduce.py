@@ -101,6 +101,45 @@ def test_robottt_starts_from_a_single_step_base_and_is_still_post_trained() -> N
         assert dict(dict(t.init.options)["model"]) == {"registers": p.registers}
 
 
+def test_tiny_experiments_train_the_reproduce_plan_unless_steps_are_given(
+        tmp_path: Path) -> None:
+    from ltbench.experiment import PLANS
+    from ltbench.reproduce import REPRODUCE_STEPS, Setup
+
+    def setup(preset_name: str, overrides: Overrides) -> Setup:
+        return Setup("scaling", preset_name, None, overrides, run=lambda spec: None,
+                     cache=tmp_path)
+
+    def steps(spec: Any) -> set[int]:
+        return {c.training.steps for c in spec.cells() if c.training is not None}
+
+    policies, variants = ["robottt", "gdn", "single_step+registers"], base_variants("tiny")
+    tiny = setup("tiny", Overrides()).spec(policies, ["Relay-v0"], variants=variants)
+    assert steps(tiny) == {REPRODUCE_STEPS["tiny"]} != {PLANS["tiny"].steps}
+    given = setup("tiny", Overrides(steps=7)).spec(policies, ["Relay-v0"], variants=variants)
+    assert steps(given) == {7}
+    small = setup("small", Overrides()).spec(["gdn"], ["Relay-v0"])
+    assert steps(small) == {PLANS["small"].steps}
+
+
+def test_the_shipped_tiny_scaling_sweep_is_the_reproduce_experiment(tmp_path: Path) -> None:
+    from ltbench.reproduce import BUILDERS, Setup
+    from ltbench.sweep import load_config, spec_from_mapping
+
+    shipped, _ = spec_from_mapping(load_config(ROOT / "sweeps" / "tiny_scaling.toml"))
+    specs: list[Any] = []
+    BUILDERS["scaling"](Setup("scaling", "tiny", None, Overrides(), run=specs.append,
+                              cache=tmp_path))
+    (experiment,) = specs
+
+    def trainings(spec: Any) -> list[str]:
+        return sorted(c.training.key() for c in spec.cells() if c.training is not None)
+
+    assert sorted(c.cell_id for c in shipped.cells()) == sorted(
+        c.cell_id for c in experiment.cells())
+    assert trainings(shipped) == trainings(experiment)
+
+
 def test_policies_narrow_an_experiment_and_unknown_ones_are_said(tmp_path: Path,
                                                                   cache: Path) -> None:
     result = reproduce("scaling", "tiny", tmp_path / "narrow", cache=str(cache), progress=False,
