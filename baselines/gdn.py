@@ -326,7 +326,10 @@ class GatedDeltaNet(nn.Module):
                 kwargs.get("expand_v", EXPAND_V), kwargs.get("conv_size", CONV_SIZE))
         return cls(cfg.d_model, cfg.n_heads, tokens_per_timestep(cfg), **kwargs)
 
-    def initial_state(self, batch: int, device: torch.device | str) -> State:
+    def initial_state(self, batch: int, device: torch.device | str,
+                      start_step: Tensor | None = None) -> State:
+        """Zero memory and convolution window (no timestep count: ``start_step``
+        changes nothing)."""
         dtype = self.o_norm.dtype
         h, dk, dv = self.n_heads, self.head_k_dim, self.head_v_dim
         return {

@@ -98,7 +98,10 @@ class KVAttention(nn.Module):
         self.v_proj = nn.Linear(d_model, d_model, bias=False)
         self.o_proj = nn.Linear(d_model, d_model, bias=False)
 
-    def initial_state(self, batch: int, device: torch.device | str) -> Cache:
+    def initial_state(self, batch: int, device: torch.device | str,
+                      start_step: Tensor | None = None) -> Cache:
+        """An empty cache. RoPE here only sees position differences within
+        the cache, so ``start_step`` changes nothing."""
         d, dtype = self.q_proj.weight.shape[0], self.q_proj.weight.dtype
         empty = torch.zeros(batch, 1, self.tokens, d, dtype=dtype, device=device)
         return {"k": empty, "v": empty.clone(),

@@ -238,9 +238,16 @@ class TemporalLayer(Protocol):
     ``episode_start`` (the state is reset to its initial value there), and
     returns its output (to be gated and added) and the state after the last.
     The state's size must not depend on T.
+
+    ``initial_state``'s ``start_step`` (B,) is the timestep index, since the
+    episode's start, of each row's first timestep: a training sequence cut
+    from the middle of an episode starts from the initial state but at its
+    true step. A layer that counts timesteps (the TTT layer's RoPE index)
+    starts its count there; one that does not ignores it.
     """
 
-    def initial_state(self, batch: int, device: torch.device) -> Any: ...
+    def initial_state(self, batch: int, device: torch.device,
+                      start_step: Tensor | None = None) -> Any: ...
 
     def __call__(self, x: Tensor, state: Any, episode_start: Tensor) -> tuple[Tensor, Any]: ...
 
@@ -324,9 +331,11 @@ class PolicyModel(nn.Module):
         self.norm_action.fit(actions)
 
     # ---- temporal state
-    def initial_state(self, batch: int) -> list[Any]:
+    def initial_state(self, batch: int, start_step: Tensor | None = None) -> list[Any]:
+        """Each block's temporal state (``None`` without one); ``start_step``
+        as :class:`TemporalLayer` says."""
         device = self.action_pos.device
-        return [_initial(block, batch, device) for block in self.blocks]
+        return [_initial(block, batch, device, start_step) for block in self.blocks]
 
     @property
     def has_temporal(self) -> bool:
@@ -432,9 +441,14 @@ class PolicyModel(nn.Module):
         return self.norm_action.inverse(x), new
 
 
-def _initial(block: nn.Module, batch: int, device: torch.device) -> Any:
+def _initial(block: nn.Module, batch: int, device: torch.device,
+             start_step: Tensor | None) -> Any:
     temporal: Any = getattr(block, "temporal", None)
-    return None if temporal is None else temporal.initial_state(batch, device)
+    if temporal is None:
+        return None
+    if start_step is None:
+        return temporal.initial_state(batch, device)
+    return temporal.initial_state(batch, device, start_step=start_step.to(device))
 
 
 def sample_tau(shape: tuple[int, ...], generator: torch.Generator | None,

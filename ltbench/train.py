@@ -129,23 +129,17 @@ def batch_tensors(batch: Any, model: PolicyModel, device: str = "cpu") -> dict[s
 def starting_state(model: PolicyModel, t: dict[str, Any]) -> tuple[Any, Any]:
     """The temporal state and episode-start mask a batch's first segment begins with.
 
-    A sequence cut from the middle of an episode starts from the initial
-    state (the TTT layer's ``W0``), but a layer that counts timesteps since
-    the episode's start (its ``pos``, the RoPE index) counts from the
-    sequence's true ``start_step``, as it will at inference; its first step
-    then no longer resets that count. Without ``start_step``, or for layers
-    without a count, the batch's own mask and a fresh state (``None``)."""
+    A sequence cut from the middle of an episode starts from the layers'
+    initial state (the TTT layer's ``W0``) at its true ``start_step``, so a
+    layer that counts timesteps since the episode's start (the TTT layer's
+    RoPE index) counts as it will at inference
+    (:class:`ltbench.model.TemporalLayer`); its first step then does not
+    reset that count. Without ``start_step``: a fresh state (``None``) and
+    the batch's own mask."""
     first = t.get("start_step")
     if first is None or not bool((first > 0).any()):
         return None, t["episode_start"]
-    states = model.initial_state(int(first.shape[0]))
-    counted = False
-    for state in states:
-        if isinstance(state, dict) and "pos" in state:
-            state["pos"] = first.to(state["pos"].dtype)
-            counted = True
-    if not counted:
-        return None, t["episode_start"]
+    states = model.initial_state(int(first.shape[0]), start_step=first)
     episode_start = t["episode_start"].clone()
     episode_start[:, 0] &= first == 0
     return states, episode_start

@@ -659,14 +659,16 @@ class TTTLayer(nn.Module):
     def state_names(self) -> tuple[str, ...]:
         return STATE_NAMES[: len(self.w0)]
 
-    def initial_state(self, batch: int, device: torch.device | str | None = None
-                      ) -> dict[str, Tensor]:
+    def initial_state(self, batch: int, device: torch.device | str | None = None,
+                      start_step: Tensor | None = None) -> dict[str, Tensor]:
         """``W0`` per batch row (an expanded view: differentiable w.r.t. ``W0``)
-        and position 0."""
+        and position 0, or each row's ``start_step`` (a sequence cut from the
+        middle of an episode counts its RoPE index from its true step)."""
         dev = self.w0[0].device if device is None else torch.device(device)
         state = {name: p.to(dev).expand(batch, *p.shape)
                  for name, p in zip(self.state_names, self.w0, strict=True)}
-        state["pos"] = torch.zeros(batch, dtype=torch.long, device=dev)
+        state["pos"] = (torch.zeros(batch, dtype=torch.long, device=dev) if start_step is None
+                        else start_step.to(device=dev, dtype=torch.long).expand(batch).clone())
         return state
 
     def forward(self, x: Tensor, state: dict[str, Tensor], episode_start: Tensor,

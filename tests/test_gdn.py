@@ -183,6 +183,27 @@ def test_model_loss_trains_every_gdn_parameter() -> None:
     assert states[0]["S"].shape == (b, HEADS, 12, 24)
 
 
+def test_a_sequence_cut_from_mid_episode_trains_as_one_that_starts_it() -> None:
+    """GDN counts no timesteps, so a training sequence's true start step
+    (which moves the TTT layer's RoPE index) changes nothing: the same loss,
+    its state fresh at the first step either way."""
+    from ltbench.train import TrainConfig, sequence_loss
+
+    cfg = ModelConfig(registers=4, temporal="gdn")
+    torch.manual_seed(0)
+    model = PolicyModel(cfg, gdn_layer)
+    b, t = 2, 6
+    start = torch.zeros(b, t, dtype=torch.bool)
+    start[:, 0] = True
+    batch = {"obs": fake_obs(b, t, cfg), "actions": torch.randn(b, t, cfg.chunk, 16),
+             "action_mask": torch.ones(b, t, cfg.chunk, dtype=torch.bool),
+             "loss_mask": torch.ones(b, t, dtype=torch.bool), "episode_start": start}
+    losses = [sequence_loss(model, {**batch, "start_step": first}, TrainConfig(steps=1, segment=3),
+                            torch.Generator().manual_seed(5), backward=False)
+              for first in (None, torch.tensor([0, 40]))]
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6, abs=0)
+
+
 def test_policy_acts_and_a_checkpoint_gives_the_same_actions(tmp_path: Path) -> None:
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
     try:
