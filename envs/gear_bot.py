@@ -30,6 +30,7 @@ from envs.scene import (
     quat_mul,
 )
 from envs.specs import GEAR_BOT
+from envs.visibility import Visibility
 from ltbench.types import ARM_NAMES, CAMERAS
 
 # ------------------------------------------------------------------ geometry
@@ -233,59 +234,6 @@ class ArmPlan:
     """Up to cruise height, across, then straight down (else straight to the goal)."""
 
 
-class RoleVisibility:
-    """The ray-cast visibility model of ``envs.visibility`` for rows whose
-    bodies change: ``bodies`` (from ``roles()``) is read anew at each call,
-    and an empty role (body 0) is never visible."""
-
-    def __init__(self, model: mujoco.MjModel, cameras: list[str], roles: Any) -> None:
-        self.model, self.roles = model, roles
-        self.cam_ids = [model.camera(c).id for c in cameras]
-        self.cos_half_fov = [math.cos(math.radians(model.cam_fovy[i]) / 2 * 1.2)
-                             for i in self.cam_ids]
-        parent = model.body_parentid.tolist()
-        self.subtree: list[set[int]] = [set() for _ in range(model.nbody)]
-        for b in range(model.nbody):
-            a = b
-            while a > 0:
-                self.subtree[a].add(b)
-                a = parent[a]
-        self._geom_body = model.geom_bodyid.tolist()
-        self._geom = np.zeros(1, dtype=np.int32)
-        self._unit = np.zeros(3)
-
-    @property
-    def bodies(self) -> np.ndarray:
-        return np.asarray(self.roles(), dtype=int)
-
-    def visible(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
-        bodies = self.bodies.tolist()
-        pts = points.tolist()
-        seen = [b == 0 for b in bodies]  # empty roles are skipped, then reported unseen
-        cam_pos, cam_mat = data.cam_xpos.tolist(), data.cam_xmat.tolist()
-        for cam, cos_half in zip(self.cam_ids, self.cos_half_fov, strict=True):
-            ox, oy, oz = cam_pos[cam]
-            mat = cam_mat[cam]
-            fx, fy, fz = -mat[2], -mat[5], -mat[8]
-            for i, (px, py, pz) in enumerate(pts):
-                if seen[i]:
-                    continue
-                vx, vy, vz = px - ox, py - oy, pz - oz
-                dist = math.sqrt(vx * vx + vy * vy + vz * vz)
-                if dist < 1e-9 or vx * fx + vy * fy + vz * fz < cos_half * dist:
-                    continue
-                self._unit[:] = (vx / dist, vy / dist, vz / dist)
-                depth = mujoco.mj_ray(self.model, data, data.cam_xpos[cam], self._unit, None,
-                                      1, -1, self._geom)
-                hit = int(self._geom[0])
-                if hit < 0 or depth >= dist - 1e-4 or self._geom_body[hit] in self.subtree[
-                        bodies[i]]:
-                    seen[i] = True
-            if all(seen):
-                break
-        return np.array([s and b != 0 for s, b in zip(seen, bodies, strict=True)], dtype=bool)
-
-
 class GearBotEnv(LtbenchEnv):
     """Assemble the toy "Gear Bot" and drive it with its remote.
 
@@ -433,8 +381,8 @@ class GearBotEnv(LtbenchEnv):
             super().__init__(render_mode, **kwargs)
         finally:
             del self.object_names
-        self.visibility = RoleVisibility(  # type: ignore[assignment]
-            self.model, [CAMERA_NAMES[c] for c in CAMERAS], self._role_bodies)
+        self.visibility = Visibility(self.model, [CAMERA_NAMES[c] for c in CAMERAS],
+                                     self._role_bodies)
         m = self.model
         self._body = {name: m.body(name).id for name in (*PARTS, "chassis", "head", "remote",
                                                           "joystick", "chassis_handle")}

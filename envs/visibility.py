@@ -12,53 +12,76 @@ footprint disappear; the observation then reports zeros with
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import mujoco
 import numpy as np
 
 
+def subtrees(model: mujoco.MjModel) -> list[set[int]]:
+    """Per body, the ids of the body and every body below it."""
+    parent = model.body_parentid.tolist()
+    below: list[set[int]] = [set() for _ in range(model.nbody)]
+    for b in range(model.nbody):
+        a = b
+        while a > 0:
+            below[a].add(b)
+            a = parent[a]
+    return below
+
+
 class Visibility:
-    """Ray-cast visibility of a fixed list of bodies from a fixed set of cameras."""
+    """Ray-cast visibility of a list of bodies from a fixed set of cameras.
+
+    ``bodies`` is a fixed list, or a function read anew at each call (Gear
+    Bot's rows are roles whose bodies change); body 0 (an empty role) is
+    never visible."""
 
     def __init__(self, model: mujoco.MjModel, cameras: Sequence[str],
-                 bodies: Sequence[int]) -> None:
+                 bodies: Sequence[int] | Callable[[], Sequence[int]]) -> None:
         self.model = model
         self.cam_ids = [model.camera(c).id for c in cameras]
         self.cos_half_fov = [
-            float(np.cos(np.radians(model.cam_fovy[i]) / 2 * 1.2)) for i in self.cam_ids
+            math.cos(math.radians(model.cam_fovy[i]) / 2 * 1.2) for i in self.cam_ids
         ]
-        self.bodies = np.asarray(bodies, dtype=int)
-        # member[i, b]: body b is object i's body or one of its descendants.
-        self.member = np.zeros((len(bodies), model.nbody), dtype=bool)
+        self._bodies = bodies
+        parent = model.body_parentid.tolist()
+        self.subtree: list[set[int]] = [set() for _ in range(model.nbody)]
+        """Per body, the ids of the body and the bodies below it."""
         for b in range(model.nbody):
             a = b
             while a > 0:
-                self.member[self.bodies == a, b] = True
-                a = int(model.body_parentid[a])
-        n = max(1, len(bodies))
-        self._geom = np.zeros(n, dtype=np.int32)
+                self.subtree[a].add(b)
+                a = parent[a]
+        self._geom = np.zeros(1, dtype=np.int32)
         self._unit = np.zeros(3)
         self._geom_body = model.geom_bodyid.tolist()
-        self._members = [set(np.flatnonzero(row).tolist()) for row in self.member]
-        """Per object, the ids of its body and the bodies below it (``member``'s rows)."""
+
+    @property
+    def bodies(self) -> np.ndarray:
+        ids = self._bodies() if callable(self._bodies) else self._bodies
+        return np.asarray(ids, dtype=int)
 
     def visible(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
-        """Per object, whether its point (row of ``points``, (n, 3)) is seen.
+        """Per object, whether its point (row of ``points``, (n, 3)) is seen:
+        some camera's ray reaches it, or first hits the object's own body or
+        a body below it.
 
         Written with Python floats and one read of the cameras' poses: for a
         handful of objects numpy's per-call cost would be most of the work.
         """
+        bodies = self.bodies.tolist()
         pts = points.tolist()
-        seen = [False] * len(pts)
-        unseen = len(pts)
+        seen = [b == 0 for b in bodies]  # no ray for an empty role; reported unseen below
+        unseen = seen.count(False)
         cam_pos, cam_mat = data.cam_xpos.tolist(), data.cam_xmat.tolist()
-        unit, geom = self._unit, self._geom[:1]
+        unit, geom = self._unit, self._geom
         for cam, cos_half in zip(self.cam_ids, self.cos_half_fov, strict=True):
+            if not unseen:
+                break
             ox, oy, oz = cam_pos[cam]
             mat = cam_mat[cam]
             fx, fy, fz = -mat[2], -mat[5], -mat[8]
-            origin = None
             for i, (px, py, pz) in enumerate(pts):
                 if seen[i]:
                     continue
@@ -66,17 +89,12 @@ class Visibility:
                 dist = math.sqrt(vx * vx + vy * vy + vz * vz)
                 if dist < 1e-9 or vx * fx + vy * fy + vz * fz < cos_half * dist:
                     continue
-                if origin is None:
-                    origin = self._origin_of(cam, data)
                 unit[:] = (vx / dist, vy / dist, vz / dist)
-                depth = mujoco.mj_ray(self.model, data, origin, unit, None, 1, -1, geom)
+                depth = mujoco.mj_ray(self.model, data, data.cam_xpos[cam], unit, None, 1, -1,
+                                      geom)
                 hit = int(geom[0])
-                if hit < 0 or depth >= dist - 1e-4 or self._geom_body[hit] in self._members[i]:
+                if hit < 0 or depth >= dist - 1e-4 or self._geom_body[hit] in self.subtree[
+                        bodies[i]]:
                     seen[i] = True
                     unseen -= 1
-            if not unseen:
-                break
-        return np.array(seen, dtype=bool)
-
-    def _origin_of(self, cam: int, data: mujoco.MjData) -> np.ndarray:
-        return data.cam_xpos[cam]
+        return np.array([s and b != 0 for s, b in zip(seen, bodies, strict=True)], dtype=bool)

@@ -49,7 +49,7 @@ from ltbench.data import EVAL_SEED_START
 from ltbench.errors import ConfigError
 from ltbench.policy import batch_obs
 from ltbench.results import COLUMNS, append_rows, provenance
-from ltbench.runner import StreamHash, episode_row
+from ltbench.runner import Rollout, episode_row
 from ltbench.stats import bootstrap_interval, proportion_interval
 from ltbench.types import EpisodeResult
 
@@ -158,34 +158,20 @@ def _episode(env: Any, policy: SandboxedPolicy, seed: int, config: int | None,
              ) -> EpisodeResult:
     """One closed-loop episode; a :class:`PolicyFailure` is returned as a failed result."""
     start = time.perf_counter()
-    obs, info = env.reset(seed=seed, options=None if config is None else {"config": config})
-    h, steps, latencies = StreamHash(), 0, []
-    h.obs(obs)
-    outcome, message = "ok", ""
+    run, outcome, message = Rollout(), "ok", ""
     try:
-        policy.reset(seeds=[seed])
-        while True:
-            t0 = time.perf_counter()
-            action = policy.act(batch_obs(obs))[0]
-            latencies.append(time.perf_counter() - t0)
-            h.action(action)
-            obs, _, terminated, truncated, info = env.step(action)
-            h.obs(obs)
-            steps += 1
-            if terminated or truncated:
-                break
+        run.play(env, policy, seed, None if config is None else {"config": config})
     except PolicyFailure as failure:
-        outcome, message = failure.kind, f"step {steps}: {failure}"
-    base = env.unwrapped
-    lat = np.asarray(latencies or [0.0]) * 1e3
+        outcome, message = failure.kind, f"step {run.steps}: {failure}"
+    base, info = env.unwrapped, run.info
+    mean_ms, p95_ms = run.latency_ms()
     ok = outcome == "ok"
     return EpisodeResult(
         task=base.task_id, config=int(getattr(base, "config", 0) or 0), seed=seed,
         score=float(info["score"]) if ok else 0.0, success=ok and bool(info["success"]),
-        stages=list(info.get("stages", [])), fired=[], recovered=[], steps=steps,
-        sha256=h.hexdigest(), split=str(getattr(base, "split", "test")),
-        wall_s=time.perf_counter() - start, latency_ms_mean=float(lat.mean()),
-        latency_ms_p95=float(np.percentile(lat, 95)),
+        stages=list(info.get("stages", [])), fired=[], recovered=[], steps=run.steps,
+        sha256=run.hash.hexdigest(), split=str(getattr(base, "split", "test")),
+        wall_s=time.perf_counter() - start, latency_ms_mean=mean_ms, latency_ms_p95=p95_ms,
         extra={"outcome": outcome, "message": message})
 
 

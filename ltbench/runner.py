@@ -50,6 +50,40 @@ class StreamHash:
         return self._h.hexdigest()
 
 
+class Rollout:
+    """One closed-loop episode as it runs: its steps, per-step policy
+    latencies, stream hash and last ``info``. If the policy raises, the
+    exception passes through and the record holds the episode as far as it
+    got (the leaderboard records a sandboxed policy's failure that way)."""
+
+    def __init__(self) -> None:
+        self.steps = 0
+        self.latencies: list[float] = []
+        self.hash = StreamHash()
+        self.info: dict[str, Any] = {}
+
+    def play(self, env: Any, pol: Any, seed: int, options: dict[str, Any] | None) -> None:
+        """Reset ``env`` and ``pol`` to ``seed`` and step until the episode ends."""
+        obs, self.info = env.reset(seed=seed, options=options)
+        self.hash.obs(obs)
+        pol.reset(seeds=[seed])
+        while True:
+            t0 = time.perf_counter()
+            action = pol.act(batch_obs(obs))[0]
+            self.latencies.append(time.perf_counter() - t0)
+            self.hash.action(action)
+            obs, _, terminated, truncated, self.info = env.step(action)
+            self.hash.obs(obs)
+            self.steps += 1
+            if terminated or truncated:
+                return
+
+    def latency_ms(self) -> tuple[float, float]:
+        """Mean and 95th percentile of the policy's step latency in ms (0 before a step)."""
+        lat = np.asarray(self.latencies or [0.0]) * 1e3
+        return float(lat.mean()), float(np.percentile(lat, 95))
+
+
 def make_env(task: str, *, mode: str = "language", obs_mode: str = "state",
              render: bool = False, **env_kwargs: Any) -> Any:
     import ltbench
@@ -132,31 +166,19 @@ def _move_videos(folder: Path, target: Path) -> None:
 def _episode(env: Any, pol: Any, task: str, policy: str, seed: int, mode: str,
              options: dict[str, Any]) -> EpisodeResult:
     start = time.perf_counter()
-    obs, info = env.reset(seed=seed, options=options)
-    pol.reset(seeds=[seed])
-    h = StreamHash()
-    h.obs(obs)
-    latencies, steps = [], 0
-    while True:
-        t0 = time.perf_counter()
-        action = pol.act(batch_obs(obs))[0]
-        latencies.append(time.perf_counter() - t0)
-        h.action(action)
-        obs, _, terminated, truncated, info = env.step(action)
-        h.obs(obs)
-        steps += 1
-        if terminated or truncated:
-            break
+    run = Rollout()
+    run.play(env, pol, seed, options)
+    info = run.info
     fired = info.get("fired", [])
-    lat = np.array(latencies) * 1e3
+    mean_ms, p95_ms = run.latency_ms()
     return EpisodeResult(
         task=env.unwrapped.task_id, config=int(getattr(env.unwrapped, "config", 0) or 0),
         seed=seed, score=float(info["score"]), success=bool(info["success"]),
         stages=list(info.get("stages", [])), fired=fired,
-        recovered=[bool(f["recovered"]) for f in fired], steps=steps, sha256=h.hexdigest(),
-        mode=mode, split=str(getattr(env.unwrapped, "split", "test")), policy=policy,
-        wall_s=time.perf_counter() - start,
-        latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
+        recovered=[bool(f["recovered"]) for f in fired], steps=run.steps,
+        sha256=run.hash.hexdigest(), mode=mode,
+        split=str(getattr(env.unwrapped, "split", "test")), policy=policy,
+        wall_s=time.perf_counter() - start, latency_ms_mean=mean_ms, latency_ms_p95=p95_ms,
         extra={"broken": info.get("broken")},
     )
 
