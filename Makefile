@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install demo test soak lint clean
+.PHONY: install demo test soak lint clean sysdeps
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -24,7 +24,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
-test: $(STAMP) lint
+sysdeps:
+	bash .ci/system-deps
+
+test: $(STAMP) sysdeps lint
 	$(BIN)/pytest -n 2 -q
 
 soak: $(STAMP)
