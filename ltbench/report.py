@@ -68,6 +68,15 @@ _REFERENCE_STYLE = {
     "history": ("tab:purple", "--"),
 }
 
+CURVE_COLORS = ("tab:blue", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan",
+                "black", "gold")
+"""Colours of the curves, none of the reference lines' (which keep theirs)."""
+
+
+def curve_color(i: int) -> str:
+    return CURVE_COLORS[i % len(CURVE_COLORS)]
+
+
 SUMMARY_COLUMNS = (
     "task", "split", "mode", "perturbation", "policy", "context_length", "episodes",
     "train_seeds", "score_mean", "score_low", "score_high", "successes", "success_rate",
@@ -297,6 +306,7 @@ def _by_condition(summaries: Sequence[GroupSummary],
 
 def _scaling_panel(ax: Any, policies: Mapping[str, list[GroupSummary]],
                    ticks: list[int]) -> None:
+    curves = 0
     for policy, groups in sorted(policies.items()):
         groups = sorted(groups, key=lambda s: s.key.context_length)
         if _is_reference(policy, {s.key.context_length for s in groups}):
@@ -308,7 +318,9 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[GroupSummary]],
             continue
         intervals = [s.score for s in groups]
         ax.errorbar([s.key.context_length for s in groups], [i.mean for i in intervals],
-                    yerr=_yerr(intervals), marker="o", capsize=3, label=policy)
+                    yerr=_yerr(intervals), marker="o", capsize=3, label=policy,
+                    color=curve_color(curves))
+        curves += 1
     ax.set_xscale("log", base=2)
     ax.set_xticks(ticks, labels=[str(t) for t in ticks])
     ax.minorticks_off()
@@ -316,7 +328,7 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[GroupSummary]],
         ax.set_xlim(ticks[0] / 2, ticks[0] * 2)
     ax.set_xlabel("context length (timesteps, log2 axis)")
     ax.set_ylabel("mean score (95% CI)")
-    ax.legend(fontsize="small")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")  # off the data
     _unit_ylim(ax, [s for groups in policies.values() for s in groups])
 
 
@@ -338,7 +350,7 @@ def plot_context_scaling(summaries: Sequence[GroupSummary], preset: str | None =
                    or {s.key.context_length for s in summaries})
     cols = min(3, len(panels))
     rows = math.ceil(len(panels) / cols)
-    fig = Figure(figsize=(5.0 * cols, 3.8 * rows + 0.6), layout="constrained")
+    fig = Figure(figsize=(7.2 * cols, 3.8 * rows + 0.6), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, (condition, policies) in zip(axes, panels, strict=False):
         _scaling_panel(ax, policies, ticks)

@@ -563,13 +563,14 @@ def plot_probes(rows: Sequence[ProbeRow], preset_name: str, stem: Path) -> tuple
     """Probe accuracy against context length per policy and task, chance dotted."""
     from matplotlib.figure import Figure
 
-    from ltbench.report import preset_label, save_figure
+    from ltbench.report import curve_color, preset_label, save_figure
     from ltbench.sweep import FIXED_CONTEXT
 
     tasks = sorted({p.task for p in rows})
-    fig = Figure(figsize=(5.0 * len(tasks), 3.8), layout="constrained")
+    fig = Figure(figsize=(7.0 * len(tasks), 3.8), layout="constrained")
     for ax, task in zip(fig.subplots(1, len(tasks), squeeze=False)[0], tasks, strict=True):
         mine = [p for p in rows if p.task == task]
+        curves = 0
         for policy in sorted({p.policy for p in mine}):
             pts = sorted((p for p in mine if p.policy == policy), key=lambda p: p.context_length)
             if policy in FIXED_CONTEXT:  # one context length: a reference line
@@ -580,7 +581,8 @@ def plot_probes(rows: Sequence[ProbeRow], preset_name: str, stem: Path) -> tuple
             ax.errorbar([p.context_length for p in pts], [p.accuracy for p in pts],
                         yerr=[[max(0.0, p.accuracy - p.low) for p in pts],
                               [max(0.0, p.high - p.accuracy) for p in pts]],
-                        marker="o", capsize=3, label=policy)
+                        marker="o", capsize=3, label=policy, color=curve_color(curves))
+            curves += 1
         ax.axhline(mine[0].chance, color="tab:gray", linestyle=":", label="chance")
         ticks = sorted({p.context_length for p in mine if p.policy not in FIXED_CONTEXT})
         ax.set_xscale("log", base=2)
@@ -591,7 +593,7 @@ def plot_probes(rows: Sequence[ProbeRow], preset_name: str, stem: Path) -> tuple
         ax.set_xlabel("context length (timesteps, log2 axis)")
         ax.set_ylabel("aliased-decision accuracy (95% CI)")
         ax.set_title(task, fontsize="medium")
-        ax.legend(fontsize="small")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     fig.suptitle(f"Memory probe{preset_label(preset_name)}")
     return save_figure(fig, stem)
 
