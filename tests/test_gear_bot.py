@@ -20,6 +20,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from task_helpers import expert_until, make_task, mujoco_warnings, unwrapped_as
 
 import ltbench  # noqa: F401  (registers the other tasks)
 from envs import gear_bot
@@ -58,33 +59,11 @@ ROW = {name: k for k, name in enumerate(GearBotEnv.object_names)}
 
 
 def _make(**kwargs: Any) -> gym.Env[Any, Any]:
-    if GEAR_BOT.id not in gym.registry:
-        gym.register(GEAR_BOT.id, entry_point=GEAR_BOT.entry_point,
-                     max_episode_steps=GEAR_BOT.max_episode_steps())
-    return gym.make(GEAR_BOT.id, **kwargs)
+    return make_task(GEAR_BOT, **kwargs)
 
 
 def _bot(env: gym.Env[Any, Any]) -> GearBotEnv:
-    u = env.unwrapped
-    assert isinstance(u, GearBotEnv)
-    return u
-
-
-def _warnings(u: GearBotEnv) -> dict[str, int]:
-    return {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(u.data.warning)
-            if w.number}
-
-
-def _expert_until(u: GearBotEnv, reached: int, limit: int = 1500) -> dict[str, Any]:
-    """Step the expert until ``reached`` events are reached; the last info."""
-    info: dict[str, Any] = u.result.info()
-    for _ in range(limit):
-        if u.task_state.reached >= reached:
-            return info
-        _, _, terminated, _, info = u.step(u.expert_action())
-        if terminated:
-            return info
-    raise AssertionError(f"the expert did not reach {reached} events: {u.result}")
+    return unwrapped_as(env, GearBotEnv)
 
 
 def _idle(u: GearBotEnv, steps: int, grip: float = -1.0) -> dict[str, Any]:
@@ -134,7 +113,7 @@ def episode() -> Iterator[dict[str, Any]]:
             break
     yield {"env": env, "saved": saved, "starts": starts, "at": at, "infos": infos,
            "rewards": rewards, "obs": obs_log, "actions": actions, "presented": presented,
-           "warnings": _warnings(u)}
+           "warnings": mujoco_warnings(u)}
     env.close()
 
 
@@ -174,7 +153,7 @@ def test_event_from_saved_state(episode: dict[str, Any], k: int) -> None:
     u = _bot(episode["env"])
     u.set_state(episode["saved"][EVENTS[k]])
     assert u.task_state.reached == k and u.result.score == pytest.approx(0.1 * k)
-    info = _expert_until(u, k + 1)
+    info = expert_until(u, k + 1)
     assert u.task_state.reached == k + 1
     assert info["score"] == pytest.approx(0.1 * (k + 1))
     assert info[f"rubric/{EVENTS[k]}"] == pytest.approx(0.1)
@@ -389,7 +368,7 @@ def test_remove_wheel_returns_it_to_the_feeder_and_the_expert_remounts_it(
     assert remove_wheel(u)
     assert u.wheels_on("a") == 0 and u.task_state.reached == 2
     assert u.task_state.queue[0] == wheel
-    info = _expert_until(u, 4, limit=2000)
+    info = expert_until(u, 4, limit=2000)
     assert info["score"] == pytest.approx(0.4) and u.wheels_on("a") == 2
 
 
@@ -437,8 +416,8 @@ def test_expert_takes_over_after_random_actions(episode: dict[str, Any]) -> None
     rng = np.random.default_rng(7)
     for _ in range(3 * HZ):
         u.step(rng.uniform(-1, 1, 16).astype(np.float32))
-    info = _expert_until(u, EVENTS.index("wheel_b1") + 1, limit=3000)
-    assert info["score"] >= 0.6 - 1e-9 and _warnings(u) == {}
+    info = expert_until(u, EVENTS.index("wheel_b1") + 1, limit=3000)
+    assert info["score"] >= 0.6 - 1e-9 and mujoco_warnings(u) == {}
 
 
 def test_state_round_trip_repeats_the_future(episode: dict[str, Any]) -> None:

@@ -18,6 +18,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from task_helpers import expert_until, make_task, mujoco_warnings, unwrapped_as
 
 import ltbench  # noqa: F401  (registers the other tasks)
 from envs.base import MAX_SPEED, grasp_weld
@@ -44,33 +45,11 @@ LEAD_STEPS = 30
 
 
 def _make(**kwargs: Any) -> gym.Env[Any, Any]:
-    if PUP_GO_CAR.id not in gym.registry:
-        gym.register(PUP_GO_CAR.id, entry_point=PUP_GO_CAR.entry_point,
-                     max_episode_steps=PUP_GO_CAR.max_episode_steps())
-    return gym.make(PUP_GO_CAR.id, **kwargs)
+    return make_task(PUP_GO_CAR, **kwargs)
 
 
 def _car(env: gym.Env[Any, Any]) -> PupGoCarEnv:
-    u = env.unwrapped
-    assert isinstance(u, PupGoCarEnv)
-    return u
-
-
-def _warnings(u: PupGoCarEnv) -> dict[str, int]:
-    return {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(u.data.warning)
-            if w.number}
-
-
-def _expert_until(u: PupGoCarEnv, reached: int, limit: int = 1500) -> dict[str, Any]:
-    """Step the expert until ``reached`` milestones are reached; the last info."""
-    info: dict[str, Any] = u.result.info()
-    for _ in range(limit):
-        if u.task_state.reached >= reached:
-            return info
-        _, _, terminated, _, info = u.step(u.expert_action())
-        if terminated:
-            return info
-    raise AssertionError(f"the expert did not reach {reached} milestones: {u.result}")
+    return unwrapped_as(env, PupGoCarEnv)
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +80,7 @@ def episode() -> Iterator[dict[str, Any]]:
         if terminated or truncated:
             break
     yield {"env": env, "saved": saved, "infos": infos, "rewards": rewards, "obs": obs_log,
-           "actions": actions, "warnings": _warnings(u)}
+           "actions": actions, "warnings": mujoco_warnings(u)}
     env.close()
 
 
@@ -135,7 +114,7 @@ def test_milestone_from_saved_state(episode: dict[str, Any], k: int) -> None:
     u.set_state(episode["saved"][NAMES[k]])
     previous = VALUES[NAMES[k - 1]] if k else 0.0
     assert u.task_state.reached == k and u.result.score == pytest.approx(previous)
-    info = _expert_until(u, k + 1)
+    info = expert_until(u, k + 1)
     assert u.task_state.reached == k + 1
     assert info["score"] == pytest.approx(VALUES[NAMES[k]])
     assert info[f"rubric/{NAMES[k]}"] == pytest.approx(VALUES[NAMES[k]] - previous)
@@ -184,7 +163,7 @@ def _site_quat(u: PupGoCarEnv, site: str) -> np.ndarray:
 def test_roof_snaps_only_within_its_tolerance(episode: dict[str, Any], factor: float) -> None:
     u = _car(episode["env"])
     u.set_state(episode["saved"]["insert_roof_screw"])
-    _expert_until(u, 2)  # placed, still held
+    expert_until(u, 2)  # placed, still held
     offset = np.array([factor * SNAP_TOLERANCE.pos, 0.0, 0.0])
     _let_go_at(u, "left", "roof", "roof_site", u.site_pos("roof_seat") + offset)
     _idle(u, 5, left=(-1.0, 0.0))
@@ -197,7 +176,7 @@ def test_roof_counts_as_placed_only_within_its_tolerance(episode: dict[str, Any]
                                                          factor: float) -> None:
     u = _car(episode["env"])
     u.set_state(episode["saved"]["place_roof"])
-    _expert_until(u, 1)  # the roof is held
+    expert_until(u, 1)  # the roof is held
     offset = np.array([factor * PLACE_TOLERANCE.pos, 0.0, 0.0])
     _let_go_at(u, "left", "roof", "roof_site", u.site_pos("roof_seat") + offset)
     _idle(u, 3, left=(-1.0, 0.0))
@@ -247,9 +226,9 @@ def test_later_milestone_first_adds_nothing(episode: dict[str, Any]) -> None:
     u.set_state(episode["saved"]["insert_roof_screw"])
     u.roof_screw.set_tightness(u.model, u.data, 1.0)  # tight before it is inserted
     mujoco.mj_forward(u.model, u.data)
-    info = _expert_until(u, 3)
+    info = expert_until(u, 3)
     assert info["score"] == pytest.approx(0.25) and info["stage_name"] == "pick_drill"
-    info = _expert_until(u, 6)  # pick, tip on the screw, then "tightened" counts
+    info = expert_until(u, 6)  # pick, tip on the screw, then "tightened" counts
     assert info["score"] == pytest.approx(0.45)
 
 
@@ -311,7 +290,7 @@ def test_remove_tire_undoes_the_wheel_and_the_expert_reinstalls_it(
     assert u.tire_installed() and u.result.score == pytest.approx(0.80)
     assert remove_tire(u) and not u.tire_installed() and u.task_state.reached == 9
     assert u.wheel_screw_tightness() == 0.0
-    info = _expert_until(u, 11, limit=2000)
+    info = expert_until(u, 11, limit=2000)
     assert u.tire_installed() and info["score"] == pytest.approx(0.80)
 
 
@@ -367,7 +346,7 @@ def test_expert_speeds_up_gradually(episode: dict[str, Any]) -> None:
 def test_tightened_screw_looks_like_an_inserted_one(episode: dict[str, Any]) -> None:
     u = _car(episode["env"])
     u.set_state(episode["saved"]["tighten_roof_screw"])
-    _expert_until(u, M["tighten_roof_screw"])
+    expert_until(u, M["tighten_roof_screw"])
     for _ in range(10):  # the tip rests on the head, the screw turning
         u.step(u.expert_action())
     assert 0 < u.roof_screw_tightness() < 1
@@ -410,7 +389,7 @@ def test_expert_takes_over_after_random_actions() -> None:
         _, _, terminated, truncated, info = env.step(u.expert_action())
         if terminated or truncated:
             break
-    assert info["success"] and _warnings(u) == {}
+    assert info["success"] and mujoco_warnings(u) == {}
     env.close()
 
 
