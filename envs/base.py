@@ -348,6 +348,9 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
     def mocap_pos(self, side: str) -> np.ndarray:
         return self.data.mocap_pos[self._ids.mocap[side]].copy()
 
+    def mocap_quat(self, side: str) -> np.ndarray:
+        return self.data.mocap_quat[self._ids.mocap[side]].copy()
+
     def palm_pos(self, side: str) -> np.ndarray:
         return self.data.xpos[self._ids.palm[side]].copy()
 

@@ -814,7 +814,7 @@ class CircuitEnv(LtbenchEnv):
     def _expert_fetch(self, action: np.ndarray, side: str, part: str) -> None:
         p = self.mocap_pos(side)
         goal = self.part_pos(part) + np.array([0, 0, GRASP_BELOW_PALM + GRASP_ABOVE_CENTRE])
-        yaw_err = _wrap_quarter(self.part_yaw(part) - _yaw(self._mocap_quat(side)))
+        yaw_err = _wrap_quarter(self.part_yaw(part) - _yaw(self.mocap_quat(side)))
         aligned = abs(yaw_err) < YAW_TOLERANCE
         at_goal = float(np.linalg.norm(p - goal)) < 1e-4 and aligned
         grip = -1.0
@@ -845,7 +845,7 @@ class CircuitEnv(LtbenchEnv):
     def _held_site(self, side: str, part: str) -> tuple[np.ndarray, float]:
         """Where a held part's site and yaw are commanded to be: the arm's
         mocap target composed with the grasp weld's pose (no lag, no sag)."""
-        return self._commanded_site(self.mocap_pos(side), self._mocap_quat(side),
+        return self._commanded_site(self.mocap_pos(side), self.mocap_quat(side),
                                     grasp_weld(side, part), part)
 
     def _commanded_site(self, pos: np.ndarray, quat: np.ndarray, weld: str,
@@ -862,9 +862,6 @@ class CircuitEnv(LtbenchEnv):
         mujoco.mju_rotVecQuat(centre, rel_pos, q)
         return np.asarray(pos, dtype=float) + centre + offset, _yaw(part_quat)
 
-    def _mocap_quat(self, side: str) -> np.ndarray:
-        return self.data.mocap_quat[self._ids.mocap[side]].copy()
-
     def _arm_to(self, action: np.ndarray, side: str, goal: np.ndarray, grip: float,
                 yaw_err: float = 0.0) -> None:
         """One arm's action: move its mocap target towards ``goal`` at the
@@ -875,7 +872,7 @@ class CircuitEnv(LtbenchEnv):
         action[k:k + 3] = (_step_towards(p, goal, EXPERT_SPEED / self.control_hz) - p) / (
             MAX_SPEED / self.control_hz)
         max_turn = MAX_ANG_SPEED / self.control_hz
-        q = self._mocap_quat(side)
+        q = self.mocap_quat(side)
         want = _yaw_quat(_yaw(q) + float(np.clip(yaw_err, -max_turn, max_turn)))
         err = quat_mul(want, np.array([q[0], -q[1], -q[2], -q[3]]))
         rot = np.empty(3)

@@ -16,6 +16,7 @@ from dm_control import mjcf
 
 from envs.base import CAMERA_NAMES, MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv, grasp_weld
 from envs.mechanics import SnapFit, Tolerance, add_weld, holder
+from envs.motion import Speeds, braking_step
 from envs.parts import set_free_pose
 from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import PrefixRubric, RubricResult
@@ -24,6 +25,7 @@ from envs.scene import (
     TABLE_Z,
     GripperModel,
     add_grippers,
+    axis_quat,
     build_arena,
     compile_model,
     quat_angle,
@@ -131,6 +133,7 @@ CORNER_SPEED = 0.02
 from rest starts at ``START_SPEED`` and speeds up by at most ``ACCEL``; it
 brakes at ``DECEL`` so as to arrive at rest; route corners are taken at
 ``CORNER_SPEED`` (see Pup Go Car's expert, which this one follows)."""
+SPEEDS = Speeds(FAST, START_SPEED, ACCEL, DECEL)
 GRASP_DEPTH = PALM_HALF[2] + 0.03
 """The grasp site's depth below the palm's centre."""
 GRASP_ABOVE_CENTRE = 0.01
@@ -158,19 +161,13 @@ PUSH_SPEED = 0.01
 """The speed (m/s) of the push, so that it stops close to ``PUSH_ANGLE_DEG``."""
 
 
-def _axis_quat(axis: tuple[float, float, float], angle: float) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_axisAngle2Quat(q, np.array(axis, dtype=float), angle)
-    return q
-
-
-NOMINAL_QUAT = _axis_quat((0, 0, 1), math.pi / 2)
+NOMINAL_QUAT = axis_quat((0, 0, 1), math.pi / 2)
 """Fingers down, closing along y."""
-HANDLE_QUAT = _axis_quat((0, 1, 0), math.pi / 2)
+HANDLE_QUAT = axis_quat((0, 1, 0), math.pi / 2)
 """Fingers pointing -x (towards the chassis), closing vertically on the handle."""
-FLIPPED_QUAT = quat_mul(_axis_quat((1, 0, 0), math.pi), HANDLE_QUAT)
+FLIPPED_QUAT = quat_mul(axis_quat((1, 0, 0), math.pi), HANDLE_QUAT)
 """``HANDLE_QUAT`` rolled half a turn about x: the chassis turned over."""
-_FLIP = _axis_quat((1, 0, 0), math.pi)
+_FLIP = axis_quat((1, 0, 0), math.pi)
 SIDES = ("a", "b")
 SOCKETS = tuple(f"{side}_{slot}" for side in SIDES for slot in SOCKET_X)
 GEARS = ("gear_1", "gear_2")
@@ -697,35 +694,12 @@ class GearBotEnv(LtbenchEnv):
         return out
 
     def _velocity(self, side: str, delta: np.ndarray, end_speed: float) -> np.ndarray:
-        """This step's mocap displacement towards a waypoint ``delta`` away:
-        the braking curve (``FAST`` at most, ``end_speed`` at the waypoint,
-        an exact landing on a final goal), reached from the last step's
-        velocity by at most ``ACCEL`` (a start from rest at ``START_SPEED``);
-        sideways velocity dies out at ``DECEL``."""
+        """This step's mocap displacement towards a waypoint ``delta`` away
+        (:func:`envs.motion.braking_step` from the last step's)."""
         hz = self.control_hz
         k = ARM_NAMES.index(side)
         v = self.task_state.last_action[8 * k: 8 * k + 3] * (MAX_SPEED / hz)  # m a step
-        acc, dec = ACCEL / hz**2, DECEL / hz**2
-        dist = float(np.linalg.norm(delta))
-        if dist < 1e-9:
-            along, unit = 0.0, np.zeros(3)
-        else:
-            unit = delta / dist
-            along = float(v @ unit)
-        side_v = v - along * unit
-        side_speed = float(np.linalg.norm(side_v))
-        if side_speed > 0:
-            side_v *= max(0.0, side_speed - dec) / side_speed
-        wanted = min(FAST / hz, math.sqrt((end_speed / hz) ** 2 + 2 * dec * dist))
-        if along < -acc:  # moving away: brake that first
-            along = min(wanted, along + 2 * dec)
-        elif wanted > along:
-            along = min(wanted, max(along + acc, START_SPEED / hz))
-        else:
-            along = max(wanted, along - 2 * dec)
-        if end_speed == 0.0 and along >= dist:  # land on the goal
-            return delta + side_v
-        return along * unit + side_v
+        return braking_step(v, delta, end_speed, hz, SPEEDS)
 
     def _travel(self, side: str, goal: np.ndarray,
                 quat: np.ndarray) -> tuple[np.ndarray, float]:
@@ -743,14 +717,11 @@ class GearBotEnv(LtbenchEnv):
         down = ready and goal[2] < above[2] - 0.005
         return above, CORNER_SPEED if down else 0.0
 
-    def _mocap_quat(self, side: str) -> np.ndarray:
-        return self.data.mocap_quat[self.model.body(f"{side}_mocap").mocapid[0]].copy()
-
     def _turned(self, side: str, quat: np.ndarray) -> bool:
-        return quat_angle(self._mocap_quat(side), quat) < ANGLE_READY
+        return quat_angle(self.mocap_quat(side), quat) < ANGLE_READY
 
     def _turn_towards(self, side: str, target: np.ndarray) -> np.ndarray:
-        q = self._mocap_quat(side)
+        q = self.mocap_quat(side)
         err = quat_mul(target, np.array([q[0], -q[1], -q[2], -q[3]]))
         if err[0] < 0:
             err = -err
@@ -776,7 +747,7 @@ class GearBotEnv(LtbenchEnv):
         target = self.site_pos(target_site)
         delta = target + np.array([0.0, 0.0, 0.001]) - self.site_pos(site)
         quat = self._aligning_quat(side, site, target_site)
-        aligned = quat_angle(quat, self._mocap_quat(side)) < ANGLE_READY
+        aligned = quat_angle(quat, self.mocap_quat(side)) < ANGLE_READY
         if float(np.linalg.norm(delta)) < 0.002 and aligned:
             return ArmPlan(self.mocap_pos(side), grip=PICK_GRIP, quat=quat)
         return ArmPlan(self.mocap_pos(side) + delta, grip=1.0, quat=quat)
@@ -792,14 +763,14 @@ class GearBotEnv(LtbenchEnv):
         mujoco.mju_mat2Quat(q_target, self.data.site(target_site).xmat)
         best, best_angle = q_target, math.pi
         for k in range(symmetry):
-            turned = quat_mul(q_target, _axis_quat((0, 0, 1), 2 * math.pi * k / symmetry))
+            turned = quat_mul(q_target, axis_quat((0, 0, 1), 2 * math.pi * k / symmetry))
             angle = quat_angle(turned, q_site)
             if angle < best_angle:
                 best, best_angle = turned, angle
         if best_angle < ALIGN_DEADBAND and self._turned(side, NOMINAL_QUAT):
             return NOMINAL_QUAT  # near enough: the hand keeps its usual orientation
         turn = quat_mul(best, np.array([q_site[0], -q_site[1], -q_site[2], -q_site[3]]))
-        return quat_mul(turn, self._mocap_quat(side))
+        return quat_mul(turn, self.mocap_quat(side))
 
     def _lower_face(self, part: str) -> str:
         """The insertion site of the part's face that points down."""
@@ -890,7 +861,7 @@ class GearBotEnv(LtbenchEnv):
     def _turned_from_flip(self) -> bool:
         """The right hand is still rolled from a flip (nearer ``FLIPPED_QUAT``
         than ``HANDLE_QUAT``, and not upright)."""
-        q = self._mocap_quat("right")
+        q = self.mocap_quat("right")
         return (quat_angle(q, FLIPPED_QUAT) < quat_angle(q, HANDLE_QUAT)
                 and not self._turned("right", NOMINAL_QUAT))
 
@@ -919,7 +890,7 @@ class GearBotEnv(LtbenchEnv):
                 return ArmPlan(grasp, grip=1.0 if at else -1.0, quat=HANDLE_QUAT, route=False)
             return ArmPlan(pre, grip=-1.0, quat=HANDLE_QUAT)
         p = self.mocap_pos("right")
-        turned = quat_angle(self._mocap_quat("right"), FLIPPED_QUAT)
+        turned = quat_angle(self.mocap_quat("right"), FLIPPED_QUAT)
         lift_z = REST_Z + LIFT
         if turned > ANGLE_READY:
             chassis_z = float(self.body_pos("chassis")[2])
@@ -958,7 +929,7 @@ class GearBotEnv(LtbenchEnv):
     def _retreat_right(self) -> ArmPlan:
         """Off the handle (+x), up, turned back upright, then parked."""
         p = self.mocap_pos("right")
-        q = self._mocap_quat("right")
+        q = self.mocap_quat("right")
         if self._turned("right", NOMINAL_QUAT):
             return self._park("right")
         handle = self.body_pos("chassis_handle")

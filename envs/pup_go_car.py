@@ -25,6 +25,7 @@ from envs.mechanics import (
     holder,
     pose_error,
 )
+from envs.motion import Speeds, braking_step
 from envs.parts import add_screw, set_free_pose
 from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import PrefixRubric, RubricResult
@@ -33,6 +34,7 @@ from envs.scene import (
     TABLE_Z,
     GripperModel,
     add_grippers,
+    axis_quat,
     build_arena,
     compile_model,
     quat_angle,
@@ -129,6 +131,7 @@ With these, two observations within the audit's 5 mm are never followed by
 expert chunks that differ by more than its 0.25 unless the hidden state
 differs (DESIGN 3.2): a slow approach followed at once by a fast departure,
 or a wait with nothing observable changing, would be."""
+SPEEDS = Speeds(FAST, START_SPEED, ACCEL, DECEL)
 GRASP_DEPTH = PALM_HALF[2] + 0.03
 """The grasp site's depth below the palm's centre."""
 XY_READY = 0.003
@@ -543,44 +546,15 @@ class PupGoCarEnv(LtbenchEnv):
         return out
 
     def _velocity(self, side: str, delta: np.ndarray, end_speed: float) -> np.ndarray:
-        """This step's mocap displacement towards a waypoint ``delta`` away.
-
-        The speed towards it follows the braking curve (``FAST`` at most,
-        ``end_speed`` at the waypoint, exact landing on a final goal);
-        from the last step's velocity it grows by ``ACCEL`` (a motion from
-        rest starts at ``START_SPEED``) and shrinks by ``DECEL``, and any
-        sideways velocity dies out at ``DECEL``. So the speed never jumps:
-        a slow approach is never followed at once by a fast departure."""
+        """This step's mocap displacement towards a waypoint ``delta`` away
+        (:func:`envs.motion.braking_step` from the last step's)."""
         hz = self.control_hz
         k = ARM_NAMES.index(side)
         v = self.task_state.last_action[8 * k: 8 * k + 3] * (MAX_SPEED / hz)  # m a step
-        acc, dec = ACCEL / hz**2, DECEL / hz**2
-        dist = float(np.linalg.norm(delta))
-        if dist < 1e-9:
-            along, unit = 0.0, np.zeros(3)
-        else:
-            unit = delta / dist
-            along = float(v @ unit)
-        side_v = v - along * unit
-        side_speed = float(np.linalg.norm(side_v))
-        if side_speed > 0:
-            side_v *= max(0.0, side_speed - dec) / side_speed
-        wanted = min(FAST / hz, float(np.sqrt((end_speed / hz) ** 2 + 2 * dec * dist)))
-        if along < -acc:  # moving away: brake that first
-            along = min(wanted, along + 2 * dec)
-        elif wanted > along:
-            along = min(wanted, max(along + acc, START_SPEED / hz))
-        else:
-            along = max(wanted, along - 2 * dec)
-        if end_speed == 0.0 and along >= dist:  # land on the goal
-            return delta + side_v
-        return along * unit + side_v
-
-    def _mocap_quat(self, side: str) -> np.ndarray:
-        return self.data.mocap_quat[self.model.body(f"{side}_mocap").mocapid[0]].copy()
+        return braking_step(v, delta, end_speed, hz, SPEEDS)
 
     def _turn_towards(self, side: str, target: np.ndarray) -> np.ndarray:
-        q = self._mocap_quat(side)
+        q = self.mocap_quat(side)
         err = quat_mul(target, np.array([q[0], -q[1], -q[2], -q[3]]))
         if err[0] < 0:
             err = -err
@@ -589,7 +563,7 @@ class PupGoCarEnv(LtbenchEnv):
         return np.clip(vel / (MAX_ANG_SPEED / self.control_hz), -1.0, 1.0)
 
     def _upright(self, side: str) -> bool:
-        return quat_angle(self._mocap_quat(side), NOMINAL_QUAT) < ANGLE_READY
+        return quat_angle(self.mocap_quat(side), NOMINAL_QUAT) < ANGLE_READY
 
     # --------------------------------------------------------- expert motions
     def _travel(self, side: str, goal: np.ndarray,
@@ -764,8 +738,8 @@ class PupGoCarEnv(LtbenchEnv):
             plan.cruise = CRUISE_Z + 0.08  # over the right hand and the drill
             return plan
         p = self.mocap_pos("left")
-        flipped = quat_mul(_axis_quat((0, 1, 0), -np.pi), NOMINAL_QUAT)
-        left_to_turn = quat_angle(self._mocap_quat("left"), flipped)
+        flipped = quat_mul(axis_quat((0, 1, 0), -np.pi), NOMINAL_QUAT)
+        left_to_turn = quat_angle(self.mocap_quat("left"), flipped)
         if left_to_turn > np.radians(30):
             if p[2] < FLIP_LIFT_Z - 0.003 and self._upright(side="left"):
                 return ArmPlan(np.array([p[0], p[1], FLIP_LIFT_Z]), grip=1.0, route=False)
@@ -794,21 +768,15 @@ class PupGoCarEnv(LtbenchEnv):
             under = abs(p[0] - handle[0]) < HANDLE_HALF[0] + 0.025 and abs(
                 p[1] - handle[1]) < 0.04 and p[2] < handle[2] + 0.02
             if under:
-                return ArmPlan(p + np.array([0.03, 0.0, 0.0]), quat=self._mocap_quat("left"),
+                return ArmPlan(p + np.array([0.03, 0.0, 0.0]), quat=self.mocap_quat("left"),
                                route=False)
             if p[2] < FLIP_LIFT_Z - 0.01:
                 return ArmPlan(np.array([p[0], p[1], FLIP_LIFT_Z]),
-                               quat=self._mocap_quat("left"), route=False)
-            if quat_angle(self._mocap_quat("left"), NOMINAL_QUAT) > np.radians(30):
+                               quat=self.mocap_quat("left"), route=False)
+            if quat_angle(self.mocap_quat("left"), NOMINAL_QUAT) > np.radians(30):
                 return ArmPlan(p, turn=np.array([0.0, FLIP_RATE, 0.0]), route=False)
             return ArmPlan(p, route=False)
         return self._park("left")
-
-
-def _axis_quat(axis: tuple[float, float, float], angle: float) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_axisAngle2Quat(q, np.array(axis, dtype=float), angle)
-    return q
 
 
 # -------------------------------------------------------------- MJCF parts

@@ -156,6 +156,13 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def axis_quat(axis: tuple[float, float, float], angle: float) -> np.ndarray:
+    """The unit quaternion of a rotation by ``angle`` (radians) about ``axis``."""
+    q = np.empty(4)
+    mujoco.mju_axisAngle2Quat(q, np.array(axis, dtype=float), angle)
+    return q
+
+
 def quat_angle(a: np.ndarray, b: np.ndarray) -> float:
     """The rotation angle between two unit quaternions, in radians."""
     d = abs(float(np.dot(a, b)))
