@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from model_helpers import fake_obs, loss_reaches_every_temporal_parameter
 
 import ltbench
 from baselines import gdn
@@ -154,33 +155,10 @@ def test_an_unreachable_parameter_target_is_refused() -> None:
         GatedDeltaNet(8, 2, 2, form="fused")
 
 
-def fake_obs(b: int, t: int, cfg: ModelConfig) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(0)
-    return {
-        "proprio": torch.randn(b, t, 2, 9, generator=g),
-        "objects": torch.randn(b, t, cfg.n_objects, 8, generator=g),
-        "phase": torch.zeros(b, t, dtype=torch.long),
-        "instruction": torch.zeros(b, t, cfg.instruction_buckets),
-    }
-
-
 def test_model_loss_trains_every_gdn_parameter() -> None:
     cfg = ModelConfig(registers=4, temporal="gdn")
-    torch.manual_seed(0)
-    model = PolicyModel(cfg, gdn_layer)
-    b, t = 2, 6
-    start = torch.zeros(b, t, dtype=torch.bool)
-    start[:, 0] = True
-    start[1, 3] = True
-    loss, states = model.loss(fake_obs(b, t, cfg), torch.randn(b, t, cfg.chunk, 16),
-                              torch.ones(b, t, cfg.chunk, dtype=torch.bool),
-                              torch.ones(b, t, dtype=torch.bool), start)
-    loss.backward()
-    for block in model.blocks:
-        assert block.temporal is not None
-        for name, p in block.temporal.named_parameters():
-            assert p.grad is not None and p.grad.abs().max() > 0, name
-    assert states[0]["S"].shape == (b, HEADS, 12, 24)
+    states = loss_reaches_every_temporal_parameter(cfg, gdn_layer)
+    assert states[0]["S"].shape == (2, HEADS, 12, 24)
 
 
 def test_a_sequence_cut_from_mid_episode_trains_as_one_that_starts_it() -> None:

@@ -7,13 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from model_helpers import loss_reaches_every_temporal_parameter
 
 import ltbench
 from baselines import kv_transformer
 from baselines.kv_transformer import KVAttention, episode_positions, kv_layer
 from ltbench.errors import ConfigError
 from ltbench.learned import _select_state, save_checkpoint
-from ltbench.model import ModelConfig, PolicyModel
+from ltbench.model import ModelConfig
 from ltbench.policy import batch_obs
 
 torch.set_num_threads(1)
@@ -147,32 +148,9 @@ def test_positions_count_from_each_episode_start() -> None:
                                                                        [0, 1, 2, 0]]
 
 
-def fake_obs(b: int, t: int, cfg: ModelConfig) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(0)
-    return {
-        "proprio": torch.randn(b, t, 2, 9, generator=g),
-        "objects": torch.randn(b, t, cfg.n_objects, 8, generator=g),
-        "phase": torch.zeros(b, t, dtype=torch.long),
-        "instruction": torch.zeros(b, t, cfg.instruction_buckets),
-    }
-
-
 def test_model_loss_trains_every_attention_parameter() -> None:
     cfg = ModelConfig(registers=4, temporal="kv_transformer")
-    torch.manual_seed(0)
-    model = PolicyModel(cfg, kv_layer)
-    b, t = 2, 6
-    start = torch.zeros(b, t, dtype=torch.bool)
-    start[:, 0] = True
-    start[1, 3] = True
-    loss, states = model.loss(fake_obs(b, t, cfg), torch.randn(b, t, cfg.chunk, 16),
-                              torch.ones(b, t, cfg.chunk, dtype=torch.bool),
-                              torch.ones(b, t, dtype=torch.bool), start)
-    loss.backward()
-    for block in model.blocks:
-        assert block.temporal is not None
-        for name, p in block.temporal.named_parameters():
-            assert p.grad is not None and p.grad.abs().max() > 0, name
+    states = loss_reaches_every_temporal_parameter(cfg, kv_layer)
     assert states[0]["valid"].sum(1).tolist() == [6, 3]
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from model_helpers import fake_obs
 
 from ltbench.errors import ConfigError
 from ltbench.model import (
@@ -15,16 +16,6 @@ from ltbench.model import (
     instruction_features,
     sample_tau,
 )
-
-
-def fake_obs(b: int, t: int, cfg: ModelConfig, seed: int = 0) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    return {
-        "proprio": torch.randn(b, t, 2, 9, generator=g),
-        "objects": torch.randn(b, t, cfg.n_objects, 8, generator=g),
-        "phase": torch.zeros(b, t, dtype=torch.long),
-        "instruction": torch.zeros(b, t, cfg.instruction_buckets),
-    }
 
 
 class ZeroTemporal(torch.nn.Module):

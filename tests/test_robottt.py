@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from model_helpers import fake_obs
 
 import ltbench
 from ltbench.errors import ConfigError
@@ -50,16 +51,6 @@ def fast_weights(fast_model: str, b: int, nh: int, hd: int, g: torch.Generator
         out += [torch.randn(b, nh, d_in, d_out, generator=g, dtype=F64) * 0.5,
                 torch.randn(b, nh, d_out, generator=g, dtype=F64) * 0.1]
     return tuple(out)
-
-
-def fake_obs(b: int, t: int, cfg: ModelConfig, seed: int = 0) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    return {
-        "proprio": torch.randn(b, t, 2, 9, generator=g),
-        "objects": torch.randn(b, t, cfg.n_objects, 8, generator=g),
-        "phase": torch.zeros(b, t, dtype=torch.long),
-        "instruction": torch.zeros(b, t, cfg.instruction_buckets),
-    }
 
 
 def starts(b: int, t: int) -> torch.Tensor:
