@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -142,7 +143,7 @@ def _prefix_plan(args: argparse.Namespace, task: str, episodes: int,
     hz = float(args.control_hz or task_spec(task).default_control_hz)
     return prefix_plan(task, range(args.seed, args.seed + episodes), control_hz=hz,
                        mode=args.mode, which=args.expert_prefix, configs=configs,
-                       split=args.split or "test")
+                       split=args.split or "test", workers=getattr(args, "workers", 1))
 
 
 def _config_ids(task: str, split: str | None) -> tuple[int, ...]:
@@ -524,6 +525,9 @@ def build_parser() -> ArgumentParser:
                    help="with --expert-prefix: the episode ends with the stage the policy "
                         "took over in (stage, the default; at most twice the expert's steps "
                         "in it, at least 5 s) or runs to its own end (episode)")
+    p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
+                   help="with --expert-prefix: processes recording the expert's episodes "
+                        "the takeovers are planned on (default: up to 2)")
     p.add_argument("--json", action="store_true")
     _config_options(p, "one episode")
     p.set_defaults(func=cmd_eval)

@@ -675,9 +675,10 @@ class Takeover:
 
 def prefix_plan(task: str, seeds: Sequence[int], *, control_hz: float, mode: str = "language",
                 which: str = "all", configs: Sequence[int] | None = None,
-                split: str = "test") -> list[Takeover]:
+                split: str = "test", workers: int = 1) -> list[Takeover]:
     """:func:`takeover_plan` over the noise-free expert's episodes of
-    ``seeds``: under ``configs`` (one per seed) when given, else under the
+    ``seeds`` (recorded in ``workers`` processes, :func:`collect_episodes`):
+    under ``configs`` (one per seed) when given, else under the
     configurations the probe draws from ``split`` (:func:`probe_runs`)."""
     from ltbench.registry import task_id
 
@@ -689,7 +690,8 @@ def prefix_plan(task: str, seeds: Sequence[int], *, control_hz: float, mode: str
                                               for s, c in zip(seeds, configs, strict=True)]
     else:
         runs = probe_runs(full_id, mode, seeds, split=split)
-    episodes = collect_episodes(full_id, runs, control_hz=control_hz, mode=mode)
+    episodes = collect_episodes(full_id, runs, control_hz=control_hz, mode=mode,
+                                workers=workers)
     return takeover_plan(ProbeSet.from_episodes(full_id, mode, control_hz, episodes), which)
 
 

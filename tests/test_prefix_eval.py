@@ -175,6 +175,10 @@ def test_the_whole_episode_horizon_scores_the_rest(plan: list[probe.Takeover]) -
     assert not any(r.success or r.extra["takeover_completed"] for r in bad)
 
 
+def test_the_plan_recorded_in_worker_processes_is_the_same(plan: list[probe.Takeover]) -> None:
+    assert probe.prefix_plan(TASK, SEEDS, control_hz=HZ, workers=2) == plan
+
+
 def test_rules_choose_the_takeovers(probe_set: probe.ProbeSet) -> None:
     assert {t.stage_name for t in probe.takeover_plan(probe_set, "first")} == {"tap_b"}
     assert {t.stage_name for t in probe.takeover_plan(probe_set, "last")} == {"press_button"}
