@@ -56,7 +56,9 @@ class TrainPlan:
     episodes after 1,600 steps (held-out error 0.19) and 16 of 20 after
     2,400 (0.16), committing fresh noise (:data:`ltbench.model.COMMITS`);
     committing the clean chunk, 1 of 10 and 13 of 20. Every policy gets
-    the same steps."""
+    the same steps; RoboTTT started from its single-step base needs more
+    (``--steps 3600``: 17, 18 and 18 of 20 over training seeds 0 to 2,
+    against 20, 7 and 19 after 2,400)."""
     noise: float
     """Expert action noise. Per-second drift grows as ``noise / sqrt(control_hz)``,
     so 0.03 at 5 Hz drifts like 0.07 at 30 Hz. With 0.1 at 5 Hz the Relay

@@ -223,8 +223,8 @@ def base_variants(preset_name: str) -> dict[str, Variant]:
     """RoboTTT as the paper trains it: initialised from a trained single-step
     model with the same token set (``single_step+registers``, trained once per
     task and seed), then trained with its TTT layers. Measured at ``tiny`` on
-    Relay (context 64, 20 episodes): from scratch 10/20 (commit ``noise``),
-    from the single-step base 20/20."""
+    Relay (context 64, 20 episodes, 2,400 steps, seed 0): from scratch 10/20
+    (commit ``noise``), from the single-step base 20/20."""
     from ltbench.presets import preset
 
     registers = preset(preset_name).registers
