@@ -429,8 +429,12 @@ def _our_context(entry: Mapping[str, Any], lengths: set[int], post: int) -> int 
     return None
 
 
-def _groups(summaries: Sequence[Any], entry: Mapping[str, Any], post: int) -> list[Any]:
-    """Our groups matching a paper entry (policy, mode, perturbation, task, context)."""
+def _groups(summaries: Sequence[Any], entry: Mapping[str, Any], post: int,
+            stand_in: bool = False) -> list[Any]:
+    """Our groups matching a paper entry (policy, mode, perturbation, task,
+    context). With ``stand_in`` (the tiny preset, which runs Relay only) a
+    task the paper names but we did not run is stood in for by the tasks we
+    ran; otherwise it has no groups."""
     mode = entry.get("mode", "language")
     pert = entry.get("perturbation", "")
     mine = [s for s in summaries if s.key.policy == entry["policy"] and s.key.mode == mode]
@@ -440,7 +444,7 @@ def _groups(summaries: Sequence[Any], entry: Mapping[str, Any], post: int) -> li
     task = entry.get("task")
     if task not in (None, "mean"):
         same = [s for s in chosen if _short(s.key.task) == task]
-        chosen = same or chosen
+        chosen = same or (chosen if stand_in else [])
     length = _our_context(entry, {s.key.context_length for s in chosen}, post)
     if length is not None:
         chosen = [s for s in chosen if s.key.context_length == length]
@@ -454,19 +458,23 @@ def _mean_score(groups: Sequence[Any]) -> float | None:
     return sum(g.score.mean for g in groups) / len(groups) if groups else None
 
 
-def _ours(summaries: Sequence[Any], entry: Mapping[str, Any], post: int) -> tuple[str, str]:
-    groups = _groups(summaries, entry, post)
+def _ours(summaries: Sequence[Any], entry: Mapping[str, Any], post: int,
+          stand_in: bool = False) -> tuple[str, str]:
+    groups = _groups(summaries, entry, post, stand_in)
     if not groups:
         return "not run", ""
     where = ", ".join(sorted({f"{_short(g.key.task)} L={g.key.context_length}"
                               + (f" {g.key.perturbation}" if g.key.perturbation else "")
                               for g in groups}))
+    if entry.get("task") not in (None, "mean") and any(
+            _short(g.key.task) != entry["task"] for g in groups):
+        where += f" (standing in for {entry['task']})"
     if "relative" in entry:
         against = {**entry, "policy": entry["baseline"]}
         if "baseline_context_length" in entry:
             against.update(context_length=entry["baseline_context_length"],
                            context_role=entry.get("baseline_context_role"))
-        base = _mean_score(_groups(summaries, against, post))
+        base = _mean_score(_groups(summaries, against, post, stand_in))
         mine = _mean_score(groups)
         if base is None or mine is None:
             return f"{entry['baseline']} not run", where
@@ -483,13 +491,14 @@ def _ours(summaries: Sequence[Any], entry: Mapping[str, Any], post: int) -> tupl
 
 def compare(experiment: str, summaries: Sequence[Any], preset_name: str) -> list[Comparison]:
     """The paper's values of ``experiment`` beside ours (ours ``not run`` where
-    we have no group of that policy)."""
+    we have no group of that policy and task; at ``tiny``, whose experiments
+    run Relay only, Relay stands in for the paper's tasks and says so)."""
     from ltbench.presets import preset
 
     post = preset(preset_name).post_training_context
     rows = []
     for entry in paper_numbers()["experiments"].get(experiment, []):
-        ours, where = _ours(summaries, entry, post)
+        ours, where = _ours(summaries, entry, post, stand_in=preset_name == "tiny")
         rows.append(Comparison(entry["what"], entry["policy"], str(entry.get("task", "")),
                                _paper_value(entry), int(entry["line"]), ours, where))
     return rows

@@ -78,6 +78,16 @@ def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
     robottt = next(c for c in compare("main", result_summaries(out), "tiny")
                    if c.policy == "robottt" and c.what == "mean score")
     assert robottt.ours != "not run" and "Relay-v0" in robottt.where
+    # a paper task we did not run: Relay stands in at tiny, and says so; else not run
+    for preset_name, stands_in in (("tiny", True), ("small", False)):
+        rows = [c for c in compare("main", result_summaries(out), preset_name)
+                if c.task == "PupGoCar-v0" and c.policy == "single_step"]
+        assert rows
+        for c in rows:
+            if stands_in:
+                assert c.ours != "not run" and "standing in for PupGoCar-v0" in c.where
+            else:
+                assert (c.ours, c.where) == ("not run", "")
 
 
 def test_robottt_starts_from_a_single_step_base_and_is_still_post_trained() -> None:
