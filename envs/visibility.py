@@ -18,18 +18,6 @@ import mujoco
 import numpy as np
 
 
-def subtrees(model: mujoco.MjModel) -> list[set[int]]:
-    """Per body, the ids of the body and every body below it."""
-    parent = model.body_parentid.tolist()
-    below: list[set[int]] = [set() for _ in range(model.nbody)]
-    for b in range(model.nbody):
-        a = b
-        while a > 0:
-            below[a].add(b)
-            a = parent[a]
-    return below
-
-
 class Visibility:
     """Ray-cast visibility of a list of bodies from a fixed set of cameras.
 
@@ -44,7 +32,7 @@ class Visibility:
         self.cos_half_fov = [
             math.cos(math.radians(model.cam_fovy[i]) / 2 * 1.2) for i in self.cam_ids
         ]
-        self._bodies = bodies
+        self._bodies = bodies if callable(bodies) else [int(b) for b in bodies]
         parent = model.body_parentid.tolist()
         self.subtree: list[set[int]] = [set() for _ in range(model.nbody)]
         """Per body, the ids of the body and the bodies below it."""
@@ -57,10 +45,12 @@ class Visibility:
         self._unit = np.zeros(3)
         self._geom_body = model.geom_bodyid.tolist()
 
+    def _current(self) -> Sequence[int]:
+        return self._bodies() if callable(self._bodies) else self._bodies
+
     @property
     def bodies(self) -> np.ndarray:
-        ids = self._bodies() if callable(self._bodies) else self._bodies
-        return np.asarray(ids, dtype=int)
+        return np.asarray(self._current(), dtype=int)
 
     def visible(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
         """Per object, whether its point (row of ``points``, (n, 3)) is seen:
@@ -70,7 +60,7 @@ class Visibility:
         Written with Python floats and one read of the cameras' poses: for a
         handful of objects numpy's per-call cost would be most of the work.
         """
-        bodies = self.bodies.tolist()
+        bodies = self._current()
         pts = points.tolist()
         seen = [b == 0 for b in bodies]  # no ray for an empty role; reported unseen below
         unseen = seen.count(False)

@@ -448,7 +448,7 @@ def _initial(block: nn.Module, batch: int, device: torch.device,
         return None
     if start_step is None:
         return temporal.initial_state(batch, device)
-    return temporal.initial_state(batch, device, start_step=start_step.to(device))
+    return temporal.initial_state(batch, device, start_step=start_step)
 
 
 def sample_tau(shape: tuple[int, ...], generator: torch.Generator | None,

@@ -175,8 +175,19 @@ def test_the_whole_episode_horizon_scores_the_rest(plan: list[probe.Takeover]) -
     assert not any(r.success or r.extra["takeover_completed"] for r in bad)
 
 
-def test_the_plan_recorded_in_worker_processes_is_the_same(plan: list[probe.Takeover]) -> None:
+def test_the_plan_recorded_in_worker_processes_is_the_same(plan: list[probe.Takeover],
+                                                          monkeypatch: pytest.MonkeyPatch,
+                                                          ) -> None:
+    asked: list[int] = []
+    real = probe.collect_episodes
+
+    def recording(*args: Any, **kwargs: Any) -> Any:
+        asked.append(kwargs["workers"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(probe, "collect_episodes", recording)
     assert probe.prefix_plan(TASK, SEEDS, control_hz=HZ, workers=2) == plan
+    assert asked == [2]  # the episodes were recorded in the worker pool
 
 
 def test_rules_choose_the_takeovers(probe_set: probe.ProbeSet) -> None:
