@@ -55,6 +55,6 @@ def braking_step(v: np.ndarray, delta: np.ndarray, end_speed: float, hz: float,
         along = min(wanted, max(along + acc, speeds.start / hz))
     else:
         along = max(wanted, along - 2 * dec)
-    if end_speed == 0.0 and along >= dist:  # land on the goal
+    if along >= dist:  # land on the waypoint, never past it
         return delta + side_v
     return along * unit + side_v

@@ -253,8 +253,12 @@ def cmd_probe_stage(args: argparse.Namespace) -> int:
     )
     lines = [f"{task} stage probe (accuracy between aliased stages at the aliased points):"]
     for p in doc["pairs"]:
+        pair = f"  {' vs '.join(p['stages']):<28}"
+        if not p["n_test"]:  # no matching observations across the pair: nothing to test
+            lines.append(f"{pair} no aliased test points (n=0)")
+            continue
         lines.append(
-            f"  {' vs '.join(p['stages']):<28} plain {p['accuracy']:.3f}  with hidden "
+            f"{pair} plain {p['accuracy']:.3f}  with hidden "
             f"{p['accuracy_with_hidden']:.3f}  planted leak {p['accuracy_planted_leak']:.3f}"
             f"  (n={p['n_test']})"
         )

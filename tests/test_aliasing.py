@@ -227,3 +227,31 @@ def test_different_instructions_never_match() -> None:
     report = audit([_line_trajectory(0, +1.0), _line_trajectory(1, -1.0, "y")],
                    with_hidden=False)
     assert report["matching_pairs"] == 0
+
+
+def test_relay_stage_probe_at_5_hz_finds_chance_and_the_hidden_state() -> None:
+    report = probe_stage(RELAY, train_seeds=range(6), test_seeds=range(100, 103), control_hz=5)
+    for pair in report["pairs"]:
+        assert pair["n_test"] > 0
+        assert pair["accuracy"] <= 0.65
+        assert pair["accuracy_with_hidden"] >= 0.95
+
+
+def test_probe_stage_reports_a_pair_without_test_points(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from ltbench import aliasing
+    from ltbench.cli import main
+
+    empty = {"stages": ["roof_screw", "wheel_screw"], "n_test": 0, "accuracy": None,
+             "accuracy_with_hidden": None, "accuracy_planted_leak": None}
+    scored = {"stages": ["a", "b"], "n_test": 8, "accuracy": 0.5,
+              "accuracy_with_hidden": 1.0, "accuracy_planted_leak": 1.0}
+    doc = {"task": "ltbench/PupGoCar-v0", "pairs": [empty, scored], "accuracy": 0.5,
+           "accuracy_with_hidden": 1.0, "accuracy_planted_leak": 1.0}
+    monkeypatch.setattr(aliasing, "probe_stage", lambda *a, **k: doc)
+    assert main(["probe-stage", "--task", "PupGoCar-v0", "--control-hz", "5"]) == 0
+    human = capsys.readouterr().out
+    assert "roof_screw vs wheel_screw" in human and "no aliased test points (n=0)" in human
+    assert "plain 0.500" in human
+    assert main(["probe-stage", "--task", "PupGoCar-v0", "--control-hz", "5", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["pairs"][0]["n_test"] == 0
