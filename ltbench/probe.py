@@ -67,14 +67,21 @@ decisions as independent; the two sides of a pair and the neighbouring
 decisions of one episode are not quite, so read its width as a lower bound.
 
 Distance. Each decision's *disambiguation distance* is how far back, in
-timesteps, the expert's history first differs from the alternative's
-history: the smallest ``m >= 1`` at which the observations ``m`` steps before
-the two sides do not match under the audit's matching rule (an offset before
-an episode's first step differs from any real observation: the start is
-itself an event). A policy with context length ``L`` (the current
-observation and ``L - 1`` before it) can tell the two sides apart exactly
-when the distance is below ``L``. Two histories that match back to a common
-start have no distance (``never``). Accuracy is binned by this distance in
+timesteps, the evidence lies that tells the expert's history from the
+alternative's: the steps back to the latest observation of the history that
+no time-warped alignment of the two histories can match (audit matching
+rule; :func:`disambiguation_distance`). The alignment lets one side run a
+step or a few faster or slower, or wait a step longer, than the other: two
+branches that do the same thing a little out of step are not told apart by
+that, since such timing differs as much within a branch. (Comparing the
+histories in lockstep, offset by offset, put every Gear Bot decision at
+distance 1 at 5 Hz, where the flip that tells side A from side B lies
+hundreds of steps back.) The start is itself an event: a history that
+aligns back to its first step, while the other's goes on further back,
+differs there. A policy with context length ``L`` (the current
+observation and ``L - 1`` before it) holds the evidence when the distance
+is below ``L``. Two histories that align back to both starts have no
+distance (``never``). Accuracy is binned by this distance in
 powers of two (1, 2-3, 4-7, 8-15, ...), which line up with the context
 lengths sweeps use (``by_distance``; ``by_exact_distance`` counts each
 distance, and the plot shows each one where a panel has at most
@@ -121,6 +128,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from ltbench.errors import ConfigError, UnknownNameError
 from ltbench.policy import Policy, batch_obs
@@ -317,7 +325,7 @@ class Decision:
     alt_timestep: int
     alt_stage: int
     distance: int | None
-    """Timesteps back to the first observation difference (``None``: never)."""
+    """Timesteps back to the evidence (:func:`disambiguation_distance`; ``None``: never)."""
     position_deviation_m: float
     action_difference: float
 
@@ -436,22 +444,90 @@ def _future_difference(a: aliasing.Trajectory, ta: int, b: aliasing.Trajectory, 
 
 def disambiguation_distance(a: aliasing.Trajectory, ta: int, b: aliasing.Trajectory, tb: int,
                             layout: aliasing.FeatureLayout | None = None) -> int | None:
-    """The smallest ``m >= 1`` at which the observations ``m`` steps before
-    ``(a, ta)`` and ``(b, tb)`` differ (audit matching rule, instruction
-    included); an offset before one episode's start but not the other's
-    differs. ``None`` when the two histories match back to a common start."""
+    """How many steps back from ``(a, ta)`` the evidence that tells it from
+    ``(b, tb)`` lies: ``ta - i + 1`` for the latest step ``i`` of ``a``'s
+    history that no time-warped alignment of the two histories can match.
+
+    The alignment is dynamic time warping run backwards from the decision
+    pair: a pair of steps ``(i, j)`` is *aligned* when their observations
+    match (audit matching rule, instruction included) and it is reached from
+    an aligned pair one step later on either history or both
+    (``(i + 1, j)``, ``(i, j + 1)``, ``(i + 1, j + 1)``), starting from
+    ``(ta, tb)``, and the two sides stay within :data:`DTW_SLACK_STEPS`
+    plus :data:`DTW_SLACK_FRACTION` of the lag of each other. So one side
+    may run a little faster or slower than the other, or wait a step longer,
+    without that counting as evidence: only an observation of ``a`` that
+    nothing of ``b``'s history can stand beside in order does. When the
+    alignment reaches ``a``'s first step, the start is the event
+    (``ta + 1``) unless it aligns with ``b``'s first step too, where the two
+    histories never differ (``None``).
+    """
     from ltbench import aliasing
 
     layout = layout or a.layout(with_hidden=False)
-    common = min(ta, tb)
-    if common > 0:
-        m = np.arange(1, common + 1)
-        match = aliasing.match_features(a.features[ta - m], b.features[tb - m], layout).match
-        same_text = np.array([a.instructions[ta - k] == b.instructions[tb - k] for k in m])
-        differ = np.flatnonzero(~(match & same_text))
-        if differ.size:
-            return int(m[differ[0]])
-    return common + 1 if ta != tb else None
+    same_text = _instruction_match(a.instructions, b.instructions)
+    # the aligned columns lo..hi of b (``reachable``) one row later; the
+    # decision pair itself stands for the row after ``ta``
+    lo, hi = tb, tb
+    reachable = np.ones(1, dtype=bool)
+    for i in range(ta, -1, -1):
+        lag = ta - i
+        band = DTW_SLACK_STEPS + int(DTW_SLACK_FRACTION * lag)
+        new_lo = max(0, tb - lag - band)
+        top = min(hi, tb - lag + band)
+        if top < new_lo:
+            return lag
+        match = aliasing.match_features(
+            np.broadcast_to(a.features[i], (top - new_lo + 1, layout.size)),
+            b.features[new_lo: top + 1], layout).match & same_text(i, new_lo, top)
+        later = reachable[max(0, new_lo - lo): top + 2 - lo]
+        row = _warp_row(match, later, max(0, lo - new_lo))
+        if not row.any():
+            return lag
+        cols = np.flatnonzero(row)
+        lo, hi = new_lo + int(cols[0]), new_lo + int(cols[-1])
+        reachable = row[cols[0]: cols[-1] + 1]
+    return None if lo == 0 else ta + 1
+
+
+DTW_SLACK_STEPS = 1
+DTW_SLACK_FRACTION = 0.1
+"""How far out of step the alignment lets the two histories run: ``k`` steps
+back on one side pairs with ``k`` give or take ``1 + 0.1 k`` on the other.
+Enough for the timing differences between a task's branches (Gear Bot's
+two sides drift a few steps apart over the 500 since their flips at 5 Hz),
+not for one side waiting on a frame while the other acts: a stretch of
+nothing visible changing (Pup Go Car's drill on the screw while it
+tightens, two steps at 5 Hz) is evidence of how long it lasted, which a
+policy can count. With a slack of 2 steps those Pup Go Car decisions came
+out as never told apart; Gear Bot's and Relay's distances are the same
+with 1 or 2."""
+
+
+def _warp_row(match: npt.NDArray[np.bool_], later: npt.NDArray[np.bool_],
+              offset: int) -> npt.NDArray[np.bool_]:
+    """One row of the backwards alignment. ``match``: this row's matches over
+    its columns; ``later``: the aligned columns of the row one step later,
+    from column ``offset`` of this row's on. A column is aligned when it
+    matches and a run of matches leads from it rightwards (``b`` waiting while
+    ``a`` moves on, read backwards) to a column whose own or right neighbour
+    was aligned one row later."""
+    n = len(match)
+    before = np.zeros(n + 1, dtype=bool)
+    before[offset: offset + len(later)] = later[: n + 1 - offset]
+    seed = match & (before[:n] | before[1:])
+    run = np.cumsum(match & ~np.concatenate([[False], match[:-1]]))  # run id per column
+    last_seed = np.full(int(run[-1]) + 1 if n else 1, -1)
+    np.maximum.at(last_seed, run[seed], np.flatnonzero(seed))
+    return match & (np.arange(n) <= last_seed[run])
+
+
+def _instruction_match(ia: Sequence[str], ib: Sequence[str]) -> Any:
+    """``f(i, lo, hi)``: whether ``ia[i]`` equals each of ``ib[lo..hi]``."""
+    codes: dict[str, int] = {}
+    ca = np.array([codes.setdefault(x, len(codes)) for x in ia])
+    cb = np.array([codes.setdefault(x, len(codes)) for x in ib])
+    return lambda i, lo, hi: cb[lo: hi + 1] == ca[i]
 
 
 def distance_bin(distance: int | None) -> tuple[int, str]:
@@ -765,7 +841,13 @@ def summarize(probe_set: ProbeSet, scores: Sequence[DecisionScore],
         "timesteps": int(sum(len(e) for e in probe_set.episodes)),
         "pairs_left_out": dict(probe_set.left_out),
         "chunk_steps": probe_set.chunk_steps,
-        "distance_unit": "timesteps back to the first observation difference",
+        "distance_unit": "timesteps back to the latest observation that no time-warped "
+                         "alignment of the two histories matches (disambiguation_distance)",
+        "by_decision": [
+            {"seed": probe_set.episodes[s.decision.episode].seed,
+             "timestep": s.decision.timestep, "stage": names[s.decision.stage],
+             "alt_stage": names[s.decision.alt_stage], "distance": s.decision.distance,
+             "correct": bool(s.correct)} for s in scores],
         "metric": "mean over the chunk of the L2 distance of the translation parts "
                   "(aliasing.chunk_difference); correct when closer to the expert's chunk",
     }
@@ -1111,7 +1193,7 @@ def _distance_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
                     yerr=_yerr(ivs), marker="o", capsize=3,
                     label=f"{g.policy} (L={g.context_length})")
     ax.set_xticks(range(len(position)), labels=[labels[o] for o in sorted(labels)])
-    ax.set_xlabel("distance back to the first observation difference (timesteps"
+    ax.set_xlabel("distance back to the evidence (timesteps"
                   + ("" if exact else ", power-of-two bins") + ")")
     ax.set_ylabel("accuracy (95% Wilson)")
     ax.set_ylim(-0.05, 1.05)
@@ -1215,7 +1297,7 @@ def human_summary(doc: Mapping[str, Any]) -> str:
                 f"{doc['chance']}" if doc["decisions"] else
                 f"no aliased decision points in {doc['episodes']} episodes")]
     if doc["decisions"]:
-        lines.append("  by distance (timesteps back to the first observation difference):")
+        lines.append("  by distance (timesteps back to the evidence, time-warped):")
         lines += [f"    {b['bin']:>7}  {_fmt(b)}  n={b['decisions']}" for b in doc["by_distance"]]
         lines.append("  by stage: " + ", ".join(f"{k} {v['accuracy']:.3f} (n={v['decisions']})"
                                               for k, v in doc["by_stage"].items()))

@@ -184,6 +184,39 @@ def test_distance_is_the_first_offset_where_the_histories_differ(
     assert not aliasing.match_features(a.features[d.timestep - d.distance],
                                        b.features[d.alt_timestep - d.distance], layout).match
     assert probe.disambiguation_distance(a, 3, a, 3) is None  # one history: never
+
+
+def test_distance_is_robust_to_timing_and_points_at_the_evidence(
+        relay: probe.ProbeSet) -> None:
+    """``b`` is ``a`` with one frame shown twice late in the history (it waited
+    a step) and its first frames moved 5 cm: lockstep comparison sees a
+    difference right after the repeated frame, the alignment only at the
+    moved frames."""
+    from dataclasses import replace
+
+    a = relay.episodes[0].trajectory
+    layout = a.layout(with_hidden=False)
+    arm = max(layout.points, key=lambda p: float(np.abs(np.diff(a.features[:, p], axis=0)).sum()))
+    ta = len(a) - 1
+    moving = [w for w in range(1, ta - 2) if np.linalg.norm(
+        a.features[w, arm] - a.features[w - 1, arm]) > 2 * aliasing.POSITION_TOLERANCE_M]
+    w, moved = moving[-1], 5  # the repeated frame; frames 0..moved of b are moved
+
+    def warped(x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x[: w + 1], x[w: w + 1], x[w + 1:]])
+
+    features = warped(a.features)
+    features[: moved + 1, arm] += 0.05
+    b = replace(a, features=features, hidden=warped(a.hidden), stage=warped(a.stage),
+                actions=warped(a.actions), instructions=tuple(warped(
+                    np.array(a.instructions, dtype=object))))
+    lockstep = next(m for m in range(1, ta + 1) if not aliasing.match_features(
+        a.features[ta - m], b.features[ta + 1 - m], layout).match)
+    assert lockstep == ta - w + 1  # just before the repeated frame: a timing difference
+    assert probe.disambiguation_distance(a, ta, b, ta + 1) == ta - moved
+    # the same history waited on, no moved frames: it never differs
+    same = replace(b, features=warped(a.features))
+    assert probe.disambiguation_distance(a, ta, same, ta + 1) is None
     assert [probe.distance_bin(x)[1] for x in (1, 2, 3, 4, 7, 8, None)] == \
         ["1", "2-3", "2-3", "4-7", "4-7", "8-15", "never"]
 
