@@ -72,8 +72,12 @@ class TrainPlan:
 
 PLANS = {
     "tiny": TrainPlan(episodes=60, steps=2400, timesteps=256, lr=3e-3, noise=0.03, heldout=6),
-    "small": TrainPlan(episodes=150, steps=3000, timesteps=512, lr=2e-3, noise=0.05,
-                       heldout=10),
+    # small: the tiny plan's demonstrations and learning rate at the tiny
+    # model; 1,024 timesteps a step (the longest context, so a context-1024
+    # batch is one whole sequence and every context length sees the same
+    # real timesteps a step) for 1,500 steps
+    "small": TrainPlan(episodes=60, steps=1500, timesteps=1024, lr=3e-3, noise=0.03,
+                       heldout=6),
     "paper": TrainPlan(episodes=1000, steps=20_000, timesteps=16_384, lr=5e-5, noise=0.1,
                        heldout=20),
 }

@@ -39,10 +39,19 @@ PRESETS = {
         "tiny", 5, (4, 16, 64), 16, 64, 2, 4, 4, {"Relay-v0": 20}, 1,
         "smoke test: Relay only; plots say so on their face",
     ),
+    # small is sized to what a 2-core CPU trains in a session: 5 Hz (the
+    # assembly tasks' memory demands, README "Memory demand", reach 500 to
+    # 630 steps back at 5 Hz; at 10 Hz they double), the tiny model, and
+    # context lengths that bracket those demands, each capped at the task's
+    # episode length by the sweep (Relay's 160 steps at 5 Hz). The earlier
+    # small (10 Hz, d 128, 4 blocks, chunk 8, 16 registers, contexts 16 to
+    # 256) measured 4.2 to 4.5 s a step for a sequence policy at context 64
+    # on one thread: 3.5 hours a training, 25 core-hours for the preset.
     "small": Preset(
-        "small", 10, (16, 64, 256), 64, 128, 4, 8, 16,
-        {"Relay-v0": 20, "PupGoCar-v0": 20, "Circuit-v0": 20, "GearBot-v0": 20}, 3,
-        "laptop: Relay in full, assembly tasks through expert-prefix episodes and the probe",
+        "small", 5, (16, 128, 1024), 128, 64, 2, 4, 4,
+        {"Relay-v0": 20, "PupGoCar-v0": 10, "Circuit-v0": 20, "GearBot-v0": 10}, 1,
+        "a 2-core CPU: Relay in full, assembly tasks through expert-prefix takeovers "
+        "at their aliased decisions and the probe",
     ),
     "paper": Preset(
         "paper", 30, tuple(128 * 2**i for i in range(7)), 1024, 1024, 16, 16, 16,

@@ -95,6 +95,7 @@ import json
 import multiprocessing
 import os
 import platform
+import resource
 import shutil
 import signal
 import sys
@@ -121,6 +122,8 @@ PRIVILEGED = ("oracle_stage",)
 BACKENDS = ("local", "ray")
 DATA_KINDS = ("expert", "expert+perturbations", "one_shot", "path")
 DEFAULT_EPISODES = 20
+PREFIX_ENVS = 4
+"""Environments a prefix cell's takeovers play in, batched through the policy."""
 DEFAULT_SPLIT = "test"
 PROBE_ENTRY = "ltbench.probe:run_probe"
 PROBE_ARGUMENTS = ("checkpoint", "task", "policy", "preset", "context_length", "obs_mode",
@@ -282,20 +285,24 @@ class Cell:
     preset: str
     training: Training | None = None
     eval_options: tuple[tuple[str, Any], ...] = ()
+    prefix: str | None = None
+    """The sweep's ``prefix`` rule: the cell plays expert-prefix takeovers."""
 
     @property
     def cell_id(self) -> str:
         short = self.task.removeprefix("ltbench/")
         seed = "-" if self.train_seed is None else self.train_seed
+        takeover = "" if self.prefix is None else f"|prefix:{self.prefix}"
         return (f"{self.label}|{short}|{self.mode}|{self.perturbation or 'none'}|"
-                f"L{self.context_length}|s{seed}|{self.split}")
+                f"L{self.context_length}|s{seed}|{self.split}{takeover}")
 
-    def row_identity(self, eval_seed: int) -> dict[str, Any]:
+    def row_identity(self, eval_seed: int, takeover_stage: str = "") -> dict[str, Any]:
         return {"task": self.task, "split": self.split, "mode": self.mode,
                 "perturbation": self.perturbation, "policy": self.label,
                 "context_length": self.context_length,
                 "train_seed": "" if self.train_seed is None else self.train_seed,
-                "eval_seed": eval_seed}
+                "eval_seed": eval_seed,
+                "prefix": "expert" if takeover_stage else "", "takeover_stage": takeover_stage}
 
 
 def resume_key(row: Mapping[str, Any]) -> tuple[str, ...]:
@@ -323,6 +330,10 @@ class SweepSpec:
     post_training_context: int | None = None
     probe: bool = False
     probe_episodes: int | None = None
+    prefix: str | None = None
+    """Play expert-prefix takeovers instead of full episodes: ``all``,
+    ``first``, ``last`` or a stage name (:func:`ltbench.probe.takeover_plan`)
+    over the expert's episodes of the cell's evaluation seeds."""
     variants: Mapping[str, Variant] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -345,6 +356,9 @@ class SweepSpec:
             raise UnknownNameError("split", self.split, ("train", "test"))
         self._check_policies()
         self._check_conditions()
+        if self.prefix is not None and (not isinstance(self.prefix, str) or not self.prefix):
+            raise ConfigError(f"Got {self.prefix!r} for `prefix`; need all, first, last or a "
+                              "stage name")
         if self.probe and not probe_available():
             raise ConfigError(f"probe = true but the probe entry {PROBE_ENTRY!r} cannot be "
                               "imported")
@@ -400,7 +414,9 @@ class SweepSpec:
             v = self.variant(label)
             for task in map(task_id, self.tasks):
                 spec = task_spec(task)
-                lengths = contexts if v.sequence else (FIXED_CONTEXT[v.policy],)
+                limit = spec.max_episode_steps(p.control_hz)
+                lengths = (tuple(sorted({min(L, limit) for L in contexts})) if v.sequence
+                           else (FIXED_CONTEXT[v.policy],))
                 train_seeds: Sequence[int | None] = seeds if v.trained else (None,)
                 for mode in (m for m in self.modes if m in spec.modes):
                     for hook in (h for h in self.perturbations if not h or h in spec.hooks):
@@ -422,7 +438,8 @@ class SweepSpec:
                     context_length=length, train_seed=seed,
                     eval_seeds=tuple(range(self.eval_seed, self.eval_seed + n)),
                     split=self.split, obs_mode=v.observation_mode, control_hz=p.control_hz,
-                    preset=p.name, training=training, eval_options=_frozen(v.eval_options))
+                    preset=p.name, training=training, eval_options=_frozen(v.eval_options),
+                    prefix=self.prefix)
 
     def training(self, v: Variant, task: str, length: int, seed: int) -> Training:
         """The :class:`Training` of variant ``v`` on ``task`` at ``length``, ``seed``."""
@@ -564,6 +581,23 @@ def code_version() -> str:
 
 
 @cache
+def plan_code_version() -> str:
+    """A hash of the source that decides an expert-prefix plan: the envs
+    (their experts) and the probe's decision finding."""
+    h = hashlib.sha256()
+    for package, names in (("envs", None), ("ltbench", ("probe.py", "aliasing.py"))):
+        found = importlib.util.find_spec(package)
+        if found is None or found.origin is None:
+            continue
+        root = Path(found.origin).parent
+        files = sorted(root.rglob("*.py")) if names is None else [root / n for n in names]
+        for f in files:
+            h.update(f"{package}/{f.relative_to(root)}\0".encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+@cache
 def train_policy_options() -> frozenset[str]:
     """Which of :data:`TRAINING_OPTIONS` ``train_policy`` takes in this version."""
     from ltbench.experiment import train_policy
@@ -590,6 +624,9 @@ class Job:
     cache: str
     probe: bool = False
     probe_episodes: int | None = None
+    takeovers: tuple[tuple[Any, ...] | None, ...] = ()
+    """Per prefix cell, the takeovers (:class:`ltbench.probe.Takeover`) still
+    to play, one per ``todo`` entry; ``None`` for a cell of full episodes."""
 
     @property
     def training(self) -> Training | None:
@@ -598,6 +635,9 @@ class Job:
     @property
     def episodes(self) -> int:
         return sum(map(len, self.todo))
+
+    def cell_takeovers(self, index: int) -> tuple[Any, ...] | None:
+        return self.takeovers[index] if self.takeovers else None
 
 
 @dataclass
@@ -694,18 +734,25 @@ def run_job(job: Job, out: str | None, backend: str = "local") -> Outcome:
     os.environ["LTBENCH_CACHE"] = job.cache
     sink = Sink(out)
     ident = worker_identity(backend)
-    started = time.time()
+    started, cpu = time.time(), cpu_seconds()
     checkpoint: Path | None = None
     trained = False
     probe: str | None = None
     try:
         if job.training is not None:
-            checkpoint, trained = ensure_trained(job.training, Path(job.cache) / "checkpoints")
+            root = Path(job.cache) / "checkpoints"
+            if not (root / job.training.dirname / MARKER).exists():
+                # the demonstrations first, so that their cost is counted apart:
+                # every cell of the task and training seed shares them
+                ensure_data(job.training, root.parent / "datasets")
+                ident["data_cpu_s"], cpu = round(cpu_seconds() - cpu, 3), cpu_seconds()
+            checkpoint, trained = ensure_trained(job.training, root)
     except Exception as err:  # recorded; the sweep goes on
         for cell in job.cells:
             sink.record(_record(cell, ident, started, [], checkpoint, trained, None, err))
         return sink.outcome
     ident["train_s"] = round(time.time() - started, 3)
+    ident["train_cpu_s"], cpu = round(cpu_seconds() - cpu, 3), cpu_seconds()
     if job.probe and job.training is not None and checkpoint is not None:
         t0 = time.time()
         try:
@@ -714,19 +761,30 @@ def run_job(job: Job, out: str | None, backend: str = "local") -> Outcome:
             doc = {"error": f"{type(err).__name__}: {err}"}
         probe = sink.probe(job.training.dirname, doc)
         ident["probe_s"] = round(time.time() - t0, 3)
-    for cell, todo in zip(job.cells, job.todo, strict=True):
+        ident["probe_cpu_s"], cpu = round(cpu_seconds() - cpu, 3), cpu_seconds()
+    for k, (cell, todo) in enumerate(zip(job.cells, job.todo, strict=True)):
         t0, played = time.time(), []
         error: BaseException | None = None
         try:
-            for row in evaluate(cell, checkpoint, todo):
+            for row in evaluate(cell, checkpoint, todo, job.cell_takeovers(k)):
                 sink.row(row)
                 played.append(row["eval_seed"])
         except Exception as err:  # recorded; the sweep goes on
             error = err
+        ident["eval_cpu_s"], cpu = round(cpu_seconds() - cpu, 3), cpu_seconds()
         sink.record(_record(cell, ident, t0, played, checkpoint, trained, probe, error))
         trained = False  # the job's first record carries the training (and probe) time
-        ident = {**ident, "train_s": 0.0, "probe_s": 0.0}
+        ident = {**ident, "train_s": 0.0, "probe_s": 0.0, "train_cpu_s": 0.0,
+                 "probe_cpu_s": 0.0, "data_cpu_s": 0.0}
     return sink.outcome
+
+
+def cpu_seconds() -> float:
+    """CPU time (user and system) of this process and its finished children:
+    what a cell costs on a shared machine, where wall time says little."""
+    own, children = (resource.getrusage(who) for who in (resource.RUSAGE_SELF,
+                                                          resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def _record(cell: Cell, ident: Mapping[str, Any], started: float, played: list[int],
@@ -734,6 +792,7 @@ def _record(cell: Cell, ident: Mapping[str, Any], started: float, played: list[i
             error: BaseException | None) -> dict[str, Any]:
     return {
         "cell": cell.cell_id, **cell.row_identity(0), "eval_seed": None,
+        "preset": cell.preset, "control_hz": cell.control_hz,
         "eval_seeds": played, "status": "error" if error else "ok",
         "error": None if error is None else f"{type(error).__name__}: {error}",
         "training_key": None if cell.training is None else cell.training.key(),
@@ -755,18 +814,32 @@ def _runs(seeds: Sequence[int]) -> Iterator[tuple[int, int]]:
         i = j + 1
 
 
-def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int]) -> Iterator[dict[str, Any]]:
-    """One results row per episode of ``cell`` on ``seeds``, as each finishes.
+def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int],
+             takeovers: Sequence[Any] | None = None) -> Iterator[dict[str, Any]]:
+    """One results row per episode of ``cell`` on ``seeds``, as each finishes
+    (with ``takeovers``, one per expert-prefix takeover instead).
 
     Episode ``s`` depends on its seed alone (the environment and the policy
     are reseeded at every reset), so playing a subset after a kill gives the
     rows an uninterrupted run would have."""
     from ltbench.results import provenance
     from ltbench.runner import episode_row, run_episodes
+    from ltbench.vector_eval import run_prefix_episodes
 
     kwargs: dict[str, Any] = dict(cell.eval_options)
     if checkpoint is not None:
         kwargs["checkpoint"] = str(checkpoint)
+    if takeovers is not None:
+        for r in run_prefix_episodes(cell.task, cell.policy, list(takeovers),
+                                     num_envs=PREFIX_ENVS, mode=cell.mode,
+                                     obs_mode=cell.obs_mode,
+                                     perturb=cell.perturbation or None,
+                                     env_kwargs={"control_hz": cell.control_hz},
+                                     policy_kwargs=kwargs):
+            row = episode_row(r, cell.perturbation, context_length=cell.context_length,
+                              train_seed=cell.train_seed)
+            yield {**provenance(), **row, "policy": cell.label}
+        return
     for first, count in _runs(seeds):
         for r in run_episodes(cell.task, cell.policy, seed=first, episodes=count,
                               mode=cell.mode, obs_mode=cell.obs_mode,
@@ -949,26 +1022,70 @@ class SweepResult:
 
 def plan_jobs(cells: Sequence[Cell], done: set[tuple[str, ...]], cache: Path,
               probe: bool = False, probe_episodes: int | None = None,
-              out: Path | None = None) -> list[Job]:
+              out: Path | None = None,
+              plans: Mapping[str, Sequence[Any]] | None = None) -> list[Job]:
     """Group the unfinished cells by the checkpoint they need (one job each;
-    untrained cells one job apiece), each with its missing seeds, the
-    costliest first; probe the checkpoints that ``out`` holds no probe file of."""
-    groups: dict[str, list[tuple[Cell, tuple[int, ...]]]] = {}
+    untrained cells one job apiece), each with its missing seeds (a prefix
+    cell: its missing takeovers of ``plans``, by cell id), the costliest
+    first; probe the checkpoints that ``out`` holds no probe file of."""
+    groups: dict[str, list[tuple[Cell, tuple[int, ...], tuple[Any, ...] | None]]] = {}
     for cell in cells:
-        todo = tuple(s for s in cell.eval_seeds if resume_key(cell.row_identity(s)) not in done)
+        takeovers: tuple[Any, ...] | None = None
+        if cell.prefix is not None:
+            takeovers = tuple(
+                t for t in (plans or {}).get(cell.cell_id, ())
+                if resume_key(cell.row_identity(t.seed, t.stage_name)) not in done)
+            todo = tuple(t.seed for t in takeovers)
+        else:
+            todo = tuple(s for s in cell.eval_seeds
+                         if resume_key(cell.row_identity(s)) not in done)
         if not todo:
             continue
         key = cell.cell_id if cell.training is None else cell.training.key()
-        groups.setdefault(key, []).append((cell, todo))
+        groups.setdefault(key, []).append((cell, todo, takeovers))
     jobs = []
     for g in groups.values():
         training = g[0][0].training
         probed = training is None or (out is not None and
                                       (out / "probes" / f"{training.dirname}.json").exists())
-        jobs.append(Job(cells=tuple(c for c, _ in g), todo=tuple(t for _, t in g),
+        prefixed = any(t is not None for _, _, t in g)
+        jobs.append(Job(cells=tuple(c for c, _, _ in g), todo=tuple(t for _, t, _ in g),
                         cache=str(cache), probe=probe and not probed,
-                        probe_episodes=probe_episodes))
+                        probe_episodes=probe_episodes,
+                        takeovers=tuple(t for _, _, t in g) if prefixed else ()))
     return sorted(jobs, key=_cost, reverse=True)
+
+
+def takeover_plans(cells: Sequence[Cell], root: Path, workers: int = 1,
+                   log: Callable[[str], None] | None = None) -> dict[str, list[Any]]:
+    """The expert-prefix takeovers of each prefix cell, by cell id: one plan
+    per task, mode, split, rule and evaluation seeds, shared by every cell
+    that asks for it and cached under ``root/plans`` (keyed by those and the
+    code of the envs and of the plan), so no rerun records its expert
+    episodes again."""
+    from ltbench.probe import prefix_plan
+
+    out: dict[str, list[Any]] = {}
+    for cell in cells:
+        if cell.prefix is None:
+            continue
+        plan = _cached_plan(cell, root)
+        if plan is None:
+            if log is not None:
+                log(f"sweep: recording the expert's episodes of {cell.task} ({cell.mode}) "
+                    f"for the takeover plan ({len(cell.eval_seeds)} seeds)")
+            t0 = cpu_seconds()
+            plan = prefix_plan(cell.task, cell.eval_seeds, control_hz=cell.control_hz,
+                               mode=cell.mode, which=cell.prefix, split=cell.split,
+                               workers=workers)
+            path = _plan_path(cell, root)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"cpu_s": round(cpu_seconds() - t0, 3),
+                                       "takeovers": [asdict(t) for t in plan]}, indent=1))
+            os.replace(tmp, path)
+        out[cell.cell_id] = plan
+    return out
 
 
 def _cost(job: Job) -> tuple[int, int, int]:
@@ -1091,7 +1208,8 @@ def run_sweep(spec: SweepSpec, out: str | os.PathLike[str], *, backend: str = "l
     cells = spec.cells()
     done = {resume_key(r) for r in read_rows(results)}
     root = Path(cache).resolve() if cache else cache_root().resolve()
-    jobs = plan_jobs(cells, done, root, spec.probe, spec.probe_episodes, folder)
+    plans = takeover_plans(cells, root, workers, log)
+    jobs = plan_jobs(cells, done, root, spec.probe, spec.probe_episodes, folder, plans)
     append_jsonl(folder / "sweeps.jsonl", [{
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "workers": workers,
         "code_version": code_version(), "spec": spec.as_dict(),
@@ -1113,6 +1231,148 @@ def run_sweep(spec: SweepSpec, out: str | os.PathLike[str], *, backend: str = "l
         bars.close()
     return SweepResult(folder, results, len(cells), len(cells) - todo_cells, episodes, failed,
                        time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------- dry run
+COST_FIELDS = ("data_cpu_s", "train_cpu_s", "probe_cpu_s", "eval_cpu_s")
+
+
+def cost_key(record: Mapping[str, Any]) -> tuple[str, ...]:
+    """What a measured cost is looked up by: preset, task, mode, policy label,
+    context length and whether the cell played takeovers."""
+    cell = str(record.get("cell", ""))
+    return (str(record.get("preset", "")), str(record.get("task", "")),
+            str(record.get("mode", "")), str(record.get("policy", "")),
+            str(record.get("context_length", "")), str("|prefix:" in cell))
+
+
+def measured_costs(paths: Iterable[Path]) -> dict[tuple[str, ...], dict[str, float]]:
+    """Mean measured CPU seconds per cost key from ``cells.jsonl`` files:
+    ``data`` and ``train`` (of the records that trained), ``probe`` (that
+    probed) and ``eval`` per evaluation seed played."""
+    sums: dict[tuple[str, ...], dict[str, list[float]]] = {}
+    for path in paths:
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a torn last line
+            if r.get("status") != "ok" or "eval_cpu_s" not in r:
+                continue
+            d = sums.setdefault(cost_key(r), {k: [] for k in ("data", "train", "probe", "eval")})
+            if r.get("trained"):
+                d["train"].append(float(r.get("train_cpu_s", 0.0)))
+                d["data"].append(float(r.get("data_cpu_s", 0.0)))
+            if r.get("probe_cpu_s"):
+                d["probe"].append(float(r["probe_cpu_s"]))
+            seeds = len(set(r.get("eval_seeds") or []))
+            if seeds:
+                d["eval"].append(float(r["eval_cpu_s"]) / seeds)
+    return {k: {f: sum(v) / len(v) for f, v in d.items() if v} for k, d in sums.items()}
+
+
+def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = None,
+            costs: Sequence[str | os.PathLike[str]] = ()) -> dict[str, Any]:
+    """What :func:`run_sweep` would play, and its predicted CPU minutes.
+
+    Each cell: whether its checkpoint is cached, how many evaluation seeds
+    are still to play (a prefix cell: the seeds of its takeovers not yet in
+    the results; all its seeds while its plan is not recorded), and its cost
+    from the measured costs of the same preset, task, mode, policy and
+    context length (``cells.jsonl`` of ``out`` and of each of ``costs``, a
+    file or a folder searched for them): training (and its demonstrations)
+    unless cached, the probe unless done, and evaluation per seed.
+    Nothing is trained, recorded or written."""
+    from ltbench.experiment import cache_root
+
+    folder = Path(out)
+    root = Path(cache).resolve() if cache else cache_root().resolve()
+    files = [folder / "cells.jsonl"]
+    for c in map(Path, costs):
+        files += sorted(c.rglob("cells.jsonl")) if c.is_dir() else [c]
+    measured = measured_costs(files)
+    done = {resume_key(r) for r in read_rows(folder / "results.csv")}
+    rows, seen_training, seen_data = [], set(), set()
+    for cell in spec.cells():
+        if cell.prefix is not None:
+            plan = _cached_plan(cell, root)
+            todo = (sorted({t.seed for t in plan if resume_key(cell.row_identity(
+                t.seed, t.stage_name)) not in done}) if plan is not None
+                    else list(cell.eval_seeds))
+        else:
+            plan = None
+            todo = [s for s in cell.eval_seeds if resume_key(cell.row_identity(s)) not in done]
+        key = cost_key({"preset": cell.preset, "task": cell.task, "mode": cell.mode,
+                        "policy": cell.label, "context_length": cell.context_length,
+                        "cell": cell.cell_id})
+        cost = measured.get(key)
+        training = cell.training
+        cached = training is not None and (root / "checkpoints" / training.dirname /
+                                           MARKER).exists()
+        probed = training is None or not spec.probe or (
+            folder / "probes" / f"{training.dirname}.json").exists()
+        first = training is not None and training.key() not in seen_training
+        train = first and not cached
+        probe = first and not probed
+        minutes: float | None = None
+        if not (todo or train or probe):
+            minutes = 0.0
+        elif cost is not None:
+            seconds = cost.get("eval", 0.0) * len(todo)
+            if train:
+                assert training is not None
+                seconds += cost.get("train", 0.0)
+                data_key = (training.task, training.train_seed, json.dumps(
+                    training.data.identity(), sort_keys=True, default=str))
+                if data_key not in seen_data:  # shared by the task's trainings
+                    seconds += cost.get("data", 0.0)
+                    seen_data.add(data_key)
+            if probe:
+                seconds += cost.get("probe", 0.0)
+            minutes = seconds / 60
+        if training is not None:
+            seen_training.add(training.key())
+        rows.append({"cell": cell.cell_id, "checkpoint_cached": cached,
+                     "seeds_to_play": len(todo), "takeover_plan": None if plan is None
+                     else len(plan), "predicted_cpu_minutes": minutes})
+    known = [r["predicted_cpu_minutes"] for r in rows if r["predicted_cpu_minutes"] is not None]
+    return {"cells": rows, "unmeasured": sum(r["predicted_cpu_minutes"] is None for r in rows),
+            "predicted_cpu_minutes": sum(known), "cost_files": [str(f) for f in files
+                                                                 if f.exists()]}
+
+
+def render_dry_run(doc: Mapping[str, Any]) -> str:
+    """The dry run as a table, one line per cell, and its total."""
+    lines = [f"{'cell':<58} {'cached':>6} {'to play':>7} {'CPU min':>8}"]
+    for r in doc["cells"]:
+        m = r["predicted_cpu_minutes"]
+        lines.append(f"{r['cell']:<58} {'yes' if r['checkpoint_cached'] else 'no':>6} "
+                     f"{r['seeds_to_play']:>7} {'?' if m is None else f'{m:.1f}':>8}")
+    total = f"predicted: {doc['predicted_cpu_minutes']:.1f} CPU minutes"
+    if doc["unmeasured"]:
+        total += (f", plus {doc['unmeasured']} cells without a measured cost of the same "
+                  "preset, task, mode, policy and context length (?)")
+    sources = ", ".join(doc["cost_files"]) or "none"
+    return "\n".join([*lines, total, f"measured costs from: {sources}"])
+
+
+def _plan_path(cell: Cell, root: Path) -> Path:
+    ident = {"task": cell.task, "mode": cell.mode, "split": cell.split,
+             "rule": cell.prefix, "control_hz": cell.control_hz,
+             "seeds": list(cell.eval_seeds), "code": plan_code_version()}
+    key = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+    return root / "plans" / f"{key}.json"
+
+
+def _cached_plan(cell: Cell, root: Path) -> list[Any] | None:
+    from ltbench.probe import Takeover
+
+    path = _plan_path(cell, root)
+    if not path.exists():
+        return None
+    return [Takeover(**t) for t in json.loads(path.read_text())["takeovers"]]
 
 
 # --------------------------------------------------------------------- CLI
@@ -1178,6 +1438,12 @@ def register_sweep(subparsers: Any) -> None:
     p.add_argument("--probe", action="store_true", default=None,
                    help=f"run the memory probe ({PROBE_ENTRY}) on every trained cell")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
+    p.add_argument("--dry-run", action="store_true",
+                   help="list the cells it would play and predict their CPU minutes from "
+                        "measured costs; run nothing")
+    p.add_argument("--costs", action="append", default=None, metavar="PATH",
+                   help="with --dry-run: cells.jsonl files, or folders holding them, whose "
+                        "measured costs predict (default: results/ when it exists)")
     p.set_defaults(func=cmd_sweep)
 
 
@@ -1196,6 +1462,12 @@ def spec_from_args(args: argparse.Namespace) -> tuple[SweepSpec, RunOptions]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     spec, run = spec_from_args(args)
+    if getattr(args, "dry_run", False):
+        costs = args.costs if args.costs is not None else (
+            ["results"] if Path("results").is_dir() else [])
+        doc = dry_run(spec, run.out, cache=args.cache, costs=costs)
+        print(json.dumps(doc) if args.json else render_dry_run(doc))
+        return 0
     result = run_sweep(spec, run.out, backend=run.backend, workers=run.workers,
                        address=run.address, cache=args.cache,
                        progress=not (args.json or args.no_progress),

@@ -269,3 +269,85 @@ def test_the_probe_seam_passes_the_arguments_the_entry_declares(tmp_path: Path) 
     doc = run_probe(cell, tmp_path, cell.training, entry=f"{__name__}:fake_probe")
     assert doc == {"task": "ltbench/Relay-v0", "checkpoint": str(tmp_path),
                    "seed": 1_000_000, "train_seed": 2}
+
+
+# ---------------------------------------------------- takeovers, costs, dry run
+def test_small_contexts_are_capped_at_the_episode_length() -> None:
+    cells = SweepSpec(policies=("gdn",), preset="small", tasks=("Relay-v0", "GearBot-v0"),
+                      train_seeds=(0,)).cells()
+    lengths = {t: sorted(c.context_length for c in cells if c.task == t)
+               for t in {c.task for c in cells}}
+    assert lengths["ltbench/Relay-v0"] == [16, 128, 160]  # 32 s at 5 Hz
+    assert lengths["ltbench/GearBot-v0"] == [16, 128, 1024]
+    assert all(c.control_hz == 5 for c in cells)
+
+
+def test_prefix_cells_play_every_takeover_once_and_share_one_cached_plan(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from ltbench import probe
+
+    recorded: list[str] = []
+    real = probe.prefix_plan
+
+    def counting(task: str, *args: object, **kwargs: object) -> list[probe.Takeover]:
+        recorded.append(task)
+        return real(task, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(probe, "prefix_plan", counting)
+    spec = SweepSpec(policies=("expert", "random"), episodes=2, prefix="all")
+    cache = tmp_path / "cache"
+    first = run_sweep(spec, tmp_path / "out", workers=1, cache=str(cache), progress=False)
+    rows = read_rows(first.results)
+    assert recorded == ["ltbench/Relay-v0"]  # one plan for both cells
+    # Relay: two stages hold a decision (tap B, press the button), on each seed
+    assert Counter((r["policy"], r["takeover_stage"]) for r in rows) == {
+        (p, s): 2 for p in ("expert", "random") for s in ("tap_b", "press_button")}
+    assert all(r["prefix"] == "expert" for r in rows)
+    expert = [r for r in rows if r["policy"] == "expert"]
+    assert all(r["takeover_completed"] == "1" for r in expert)
+    again = run_sweep(spec, tmp_path / "out", workers=1, cache=str(cache), progress=False)
+    assert again.episodes == 0 and again.skipped == 2 and recorded == ["ltbench/Relay-v0"]
+    # a lost takeover row is played again, and only it
+    kept = [r for r in rows if not (r["policy"] == "random" and r["takeover_stage"] == "tap_b"
+                                    and r["eval_seed"] == "1000001")]
+    with first.results.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(kept)
+    third = run_sweep(spec, tmp_path / "out", workers=1, cache=str(cache), progress=False)
+    assert third.episodes == 1 and _keys(read_rows(first.results)) == _keys(rows)
+    records = [json.loads(x) for x in (tmp_path / "out" / "cells.jsonl").read_text().splitlines()]
+    assert all(r["eval_cpu_s"] > 0 and r["preset"] == "tiny" for r in records if r["eval_seeds"])
+
+
+def test_dry_run_predicts_from_measured_costs_and_plays_nothing(tmp_path: Path) -> None:
+    from ltbench.sweep import dry_run, render_dry_run
+
+    spec = SweepSpec(policies=("single_step", "expert"), episodes=4)
+    cells = {c.label: c for c in spec.cells()}
+    measured = tmp_path / "measured" / "cells.jsonl"
+    measured.parent.mkdir()
+    base = {"status": "ok", "preset": "tiny", "task": "ltbench/Relay-v0", "mode": "language",
+            "context_length": 1, "probe_cpu_s": 0.0}
+    lines = [
+        {**base, "cell": cells["single_step"].cell_id, "policy": "single_step", "trained": True,
+         "data_cpu_s": 120.0, "train_cpu_s": 600.0, "eval_cpu_s": 30.0,
+         "eval_seeds": [1, 2, 3]},
+        {**base, "cell": cells["expert"].cell_id, "policy": "expert", "trained": False,
+         "eval_cpu_s": 12.0, "eval_seeds": [1, 2]},
+    ]
+    measured.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    doc = dry_run(spec, tmp_path / "out", cache=str(tmp_path / "cache"),
+                  costs=[tmp_path / "measured"])
+    by = {r["cell"]: r for r in doc["cells"]}
+    # data 2 + training 10 + 4 seeds at 10 s; 4 seeds at 6 s
+    assert by[cells["single_step"].cell_id]["predicted_cpu_minutes"] == pytest.approx(
+        (120 + 600 + 4 * 10) / 60)
+    assert by[cells["expert"].cell_id]["predicted_cpu_minutes"] == pytest.approx(4 * 6 / 60)
+    assert doc["predicted_cpu_minutes"] == pytest.approx((760 + 24) / 60)
+    assert doc["unmeasured"] == 0 and not (tmp_path / "out").exists()
+    text = render_dry_run(doc)
+    assert cells["expert"].cell_id in text and "13.1 CPU minutes" in text
+    # without a measurement the cell is unknown, not zero
+    bare = dry_run(spec, tmp_path / "out", cache=str(tmp_path / "cache"))
+    assert bare["unmeasured"] == 2 and "?" in render_dry_run(bare)
