@@ -115,6 +115,8 @@ class Setup:
     run: Callable[[SweepSpec], SweepResult]
     cache: Path
     gaps: list[str] = field(default_factory=list)
+    dry: bool = False
+    """A dry run (:func:`reproduce_dry_run`): ``run`` only lists the cells."""
 
     def spec(self, policies: Sequence[str], tasks: Sequence[str], **kwargs: Any) -> SweepSpec:
         """A sweep with the overrides applied."""
@@ -324,6 +326,10 @@ def _dagger(s: Setup) -> None:
     post = s.post_context()
     base = s.spec([*SEQUENCE, *BASELINES], tasks, context_lengths=(post,))
     s.run(base)
+    if s.dry:
+        s.gaps.append("dry run: the DAgger arms train on pools their base cells' checkpoints "
+                      "drive; they are not listed")
+        return
     n = s.overrides.dagger_episodes or max(2, PLANS[s.preset].episodes // 6)
     arms: list[Variant] = []
     for task in tasks:
@@ -670,6 +676,39 @@ def reproduce(experiment: str, preset_name: str, out: str | Path, *,
     return ReproduceResult(folder, results, folder / "report", files, rows, gaps, failed)
 
 
+def reproduce_dry_run(experiment: str, preset_name: str, out: str | Path, *,
+                      tasks: Sequence[str] | None = None, overrides: Overrides | None = None,
+                      cache: str | None = None,
+                      costs: Sequence[str | Path] = ()) -> dict[str, Any]:
+    """The cells ``experiment`` would play and their predicted CPU minutes
+    (:func:`ltbench.sweep.dry_run` of each of its sweeps); nothing runs."""
+    from ltbench.experiment import cache_root
+    from ltbench.presets import preset
+    from ltbench.sweep import dry_run
+
+    if experiment not in BUILDERS:
+        from ltbench.errors import UnknownNameError
+
+        raise UnknownNameError("experiment", experiment, BUILDERS)
+    preset(preset_name)
+    folder = Path(out)
+    root = Path(cache).resolve() if cache else cache_root().resolve()
+    docs: list[dict[str, Any]] = []
+
+    def run(spec: SweepSpec) -> SweepResult:
+        docs.append(dry_run(spec, folder, cache=str(root), costs=costs))
+        return SweepResult(folder, folder / "results.csv", len(spec.cells()), 0, 0, [], 0.0)
+
+    setup = Setup(experiment, preset_name, None if tasks is None else tuple(tasks),
+                  overrides or Overrides(), run, root, dry=True)
+    BUILDERS[experiment](setup)
+    cells = [c for d in docs for c in d["cells"]]
+    return {"cells": cells, "unmeasured": sum(d["unmeasured"] for d in docs),
+            "predicted_cpu_minutes": sum(d["predicted_cpu_minutes"] for d in docs),
+            "cost_files": sorted({f for d in docs for f in d["cost_files"]}),
+            "gaps": list(dict.fromkeys(setup.gaps))}
+
+
 # --------------------------------------------------------------------- CLI
 def register_reproduce(subparsers: Any) -> None:
     """Add ``ltbench reproduce`` (the ``ltbench.commands`` entry-point signature)."""
@@ -702,6 +741,12 @@ def register_reproduce(subparsers: Any) -> None:
     g.add_argument("--dagger-episodes", type=positive_int, default=None,
                    help="DAgger episodes per driving policy")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
+    p.add_argument("--dry-run", action="store_true",
+                   help="list the cells it would play and predict their CPU minutes from "
+                        "measured costs; run nothing")
+    p.add_argument("--costs", action="append", default=None, metavar="PATH",
+                   help="with --dry-run: cells.jsonl files, or folders holding them "
+                        "(default: results/ when it exists)")
     p.set_defaults(func=cmd_reproduce)
 
 
@@ -713,6 +758,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                           probe_episodes=args.probe_episodes,
                           dagger_episodes=args.dagger_episodes)
     out = args.out or f"reproduce_{args.experiment}_{args.preset}"
+    if args.dry_run:
+        from ltbench.sweep import render_dry_run
+
+        costs = args.costs if args.costs is not None else (
+            ["results"] if Path("results").is_dir() else [])
+        doc = reproduce_dry_run(args.experiment, args.preset, out, tasks=args.tasks,
+                                overrides=overrides, cache=args.cache, costs=costs)
+        print(json.dumps(doc) if args.json else "\n".join(
+            [render_dry_run(doc), *(f"gap: {g}" for g in doc["gaps"])]))
+        return 0
     result = reproduce(args.experiment, args.preset, out, tasks=args.tasks, overrides=overrides,
                        backend=args.backend or "local", workers=args.workers or 2,
                        address=args.address, cache=args.cache,

@@ -200,3 +200,13 @@ def test_every_other_experiment_runs_at_a_shrunk_tiny(experiment: str, tmp_path:
     else:
         assert {(r["task"], r["mode"], r["split"]) for r in rows} == {
             ("ltbench/Circuit-v0", "one_shot", "test")}
+
+
+def test_dry_run_lists_the_experiments_cells_and_runs_nothing(tmp_path: Path) -> None:
+    from ltbench.reproduce import reproduce_dry_run
+
+    doc = reproduce_dry_run("scaling", "tiny", tmp_path / "out", cache=str(tmp_path / "c"))
+    labels = {c["cell"].split("|")[0] for c in doc["cells"]}
+    assert {"robottt", "gdn", "single_step", "oracle_stage", "expert", "random"} <= labels
+    assert len(doc["cells"]) == 12 and doc["unmeasured"] == 12
+    assert not (tmp_path / "out").exists() and not (tmp_path / "c").exists()
