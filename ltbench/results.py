@@ -3,8 +3,10 @@
 Rows are appended atomically: each row is one ``write`` of one line to a
 file opened with ``O_APPEND`` under an exclusive ``flock``, then flushed to
 disk, so concurrent writers never interleave and a killed writer leaves
-either the whole row or none of it. :func:`read_rows` skips a torn last line
-(a writer killed mid-``write`` on an unusual filesystem) rather than fail.
+either the whole row or none of it. :func:`read_rows` skips a torn line
+(a writer killed mid-``write`` on an unusual filesystem) rather than fail,
+and the next append first ends a torn tail with a newline, so the row after
+it is whole.
 
 Expert-prefix episodes (``ltbench eval --expert-prefix``,
 :func:`ltbench.vector_eval.run_prefix_episodes`) fill four columns that full
@@ -107,7 +109,7 @@ def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]],
     rows = list(rows)
     for r in rows:
         format_row(r, columns)  # unknown columns raise before the file is touched
-    fd = os.open(p, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    fd = os.open(p, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         written = _file_columns(p, columns, rows)
@@ -122,8 +124,13 @@ def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]],
                     seen.add(key)
                     kept.append(line)
             lines = kept
-        if os.fstat(fd).st_size == 0:
+        size = os.fstat(fd).st_size
+        if size == 0:
             os.write(fd, (",".join(columns) + "\n").encode())
+        elif os.pread(fd, 1, size - 1) != b"\n":
+            # a writer killed mid-line left a torn tail: end it, so that it stays
+            # a line of its own (skipped on read) and the next row is whole
+            os.write(fd, b"\n")
         for line in lines:
             os.write(fd, line.encode())
         os.fsync(fd)

@@ -67,6 +67,12 @@ def test_a_torn_last_line_is_skipped(tmp_path: Path) -> None:
     with path.open("a") as f:
         f.write("ltbench/Relay-v0,0,test")  # a writer killed mid-row
     assert [r["eval_seed"] for r in read_rows(path)] == ["0", "1"]
+    # the next append ends the torn tail first: the row after it is whole
+    append_rows(path, [_row(2)])
+    rows = read_rows(path)
+    assert [r["eval_seed"] for r in rows] == ["0", "1", "2"]
+    assert rows[2]["task"] == "ltbench/Relay-v0" and rows[2]["steps"] == "12"
+    assert rows[2]["hostname"] == rows[0]["hostname"]  # the last column too
 
 
 def _writer(path: str, start: int) -> None:
