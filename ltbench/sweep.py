@@ -134,8 +134,12 @@ TRAINING_OPTIONS = ("model", "policy_options", "train_options", "loader_options"
 arguments of the same name (only when not empty)."""
 CODE_PACKAGES = ("ltbench", "baselines", "robottt", "envs")
 NOT_TRAINING = frozenset({"sweep.py", "reproduce.py", "report.py", "stats.py", "cli.py",
-                          "bench.py", "demo.py", "probe.py", "results.py", "aliasing.py"})
-"""ltbench modules that cannot change a checkpoint, left out of :func:`code_version`."""
+                          "bench", "demo.py", "probe.py", "results.py", "aliasing.py"})
+"""ltbench modules (and the ``bench`` package) that cannot change a
+checkpoint, left out of :func:`code_version`."""
+LIBRARIES = ("torch", "numpy", "mujoco", "gymnasium")
+"""Libraries whose version is part of :func:`code_version`: a checkpoint
+trained under another version of one of them is trained anew."""
 _WATCH_S = 0.5
 
 
@@ -563,21 +567,36 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
 @cache
 def code_version() -> str:
     """ltbench's version and a hash of the source that can change a checkpoint
-    (every ``.py`` file of :data:`CODE_PACKAGES` but :data:`NOT_TRAINING`)."""
+    (every ``.py`` file of :data:`CODE_PACKAGES` but :data:`NOT_TRAINING`,
+    found by :func:`package_roots`) and of the :data:`LIBRARIES`' versions."""
+    import importlib.metadata
+
     import ltbench
 
     h = hashlib.sha256()
-    for package in CODE_PACKAGES:
-        found = importlib.util.find_spec(package)
-        if found is None or found.origin is None:
-            continue
-        root = Path(found.origin).parent
+    for package, root in package_roots().items():
         for f in sorted(root.rglob("*.py")):
-            if package == "ltbench" and f.parent == root and f.name in NOT_TRAINING:
+            top = f.relative_to(root).parts[0]
+            if package == "ltbench" and top in NOT_TRAINING:
                 continue
             h.update(f"{package}/{f.relative_to(root)}\0".encode())
             h.update(f.read_bytes())
+    for lib in LIBRARIES:
+        try:
+            h.update(f"{lib}=={importlib.metadata.version(lib)}\0".encode())
+        except importlib.metadata.PackageNotFoundError:
+            h.update(f"{lib} missing\0".encode())
     return f"{ltbench.__version__}+{h.hexdigest()[:12]}"
+
+
+def package_roots() -> dict[str, Path]:
+    """The folder each of :data:`CODE_PACKAGES` is imported from."""
+    roots = {}
+    for package in CODE_PACKAGES:
+        found = importlib.util.find_spec(package)
+        if found is not None and found.origin is not None:
+            roots[package] = Path(found.origin).parent
+    return roots
 
 
 @cache

@@ -351,3 +351,40 @@ def test_dry_run_predicts_from_measured_costs_and_plays_nothing(tmp_path: Path) 
     # without a measurement the cell is unknown, not zero
     bare = dry_run(spec, tmp_path / "out", cache=str(tmp_path / "cache"))
     assert bare["unmeasured"] == 2 and "?" in render_dry_run(bare)
+
+
+def test_the_code_version_follows_the_training_source_and_the_libraries(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib.metadata
+    import shutil
+
+    from ltbench import sweep
+
+    roots = {name: tmp_path / name for name in ("ltbench", "envs")}
+    for name, root in roots.items():
+        shutil.copytree(ROOT / name, root, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(sweep, "package_roots", lambda: roots)
+
+    def version() -> str:
+        sweep.code_version.cache_clear()
+        return sweep.code_version()
+
+    first = version()
+    with (roots["ltbench"] / "bench" / "train.py").open("a") as f:
+        f.write("\n# a benchmark edit\n")
+    with (roots["ltbench"] / "report.py").open("a") as f:
+        f.write("\n# a report edit\n")
+    assert version() == first  # neither can change a checkpoint
+    with (roots["ltbench"] / "model.py").open("a") as f:
+        f.write("\n# a model edit\n")
+    edited = version()
+    assert edited != first
+    with (roots["envs"] / "motion.py").open("a") as f:
+        f.write("\n# an expert edit\n")
+    expert = version()
+    assert expert != edited
+    real = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version",
+                        lambda lib: "0.0" if lib == "torch" else real(lib))
+    assert version() != expert
+    sweep.code_version.cache_clear()
