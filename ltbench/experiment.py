@@ -15,6 +15,7 @@ writes the checkpoint and the held-out error.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -29,6 +30,25 @@ from ltbench.train import TrainConfig, train
 
 DATA_VERSION = "v2"
 """Bumped when what a collection records changes (v2: noise-free labels)."""
+
+
+@functools.cache
+def data_version() -> str:
+    """:data:`DATA_VERSION` and a hash of the ``envs`` package's source (the
+    tasks and their experts): the name of every cached collection carries
+    it, so demonstrations recorded before an env or expert change are never
+    trained on after it."""
+    import hashlib
+    import importlib.util
+
+    h = hashlib.sha256()
+    found = importlib.util.find_spec("envs")
+    if found is not None and found.origin is not None:
+        root = Path(found.origin).parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(f"{f.relative_to(root)}\0".encode())
+            h.update(f.read_bytes())
+    return f"{DATA_VERSION}-envs{h.hexdigest()[:10]}"
 DATA_OBS_MODE = "privileged"
 """Demonstrations are stored with the privileged keys, a superset of what
 every state-based policy reads (the oracle reads ``stage``)."""
@@ -94,7 +114,7 @@ def demonstrations(task: str, p: Preset, seed: int, obs_mode: str, workers: int 
 
     plan = PLANS[p.name]
     mode = DATA_OBS_MODE if obs_mode in ("state", "privileged") else obs_mode
-    name = f"{p.name}-seed{seed}-noise{plan.noise}-{DATA_VERSION}"
+    name = f"{p.name}-seed{seed}-noise{plan.noise}-{data_version()}"
     out = (root or cache_root() / "datasets") / name
     report = collect(CollectConfig(task=task, episodes=plan.episodes, out=str(out), seed=seed,
                                    noise=plan.noise, workers=workers, obs_mode=mode,

@@ -903,7 +903,7 @@ def ensure_trained(training: Training, root: Path) -> tuple[Path, bool]:
 
 def ensure_data(training: Training, root: Path) -> Path:
     """The training data of ``training``, collected once and cached (under a lock)."""
-    from ltbench.experiment import DATA_OBS_MODE, DATA_VERSION, PLANS, demonstrations
+    from ltbench.experiment import DATA_OBS_MODE, PLANS, data_version, demonstrations
     from ltbench.presets import preset
 
     spec, p = training.data, preset(training.preset)
@@ -919,9 +919,9 @@ def ensure_data(training: Training, root: Path) -> Path:
             return demonstrations(training.task, p, seed, training.obs_mode, root=root)
         n = spec.episodes or plan.episodes
         if spec.kind == "one_shot":
-            return _collect(root / f"{p.name}-seed{seed}-oneshot-n{n}-{DATA_VERSION}",
+            return _collect(root / f"{p.name}-seed{seed}-oneshot-n{n}-{data_version()}",
                             training.task, n, seed, 0.0, obs, p.control_hz, mode="one_shot")
-        expert = _collect(root / f"{p.name}-seed{seed}-noise{plan.noise}-n{n}-{DATA_VERSION}",
+        expert = _collect(root / f"{p.name}-seed{seed}-noise{plan.noise}-n{n}-{data_version()}",
                           training.task, n, seed, plan.noise, obs, p.control_hz)
         if spec.kind == "expert":
             return expert
@@ -943,14 +943,14 @@ def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: P
     """The expert episodes pooled with perturbed ones (each hook on its own
     seeds, ``spec.perturbed`` episodes in all, a quarter of ``n`` by default)."""
     from ltbench.data import merge_datasets
-    from ltbench.experiment import DATA_VERSION, PLANS
+    from ltbench.experiment import PLANS, data_version
     from ltbench.presets import preset
 
     p = preset(training.preset)
     noise, seed = PLANS[p.name].noise, training.train_seed
     total = spec.perturbed or max(2, n // 4)
     name = (f"{p.name}-seed{seed}-noise{noise}-n{n}-perturbed{total}-"
-            f"{'+'.join(spec.hooks)}-{DATA_VERSION}")
+            f"{'+'.join(spec.hooks)}-{data_version()}")
     pool_root = root / name
     existing = sorted(pool_root.glob("ltbench/*/perturbation-pool-*"))
     if existing:

@@ -388,3 +388,29 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
                         lambda lib: "0.0" if lib == "torch" else real(lib))
     assert version() != expert
     sweep.code_version.cache_clear()
+
+
+def test_cached_demonstrations_follow_the_env_and_expert_code(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib.util
+    import shutil
+
+    from ltbench import experiment
+
+    envs = tmp_path / "envs"
+    shutil.copytree(ROOT / "envs", envs, ignore=shutil.ignore_patterns("__pycache__"))
+    real = importlib.util.find_spec
+
+    def find_spec(name: str, *args: object) -> object:
+        if name == "envs":
+            return importlib.util.spec_from_file_location("envs", envs / "__init__.py")
+        return real(name, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+    experiment.data_version.cache_clear()
+    before = experiment.data_version()
+    with (envs / "pup_go_car.py").open("a") as f:
+        f.write("\n# an expert edit\n")
+    experiment.data_version.cache_clear()
+    assert experiment.data_version() != before
+    experiment.data_version.cache_clear()
