@@ -161,7 +161,8 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
         paths = [Path(d) for d in ([data] if isinstance(data, str) else data or [])] or [
             demonstrations(task, p, seed, obs_mode, workers,
                            progress=progress and distributed.is_main())]
-    env = ltbench.make(task, obs_mode=obs_mode, control_hz=p.control_hz)
+    hz = data_control_hz(paths, p, obs_mode) if data else p.control_hz
+    env = ltbench.make(task, obs_mode=obs_mode, control_hz=hz)
     try:
         learned = make_policy(policy, env, seed=seed,
                               model={**model_overrides(p, policy), **(model or {})},
@@ -173,7 +174,7 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
     spec = PolicySpec(name=learned.spec.name, model=learned.spec.model,
                       context_length=(context_length if learned.model.has_temporal
                                       else max(context_length, learned.context_length)),
-                      obs_mode=obs_mode, control_hz=p.control_hz,
+                      obs_mode=obs_mode, control_hz=hz,
                       trained_on=f"{task}: {', '.join(x.name for x in paths)}, preset {p.name}")
     seq_len = context_length if learned.model.has_temporal else max(
         1, learned.spec.model.history_gap + 1)
@@ -195,6 +196,44 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
         (Path(out) / "heldout.json").write_text(json.dumps(errors, indent=1))
     distributed.barrier()
     return Path(out), losses
+
+
+OBS_PROVIDES = {"state": ("state", "privileged", "state+rgb"), "privileged": ("privileged",),
+                "rgb": ("rgb", "state+rgb"), "state+rgb": ("state+rgb",)}
+"""The dataset observation modes a policy's ``obs_mode`` can train on."""
+
+
+def data_control_hz(paths: Sequence[Path], p: Preset, obs_mode: str) -> float:
+    """The control rate a run on the datasets ``paths`` trains at: theirs.
+
+    Datasets of two control rates, or whose observation mode lacks what
+    ``obs_mode`` reads, are refused (:class:`ConfigError`); a rate other
+    than the preset's is adopted and said on stderr, so the checkpoint
+    records the rate it was trained at and ``eval`` runs it there."""
+    import sys
+
+    from ltbench.data import read_metadata
+
+    rates: dict[float, list[str]] = {}
+    for path in paths:
+        meta = read_metadata(path)
+        kwargs = meta.get("env_kwargs", {})
+        have = kwargs.get("obs_mode", "state")
+        # a demonstration video holds no robot observations to read
+        if meta.get("kind") != "video" and have not in OBS_PROVIDES.get(obs_mode, (obs_mode,)):
+            raise ConfigError(f"dataset {path} was recorded with obs_mode {have!r}; a policy "
+                              f"reading {obs_mode!r} cannot train on it (collect it with "
+                              f"--obs-mode {obs_mode})")
+        hz = kwargs.get("control_hz")
+        rates.setdefault(float(hz if hz is not None else p.control_hz), []).append(str(path))
+    if len(rates) > 1:
+        found = "; ".join(f"{hz:g} Hz: {', '.join(ps)}" for hz, ps in sorted(rates.items()))
+        raise ConfigError(f"the datasets were collected at different control rates ({found})")
+    (hz,) = rates
+    if hz != p.control_hz:
+        print(f"ltbench train: the data was collected at {hz:g} Hz; training at {hz:g} Hz, "
+              f"not the {p.name} preset's {p.control_hz} Hz", file=sys.stderr)
+    return hz
 
 
 def _init_kwargs(init: str | None, policy: str) -> dict[str, Any]:

@@ -138,6 +138,26 @@ def test_train_then_eval_a_learned_policy_end_to_end(tmp_path: Path) -> None:
     assert config["name"] == "robottt" and config["model"]["registers"] == 4
 
 
+def test_train_on_data_of_another_rate_adopts_it_and_refuses_missing_keys(
+        tmp_path: Path) -> None:
+    """A 10 Hz dataset under the 5 Hz tiny preset trains a 10 Hz checkpoint, and
+    says so; a state-only dataset cannot train the stage oracle."""
+    from ltbench.data import CollectConfig, collect
+
+    fast = collect(CollectConfig(task="Relay-v0", episodes=2, out=str(tmp_path / "fast"),
+                                 control_hz=10, obs_mode="state"))
+    ckpt = tmp_path / "ckpt"
+    proc = ltbench("train", "--policy", "single_step", "--task", "Relay-v0", "--data",
+                   fast.path, "--steps", "2", "--out", str(ckpt), "--json")
+    assert "collected at 10 Hz; training at 10 Hz, not the tiny preset's 5 Hz" in proc.stderr
+    assert json.loads((ckpt / "config.json").read_text())["control_hz"] == 10
+    oracle = ltbench("train", "--policy", "oracle_stage", "--obs-mode", "privileged", "--task",
+                     "Relay-v0", "--data", fast.path, "--steps", "2", "--out",
+                     str(tmp_path / "oracle"), check=False)
+    assert oracle.returncode == 2 and "Traceback" not in oracle.stderr
+    assert "recorded with obs_mode 'state'" in oracle.stderr
+
+
 def test_rollout_video_writes_the_named_file_or_one_per_episode(tmp_path: Path) -> None:
     ltbench("rollout", "--task", "Relay-v0", "--policy", "expert", "--control-hz", "5",
             "--video", str(tmp_path / "out.mp4"))
