@@ -31,6 +31,7 @@ from ltbench.probe import register_probe
 from ltbench.report import register_report
 from ltbench.reproduce import register_reproduce
 from ltbench.sweep import register_sweep
+from ltbench.tables import register_tables
 from ltbench.types import OBS_MODES
 
 Handler = Callable[[argparse.Namespace], int]
@@ -574,6 +575,7 @@ def build_parser() -> ArgumentParser:
     register_probe(sub)
     register_sweep(sub)
     register_reproduce(sub)
+    register_tables(sub)
 
     from ltbench.registry import command_entry_points, load_attr
 

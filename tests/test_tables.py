@@ -1,0 +1,48 @@
+"""The README's results tables are what ``ltbench tables`` renders from results/."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ltbench.results import append_rows
+from ltbench.tables import MARKER, render
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_readme_table_equals_what_its_data_renders() -> None:
+    text = (ROOT / "README.md").read_text()
+    names = {m["name"] for m in MARKER.finditer(text)}
+    assert {"verify", "demand"} <= names
+    _, changed = render(text, ROOT / "results")
+    assert changed == [], f"run `ltbench tables`: {changed} differ from results/"
+
+
+def _verify_rows(n: int, failed: int = 0, hook: str = "") -> list[dict[str, object]]:
+    return [{"task": "ltbench/Relay-v0", "policy": "expert", "eval_seed": i,
+             "success": i >= failed, "score": 1.0, "fired": [hook] if hook else [],
+             "recovered": [True] if hook else []} for i in range(n)]
+
+
+def test_tables_render_from_the_files_and_a_changed_file_is_caught(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    append_rows(results / "verify" / "Relay-v0-5hz.csv", _verify_rows(3, failed=1))
+    append_rows(results / "verify" / "Relay-v0-5hz-push_gripper.csv",
+                _verify_rows(2, hook="push_gripper"))
+    (results / "memory_demand").mkdir()
+    (results / "memory_demand" / "Relay-v0-language-5hz.json").write_text(json.dumps({
+        "episodes": 2, "by_decision": [
+            {"stage": "tap_b", "alt_stage": "press_button", "distance": d} for d in (10, 12, 11)]
+        + [{"stage": "press_button", "alt_stage": "tap_b", "distance": None}]}))
+    readme = "x\n<!-- table:verify -->\nold\n<!-- /table -->\ny\n<!-- table:demand -->\n" \
+             "<!-- /table -->\n"
+    text, changed = render(readme, results)
+    assert changed == ["verify", "demand"]
+    assert "| Relay-v0 | language | - | 2/3 | not run | not run |" in text
+    assert "| Relay-v0 | language | push_gripper | 2/2, recovered 2/2 | not run |" in text
+    assert "| tap_b vs press_button | 3 | 10-12 (median 11) |" in text
+    assert "| press_button vs tap_b | 1 | never |" in text
+    assert render(text, results) == (text, [])
+    append_rows(results / "verify" / "Relay-v0-5hz.csv", _verify_rows(1))
+    assert render(text, results)[1] == ["verify"]
