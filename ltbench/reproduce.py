@@ -645,11 +645,13 @@ def reproduce(experiment: str, preset_name: str, out: str | Path, *,
     failed: list[str] = []
 
     def run(spec: SweepSpec) -> SweepResult:
+        # an experiment's sweeps share its folder (checked once, above)
         result = run_sweep(spec, folder, backend=backend, workers=workers, address=address,
-                           cache=str(root), progress=progress, log=log)
+                           cache=str(root), progress=progress, log=log, check_spec=False)
         failed.extend(result.failed)
         return result
 
+    check_experiment_folder(folder, experiment, preset_name, tasks, overrides or Overrides())
     setup = Setup(experiment, preset_name, None if tasks is None else tuple(tasks),
                   overrides or Overrides(), run, root)
     BUILDERS[experiment](setup)
@@ -674,6 +676,29 @@ def reproduce(experiment: str, preset_name: str, out: str | Path, *,
          "gaps": gaps, "failed": failed, "files": {k: str(v) for k, v in files.items()}},
         indent=1))
     return ReproduceResult(folder, results, folder / "report", files, rows, gaps, failed)
+
+
+def check_experiment_folder(folder: Path, experiment: str, preset_name: str,
+                            tasks: Sequence[str] | None, overrides: Overrides) -> None:
+    """Refuse a folder that holds another experiment's, preset's or
+    overrides' rows; the first run writes ``experiment.json`` there."""
+    from dataclasses import asdict
+
+    ident = json.loads(json.dumps({"experiment": experiment, "preset": preset_name,
+                                   "tasks": None if tasks is None else list(tasks),
+                                   "overrides": asdict(overrides)}, default=str))
+    path = folder / "experiment.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        differ = sorted(k for k in set(old) | set(ident) if old.get(k) != ident.get(k))
+        if differ:
+            shown = ", ".join(f"{k} ({old.get(k)!r} there, {ident.get(k)!r} here)"
+                              for k in differ)
+            raise ConfigError(f"{folder} holds the rows of another run: {shown} differ; "
+                              "write to another folder")
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(ident, indent=1, sort_keys=True))
 
 
 def reproduce_dry_run(experiment: str, preset_name: str, out: str | Path, *,

@@ -1213,16 +1213,60 @@ def _run_ray(jobs: Sequence[Job], out: Path, workers: int, address: str | None,
     return failed
 
 
+CELL_FIELDS = ("policies", "tasks", "modes", "perturbations", "context_lengths",
+               "train_seeds", "episodes", "probe", "variants")
+"""Spec fields whose change adds (or leaves out) cells: a rerun into a sweep
+folder may change them with ``add_cells``. Any other field (the preset,
+training steps, data, seeds, split, takeover rule) changes what the rows
+already there mean, and is refused whatever is asked."""
+SPEC_FILE = "spec.json"
+
+
+def check_folder_spec(folder: Path, spec: SweepSpec, add_cells: bool = False) -> None:
+    """Refuse to run ``spec`` into a folder that holds another sweep's rows.
+
+    The folder's first run wrote its spec to :data:`SPEC_FILE`. A spec that
+    differs from it is refused (:class:`ConfigError`, naming the fields),
+    unless ``add_cells`` and every differing field is in :data:`CELL_FIELDS`
+    (a variant already in the folder must stay as it was)."""
+    path = folder / SPEC_FILE
+    if not path.exists():
+        return
+    old = json.loads(path.read_text())
+    new = json.loads(json.dumps(spec.as_dict(), sort_keys=True, default=str))
+    differ = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    if add_cells:
+        changed = [name for name, v in old.get("variants", {}).items()
+                   if name in new.get("variants", {}) and new["variants"][name] != v]
+        differ = [k for k in differ if k not in CELL_FIELDS] + [f"variants.{n}" for n in changed]
+    if differ:
+        shown = ", ".join(f"{k} ({old.get(k)!r} there, {new.get(k)!r} here)"
+                          if not k.startswith("variants.") else k for k in differ)
+        raise ConfigError(
+            f"{folder} holds the rows of another sweep: {shown} differ; write to another "
+            "folder" + ("" if add_cells else ", or add cells with --add-cells"))
+
+
 def run_sweep(spec: SweepSpec, out: str | os.PathLike[str], *, backend: str = "local",
               workers: int = 2, address: str | None = None, cache: str | None = None,
-              progress: bool = True, log: Callable[[str], None] | None = None) -> SweepResult:
-    """Run every unfinished cell of ``spec``; rows go to ``out/results.csv``."""
+              progress: bool = True, log: Callable[[str], None] | None = None,
+              add_cells: bool = False, check_spec: bool = True) -> SweepResult:
+    """Run every unfinished cell of ``spec``; rows go to ``out/results.csv``.
+
+    A folder that holds another sweep's rows is refused
+    (:func:`check_folder_spec`; ``check_spec=False`` for a caller that
+    checks the folder itself, as ``ltbench reproduce`` does per experiment)."""
     from ltbench.experiment import cache_root
 
     RunOptions(str(out), backend, address, workers)  # checks them
     t0 = time.perf_counter()
     folder = Path(out)
+    if check_spec:
+        check_folder_spec(folder, spec, add_cells)
     folder.mkdir(parents=True, exist_ok=True)
+    if check_spec and not (folder / SPEC_FILE).exists():
+        (folder / SPEC_FILE).write_text(json.dumps(spec.as_dict(), indent=1, sort_keys=True,
+                                                   default=str))
     results = folder / "results.csv"
     cells = spec.cells()
     done = {resume_key(r) for r in read_rows(results)}
@@ -1307,6 +1351,7 @@ def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = No
     from ltbench.experiment import cache_root
 
     folder = Path(out)
+    check_folder_spec(folder, spec, add_cells=True)
     root = Path(cache).resolve() if cache else cache_root().resolve()
     files = [folder / "cells.jsonl"]
     for c in map(Path, costs):
@@ -1463,6 +1508,9 @@ def register_sweep(subparsers: Any) -> None:
     p.add_argument("--costs", action="append", default=None, metavar="PATH",
                    help="with --dry-run: cells.jsonl files, or folders holding them, whose "
                         "measured costs predict (default: results/ when it exists)")
+    p.add_argument("--add-cells", action="store_true",
+                   help="run into a folder holding another sweep's rows when only its cells "
+                        "differ (policies, tasks, context lengths, seeds, ...)")
     p.set_defaults(func=cmd_sweep)
 
 
@@ -1489,6 +1537,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 0
     result = run_sweep(spec, run.out, backend=run.backend, workers=run.workers,
                        address=run.address, cache=args.cache,
+                       add_cells=getattr(args, "add_cells", False),
                        progress=not (args.json or args.no_progress),
                        log=None if args.json else lambda m: print(m, file=sys.stderr))
     if args.json:

@@ -414,3 +414,24 @@ def test_cached_demonstrations_follow_the_env_and_expert_code(
     experiment.data_version.cache_clear()
     assert experiment.data_version() != before
     experiment.data_version.cache_clear()
+
+
+def test_a_rerun_with_another_spec_is_refused_unless_it_only_adds_cells(tmp_path: Path) -> None:
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    base = ["-m", "ltbench.cli", "sweep", "--episodes", "1", "--out", str(out), "--cache",
+            str(cache), "--no-progress"]
+
+    def sweep(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, *base, *args], capture_output=True, text=True,
+                              timeout=300)
+
+    assert sweep("--policies", "random").returncode == 0
+    small = sweep("--policies", "random", "--preset", "small")
+    assert small.returncode == 2 and "Traceback" not in small.stderr
+    assert "preset ('tiny' there, 'small' here)" in small.stderr
+    more = sweep("--policies", "random,expert")
+    assert more.returncode == 2 and "--add-cells" in more.stderr
+    assert sweep("--policies", "random,expert", "--add-cells").returncode == 0
+    assert {r["policy"] for r in read_rows(out / "results.csv")} == {"random", "expert"}
+    still = sweep("--policies", "random", "--preset", "small", "--add-cells")
+    assert still.returncode == 2 and "preset" in still.stderr
