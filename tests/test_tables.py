@@ -17,6 +17,9 @@ def test_every_readme_table_equals_what_its_data_renders() -> None:
     assert {"verify", "demand"} <= names
     _, changed = render(text, ROOT / "results")
     assert changed == [], f"run `ltbench tables`: {changed} differ from results/"
+    for m in MARKER.finditer(text):  # each renders rows of data, not a bare header
+        rows = [line for line in m["body"].splitlines()[2:] if line.startswith("| ")]
+        assert rows, f"README table {m['name']!r} has no rows: nothing in results/ for it"
 
 
 def _verify_rows(n: int, failed: int = 0, hook: str = "") -> list[dict[str, object]]:
