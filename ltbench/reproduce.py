@@ -739,7 +739,7 @@ def register_reproduce(subparsers: Any) -> None:
     """Add ``ltbench reproduce`` (the ``ltbench.commands`` entry-point signature)."""
     from ltbench.cli import positive_int
     from ltbench.presets import PRESETS
-    from ltbench.sweep import csv_list
+    from ltbench.sweep import add_dry_run_flags, csv_list
 
     p = subparsers.add_parser("reproduce", help="one of the paper's experiments, scaled by a "
                                                 "preset: results, report, the paper's numbers")
@@ -766,12 +766,7 @@ def register_reproduce(subparsers: Any) -> None:
     g.add_argument("--dagger-episodes", type=positive_int, default=None,
                    help="DAgger episodes per driving policy")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
-    p.add_argument("--dry-run", action="store_true",
-                   help="list the cells it would play and predict their CPU minutes from "
-                        "measured costs; run nothing")
-    p.add_argument("--costs", action="append", default=None, metavar="PATH",
-                   help="with --dry-run: cells.jsonl files, or folders holding them "
-                        "(default: results/ when it exists)")
+    add_dry_run_flags(p)
     p.set_defaults(func=cmd_reproduce)
 
 
@@ -784,12 +779,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                           dagger_episodes=args.dagger_episodes)
     out = args.out or f"reproduce_{args.experiment}_{args.preset}"
     if args.dry_run:
-        from ltbench.sweep import render_dry_run
+        from ltbench.sweep import cost_sources, render_dry_run
 
-        costs = args.costs if args.costs is not None else (
-            ["results"] if Path("results").is_dir() else [])
         doc = reproduce_dry_run(args.experiment, args.preset, out, tasks=args.tasks,
-                                overrides=overrides, cache=args.cache, costs=costs)
+                                overrides=overrides, cache=args.cache,
+                                costs=cost_sources(args))
         print(json.dumps(doc) if args.json else "\n".join(
             [render_dry_run(doc), *(f"gap: {g}" for g in doc["gaps"])]))
         return 0

@@ -1342,7 +1342,8 @@ def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = No
 
     Each cell: whether its checkpoint is cached, how many evaluation seeds
     are still to play (a prefix cell: the seeds of its takeovers not yet in
-    the results; all its seeds while its plan is not recorded), and its cost
+    the results; while its plan is not recorded, its seeds without a takeover
+    row), and its cost
     from the measured costs of the same preset, task, mode, policy and
     context length (``cells.jsonl`` of ``out`` and of each of ``costs``, a
     file or a folder searched for them): training (and its demonstrations)
@@ -1356,15 +1357,21 @@ def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = No
     files = [folder / "cells.jsonl"]
     for c in map(Path, costs):
         files += sorted(c.rglob("cells.jsonl")) if c.is_dir() else [c]
+    files = list(dict.fromkeys(f.resolve() for f in files))  # each file once
     measured = measured_costs(files)
-    done = {resume_key(r) for r in read_rows(folder / "results.csv")}
+    rows_there = read_rows(folder / "results.csv")
+    done = {resume_key(r) for r in rows_there}
+    # without its plan, a prefix cell's seed counts as played when it has any takeover row
+    taken = {resume_key({**r, "takeover_stage": "", "prefix": ""}) for r in rows_there
+             if r["prefix"]}
     rows, seen_training, seen_data = [], set(), set()
     for cell in spec.cells():
         if cell.prefix is not None:
             plan = _cached_plan(cell, root)
             todo = (sorted({t.seed for t in plan if resume_key(cell.row_identity(
                 t.seed, t.stage_name)) not in done}) if plan is not None
-                    else list(cell.eval_seeds))
+                    else [s for s in cell.eval_seeds
+                          if resume_key(cell.row_identity(s)) not in taken])
         else:
             plan = None
             todo = [s for s in cell.eval_seeds if resume_key(cell.row_identity(s)) not in done]
@@ -1377,7 +1384,8 @@ def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = No
                                            MARKER).exists()
         probed = training is None or not spec.probe or (
             folder / "probes" / f"{training.dirname}.json").exists()
-        first = training is not None and training.key() not in seen_training
+        # a cell with nothing to play gets no job: neither trained nor probed
+        first = bool(todo) and training is not None and training.key() not in seen_training
         train = first and not cached
         probe = first and not probed
         minutes: float | None = None
@@ -1492,6 +1500,23 @@ def add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def add_dry_run_flags(p: argparse.ArgumentParser) -> None:
+    """``--dry-run`` and ``--costs`` (``ltbench sweep`` and ``ltbench reproduce``)."""
+    p.add_argument("--dry-run", action="store_true",
+                   help="list the cells it would play and predict their CPU minutes from "
+                        "measured costs; run nothing")
+    p.add_argument("--costs", action="append", default=None, metavar="PATH",
+                   help="with --dry-run: cells.jsonl files, or folders holding them, whose "
+                        "measured costs predict (default: results/ when it exists)")
+
+
+def cost_sources(args: argparse.Namespace) -> list[str]:
+    """``--costs``, or ``results/`` where the current folder has one."""
+    if args.costs is not None:
+        return list(args.costs)
+    return ["results"] if Path("results").is_dir() else []
+
+
 def register_sweep(subparsers: Any) -> None:
     """Add ``ltbench sweep`` (the ``ltbench.commands`` entry-point signature)."""
     p = subparsers.add_parser("sweep", help="train and evaluate policies x tasks x context "
@@ -1502,12 +1527,7 @@ def register_sweep(subparsers: Any) -> None:
     p.add_argument("--probe", action="store_true", default=None,
                    help=f"run the memory probe ({PROBE_ENTRY}) on every trained cell")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
-    p.add_argument("--dry-run", action="store_true",
-                   help="list the cells it would play and predict their CPU minutes from "
-                        "measured costs; run nothing")
-    p.add_argument("--costs", action="append", default=None, metavar="PATH",
-                   help="with --dry-run: cells.jsonl files, or folders holding them, whose "
-                        "measured costs predict (default: results/ when it exists)")
+    add_dry_run_flags(p)
     p.add_argument("--add-cells", action="store_true",
                    help="run into a folder holding another sweep's rows when only its cells "
                         "differ (policies, tasks, context lengths, seeds, ...)")
@@ -1530,9 +1550,7 @@ def spec_from_args(args: argparse.Namespace) -> tuple[SweepSpec, RunOptions]:
 def cmd_sweep(args: argparse.Namespace) -> int:
     spec, run = spec_from_args(args)
     if getattr(args, "dry_run", False):
-        costs = args.costs if args.costs is not None else (
-            ["results"] if Path("results").is_dir() else [])
-        doc = dry_run(spec, run.out, cache=args.cache, costs=costs)
+        doc = dry_run(spec, run.out, cache=args.cache, costs=cost_sources(args))
         print(json.dumps(doc) if args.json else render_dry_run(doc))
         return 0
     result = run_sweep(spec, run.out, backend=run.backend, workers=run.workers,
