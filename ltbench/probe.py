@@ -445,7 +445,7 @@ def _future_difference(a: aliasing.Trajectory, ta: int, b: aliasing.Trajectory, 
 def disambiguation_distance(a: aliasing.Trajectory, ta: int, b: aliasing.Trajectory, tb: int,
                             layout: aliasing.FeatureLayout | None = None) -> int | None:
     """How many steps back from ``(a, ta)`` the evidence that tells it from
-    ``(b, tb)`` lies: ``ta - i + 1`` for the latest step ``i`` of ``a``'s
+    ``(b, tb)`` lies: ``ta - i`` for the latest step ``i`` of ``a``'s
     history that no time-warped alignment of the two histories can match.
 
     The alignment is dynamic time warping run backwards from the decision
