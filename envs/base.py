@@ -187,6 +187,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.prefix_trajectory: dict[str, list[Any]] = {"observations": [], "actions": []}
         self._perturb = PerturbationRunner([], self.control_hz)
         self._result: RubricResult | None = None
+        self._takeover_start: dict[str, Any] = {}
 
     # ----------------------------------------------------------------- task API
     def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
@@ -242,6 +243,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._hold_reach = dict.fromkeys(ARM_NAMES, 0.0)
         self.step_count = 0
         self.stages_reached = []
+        self._takeover_start = {}
         self._initialize_episode(options)
         mujoco.mj_forward(self.model, self.data)
         self._after_reset()
@@ -335,6 +337,32 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
     def result(self) -> RubricResult:
         assert self._result is not None, "reset() first"
         return self._result
+
+    # ---------------------------------------------------- expert-prefix takeovers
+    def begin_takeover(self) -> None:
+        """Note the state a takeover starts from (the policy acts from now on):
+        :meth:`wrong_branch` compares the episode's end with it."""
+        self._takeover_start = self.takeover_snapshot()
+
+    def takeover_snapshot(self) -> dict[str, Any]:
+        """What a task's :meth:`wrong_branch` needs of the takeover's start."""
+        return {}
+
+    def wrong_branch(self, stage: str, start: dict[str, Any]) -> str | None:
+        """How the episode shows the aliased decision of ``stage`` taken the
+        other way (a task overrides this; ``None``: it does not), judged from
+        the rubric and the final state against ``start``
+        (:meth:`takeover_snapshot` at the takeover)."""
+        return None
+
+    def takeover_outcome(self, stage: str, completed: bool) -> str:
+        """The takeover's outcome (:data:`envs.rubric.TAKEOVER_OUTCOMES`), at
+        the episode's end, for a takeover at ``stage``."""
+        if completed:
+            return "completed"
+        if self.wrong_branch(stage, self._takeover_start) is not None:
+            return "wrong_branch"
+        return "motor_failure" if self.result.broken is None else "broken_rule"
 
     def render_camera(self, camera: str, height: int, width: int) -> np.ndarray:
         """An RGB frame (new array) from one of the scene's cameras."""

@@ -650,6 +650,12 @@ class CircuitEnv(LtbenchEnv):
     def instruction(self) -> str:
         return ONE_SHOT_INSTRUCTION if self.mode == "one_shot" else self.target.instruction
 
+    def wrong_branch(self, stage: str, start: dict[str, Any]) -> str | None:
+        """Circuit's rules (a wrong slot, a wrong component, a wrong order) are
+        each the target, the memory of the demonstration in one-shot mode,
+        decided wrong: a broken rule is a wrong branch."""
+        return self.task_state.broken
+
     def _info(self, result: RubricResult) -> dict[str, Any]:
         return {**super()._info(result), "config": self.task_state.config,
                 "phase": self._phase()}

@@ -100,6 +100,9 @@ FLAT_TOLERANCE_DEG = 10.0
 """A side is up when its normal is within this of straight up."""
 REST_SPEED, REST_ANG_SPEED = 0.02, 0.3
 """A flip counts once the chassis lies still (m/s, rad/s), let go."""
+MOVED = 0.02
+"""A part (the head) this far (m) from where a takeover found it was moved
+(:meth:`GearBotEnv.wrong_branch`)."""
 JOYSTICK_ON_DEG = 20.0
 """The joystick drives the bot while pushed at least this far."""
 DRIVE_DISTANCE = 0.08
@@ -658,6 +661,25 @@ class GearBotEnv(LtbenchEnv):
     def instruction(self) -> str:
         return ("flip the chassis, mount a gear and two wheels, flip it, mount a gear and two "
                 "wheels, add the head, drive it with the remote")
+
+    def takeover_snapshot(self) -> dict[str, Any]:
+        return {"upper_side": self.upper_side(), "head": self.body_pos("head")}
+
+    def wrong_branch(self, stage: str, start: dict[str, Any]) -> str | None:
+        """After the last wheel of a side the scene looks the same either
+        way; the expert flips after A2 (``flip_2``) and fetches the head
+        after B2 (``head``). A takeover at ``flip_2`` went the wrong way if
+        the head was moved more than :data:`MOVED` or mounted while side A
+        stayed up; one at ``head`` if the chassis was turned over instead."""
+        if not start:
+            return None
+        moved = float(np.linalg.norm(self.body_pos("head") - start["head"]))
+        if stage == "flip_2" and self.upper_side() == start["upper_side"] and (
+                moved > MOVED or self.head_installed()):
+            return f"went for the head ({moved * 100:.1f} cm) instead of flipping"
+        if stage == "head" and self.upper_side() != start["upper_side"]:
+            return "turned the chassis over instead of fetching the head"
+        return None
 
     def undo_from(self, event: str) -> None:
         """Forget ``event`` and every one after it (a perturbation undid it)."""

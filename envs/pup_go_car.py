@@ -108,6 +108,10 @@ FLIPPED_COS = float(np.cos(np.radians(10.0)))
 REST_SPEED, REST_ANG_SPEED = 0.02, 0.3
 """The flipped car is stable below these speeds (m/s, rad/s), not held."""
 MAX_WHEEL_ATTEMPTS = 2
+LIFTED_OFF = 0.02
+"""A drill tip this far (m) from a screw head has left it (a takeover's
+wrong branch, :meth:`PupGoCarEnv.wrong_branch`): over three times the
+engagement tolerance."""
 POSE_RESOLUTION_M = 0.001
 QUAT_RESOLUTION = 0.001
 """Object poses are observed at a tracker's resolution: a resting part's
@@ -510,6 +514,24 @@ class PupGoCarEnv(LtbenchEnv):
     def undo_from(self, milestone: str) -> None:
         """Forget ``milestone`` and every one after it (a perturbation undid it)."""
         self.task_state.reached = min(self.task_state.reached, M[milestone])
+
+    def wrong_branch(self, stage: str, start: dict[str, Any]) -> str | None:
+        """The aliased decision is at a screw: keep drilling (not yet tight)
+        or lift away (tight). A takeover at ``tighten_*_screw`` went the wrong
+        way if the drill, still held, ended more than :data:`LIFTED_OFF` from
+        the screw head before the screw was tight; one at ``hand_drill_*`` if
+        the tip is still on the tight screw's head instead of handing over.
+        A dropped drill, or a tip that never reached the head, is a motor
+        failure."""
+        screw = "roof" if "roof" in stage or stage == "hand_drill_right" else "wheel"
+        head = f"{screw}_screw_head"
+        if stage.startswith("tighten_"):
+            away = float(np.linalg.norm(self.site_pos("drill_tip") - self.site_pos(head)))
+            if self.drill_holders() and away > LIFTED_OFF:
+                return f"lifted the drill {away * 100:.1f} cm off the {screw} screw before tight"
+        elif stage.startswith("hand_drill_") and self.drill_on(head):
+            return f"kept the drill on the tight {screw} screw instead of handing it over"
+        return None
 
     # ----------------------------------------------------------------- expert
     def expert_action(self) -> np.ndarray:

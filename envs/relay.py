@@ -225,6 +225,11 @@ class RelayEnv(LtbenchEnv):
     def instruction(self) -> str:
         return "tap pad A, then pad B, then pad A again, then press the button"
 
+    def wrong_branch(self, stage: str, start: dict[str, Any]) -> str | None:
+        """Every rule of Relay is the order of the taps and the press, so a
+        broken rule is the aliased decision (B or the button next) taken wrong."""
+        return self.task_state.broken
+
     # ----------------------------------------------------------------- expert
     def expert_action(self) -> np.ndarray:
         """Go to the next target's approach point, slant down onto it, rise

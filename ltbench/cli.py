@@ -81,7 +81,8 @@ def cmd_list(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------ rollout, verify
 def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
                     policy_kwargs: dict[str, Any] | None = None,
-                    context_length: int = 1) -> list[Any]:
+                    context_length: int = 1, preset: str | None = None,
+                    train_steps: int | None = None) -> list[Any]:
     from ltbench.errors import ConfigError
     from ltbench.registry import task_id
     from ltbench.results import append_rows
@@ -124,11 +125,12 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
                 f"steps {r.steps:>5}  stages {'>'.join(r.stages) or '-'}"
                 + (f"  recovered {r.recovered}" if r.fired else "")
                 + (f"  took over at {r.extra['takeover_stage']} (step "
-                   f"{r.extra['takeover_step']}), completed it "
-                   f"{int(r.extra['takeover_completed'])}" if "prefix" in r.extra else "")
+                   f"{r.extra['takeover_step']}): {r.extra['takeover_outcome']}"
+                   if "prefix" in r.extra else "")
             )
         if getattr(args, "csv", None):
-            append_rows(args.csv, [episode_row(r, args.perturb, context_length=context_length)])
+            append_rows(args.csv, [episode_row(r, args.perturb, context_length=context_length,
+                                               preset=preset, train_steps=train_steps)])
         bar.update(1)
     bar.close()
     return results
@@ -344,7 +346,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.commit is not None:
         kwargs["commit"] = args.commit
     results = _run_and_report(args, spec.name, args.episodes, kwargs,
-                              context_length=spec.context_length)
+                              context_length=spec.context_length, preset=spec.preset or None,
+                              train_steps=spec.train_steps)
     print(_summary(results, f"{spec.name} ({args.checkpoint}) on {args.task}"),
           file=sys.stderr if args.json else sys.stdout)
     return 0

@@ -175,7 +175,8 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
                       context_length=(context_length if learned.model.has_temporal
                                       else max(context_length, learned.context_length)),
                       obs_mode=obs_mode, control_hz=hz,
-                      trained_on=f"{task}: {', '.join(x.name for x in paths)}, preset {p.name}")
+                      trained_on=f"{task}: {', '.join(x.name for x in paths)}, preset {p.name}",
+                      preset=p.name, train_steps=steps or plan.steps)
     seq_len = context_length if learned.model.has_temporal else max(
         1, learned.spec.model.history_gap + 1)
     episodes = [e for x in paths for e in read_episodes(x)]

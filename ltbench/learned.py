@@ -50,6 +50,10 @@ class PolicySpec:
     control_hz: float = 30
     trained_on: str = ""
     temporal_kwargs: dict[str, Any] = field(default_factory=dict)
+    preset: str = ""
+    """The preset it was trained at ("": not recorded, or not trained)."""
+    train_steps: int | None = None
+    """Its optimiser steps (``None``: not recorded, or not trained)."""
 
     def to_json(self) -> str:
         d = {**self.__dict__, "model": self.model.to_dict()}

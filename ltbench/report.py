@@ -1,10 +1,11 @@
 """``ltbench report``: tables and plots from results CSVs (DESIGN 7).
 
 Reads one or more results CSVs (one row per episode, :mod:`ltbench.results`),
-groups the episodes by task, configuration split, mode, perturbation, policy
-and context length (an expert-prefix episode's mode reads
-``<mode>+prefix@<takeover stage>``, so it is never pooled with full
-episodes), and for each group gives
+groups the episodes by task, configuration split, mode, perturbation,
+setting (control rate, observation mode, preset and training steps:
+:data:`ltbench.results.SETTING_COLUMNS`), policy and context length (an
+expert-prefix episode's mode reads ``<mode>+prefix@<takeover stage>``, so it
+is never pooled with full episodes), and for each group gives
 
 - the mean score with a 95% percentile bootstrap interval, resampling
   training seeds and then episodes (:func:`ltbench.stats.bootstrap_interval`);
@@ -25,8 +26,13 @@ row per group) and two plots, each as PNG and SVG:
 - ``task_bars``: the score of each policy on each task, sequence policies at
   the longest context length they were evaluated at.
 
-When the rows come from the ``tiny`` preset (a ``preset`` column, or the
-``--preset`` flag where the CSV has none, as today's schema does not) every
+Rows that differ in any of those are never pooled; exact duplicates (the
+same episode key, :data:`ltbench.results.KEY_COLUMNS`) count once, and the
+console says how many were dropped. A file written before the setting
+columns still reads: its setting shows as unknown (``?``).
+
+When the rows come from the ``tiny`` preset (the ``preset`` column, or the
+``--preset`` flag where the CSV has none, as files before it do not) every
 plot title says "smoke test (tiny preset)". Plots are drawn on
 :class:`matplotlib.figure.Figure` directly (the Agg canvas; no pyplot and
 no global backend switch); SVG text stays text, so titles can be searched.
@@ -46,7 +52,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from ltbench.errors import LtbenchError
-from ltbench.results import ADDED_COLUMNS, COLUMNS, read_rows, row_key
+from ltbench.results import (
+    ADDED_COLUMNS,
+    COLUMNS,
+    SETTING_COLUMNS,
+    UNKNOWN,
+    read_rows,
+    row_key,
+)
 from ltbench.stats import DEFAULT_RESAMPLES, Interval, bootstrap_interval, proportion_interval
 
 if TYPE_CHECKING:
@@ -78,7 +91,7 @@ def curve_color(i: int) -> str:
 
 
 SUMMARY_COLUMNS = (
-    "task", "split", "mode", "perturbation", "policy", "context_length", "episodes",
+    "task", "split", "mode", "perturbation", "setting", "policy", "context_length", "episodes",
     "train_seeds", "score_mean", "score_low", "score_high", "successes", "success_rate",
     "success_low", "success_high", "fired", "recovered", "recovery_rate", "recovery_low",
     "recovery_high",
@@ -99,11 +112,28 @@ class GroupKey(NamedTuple):
     perturbation: str
     policy: str
     context_length: int
+    setting: str = ""
+    """The control rate, observation mode, preset and training steps
+    (:func:`setting_label`): rows that differ in one are never pooled."""
 
     @property
-    def condition(self) -> tuple[str, str, str, str]:
+    def condition(self) -> tuple[str, str, str, str, str]:
         """What a plot panel holds: everything but the policy and context length."""
-        return self.task, self.split, self.mode, self.perturbation
+        return self.task, self.split, self.mode, self.perturbation, self.setting
+
+
+def setting_label(row: Mapping[str, str]) -> str:
+    """A row's :data:`ltbench.results.SETTING_COLUMNS` as one label, e.g.
+    ``5 Hz · state · preset small · 1500 steps`` (``?`` marks a field a file
+    written before those columns lacks; an empty one does not apply, as the
+    training steps of a policy that is not trained)."""
+    values = [row.get(c, "") for c in SETTING_COLUMNS]
+    if all(v == UNKNOWN for v in values):
+        return "setting unknown"
+    hz, obs_mode, preset, steps = values
+    parts = [f"{hz} Hz" if hz else "", obs_mode, f"preset {preset}" if preset else "",
+             f"{steps} steps" if steps else ""]
+    return " · ".join(p for p in parts if p)
 
 
 @dataclass(frozen=True)
@@ -173,7 +203,9 @@ def _read_file(path: Path) -> list[dict[str, str]]:
     if missing or unexpected:
         raise ResultsError(f"{path} is not an ltbench results CSV: missing columns {missing}, "
                            f"unexpected columns {unexpected}")
-    return read_rows(path)
+    rows = read_rows(path)
+    unknown = [c for c in SETTING_COLUMNS if c not in header]
+    return [{**r, **dict.fromkeys(unknown, UNKNOWN)} for r in rows] if unknown else rows
 
 
 def _json_list(text: str, what: str, where: str) -> list[Any]:
@@ -201,9 +233,10 @@ def _parse(row: Mapping[str, str], where: str) -> Episode:
     recovered = _json_list(row["recovered"], "recovered", where)
     mode = row["mode"] + (f"+prefix@{row['takeover_stage']}" if row["prefix"] else "")
     key = GroupKey(row["task"], row["split"], mode, row["perturbation"], row["policy"],
-                   context_length)
+                   context_length, setting_label(row))
     return Episode(key, row["train_seed"], score, row["success"] == "1", bool(fired),
-                   bool(fired) and all(bool(r) for r in recovered), row.get("preset", ""))
+                   bool(fired) and all(bool(r) for r in recovered),
+                   "" if row.get("preset") == UNKNOWN else row.get("preset", ""))
 
 
 def load_episodes(paths: Sequence[str | Path]) -> tuple[list[Episode], list[str]]:
@@ -279,11 +312,13 @@ def preset_label(preset: str | None) -> str:
 
 
 # ------------------------------------------------------------------- plots
-def _condition_label(condition: tuple[str, str, str, str]) -> str:
-    task, split, mode, perturbation = condition
+def _condition_label(condition: tuple[str, str, str, str, str]) -> str:
+    task, split, mode, perturbation, setting = condition
     parts = [task, *([f"{split} configs"] if split else []), mode]
     if perturbation:
         parts.append(f"perturb {perturbation}")
+    if setting:
+        parts.append(setting)
     return " · ".join(parts)
 
 
@@ -297,8 +332,8 @@ def _yerr(intervals: Sequence[Interval]) -> list[list[float]]:
 
 
 def _by_condition(summaries: Sequence[GroupSummary],
-                  ) -> dict[tuple[str, str, str, str], dict[str, list[GroupSummary]]]:
-    panels: dict[tuple[str, str, str, str], dict[str, list[GroupSummary]]] = {}
+                  ) -> dict[tuple[str, str, str, str, str], dict[str, list[GroupSummary]]]:
+    panels: dict[tuple[str, str, str, str, str], dict[str, list[GroupSummary]]] = {}
     for s in summaries:
         panels.setdefault(s.key.condition, {}).setdefault(s.key.policy, []).append(s)
     return panels
@@ -445,7 +480,7 @@ def _markdown_row(s: GroupSummary) -> str:
     k = s.key
     recovered = (f"{s.recovered}/{s.fired} {s.recovery.format(2)}" if s.recovery is not None
                  else "—")
-    cells = [k.task, k.split, k.mode, k.perturbation, k.policy, str(k.context_length),
+    cells = [k.task, k.split, k.mode, k.perturbation, k.setting, k.policy, str(k.context_length),
              str(s.episodes), str(s.train_seeds), s.score.format(3),
              f"{s.successes}/{s.episodes}", recovered]
     return "| " + " | ".join(_md(c) for c in cells) + " |"
@@ -466,9 +501,9 @@ def render_markdown(summaries: Sequence[GroupSummary], *, preset: str | None,
         f"recoveries as k/n with a {pct} Wilson interval. \"recovered\" counts the episodes "
         "that recovered from every perturbation that fired, out of those where one fired "
         "(the `fired` column); — where none fired.", "",
-        "| task | split | mode | perturbation | policy | context | episodes | train seeds "
-        f"| mean score [{pct} CI] | full successes | recovered [{pct} CI] |",
-        "|" + "---|" * 11,
+        "| task | split | mode | perturbation | setting | policy | context | episodes "
+        f"| train seeds | mean score [{pct} CI] | full successes | recovered [{pct} CI] |",
+        "|" + "---|" * 12,
         *(_markdown_row(s) for s in summaries),
     ]
     few = sum(s.train_seeds < MIN_OFFICIAL_SEEDS for s in summaries)
@@ -544,8 +579,10 @@ def cmd_report(args: argparse.Namespace) -> int:
         return 0
     for s in report.summaries:
         k = s.key
-        print(f"{k.task:<20} {k.mode:<9} {k.perturbation or '-':<10} {k.policy:<14} "
-              f"L={k.context_length:<6} score {s.score.format(3)}  "
+        print(f"{k.task:<20} {k.mode:<9} {k.perturbation or '-':<10} {k.setting or '-':<24} "
+              f"{k.policy:<14} L={k.context_length:<6} score {s.score.format(3)}  "
               f"success {s.successes}/{s.episodes}  (n={s.episodes}, seeds={s.train_seeds})")
+    for note in report.notes:
+        print(f"note: {note}")
     print(f"report: {report.files['report']}", file=sys.stdout)
     return 0

@@ -8,16 +8,25 @@ either the whole row or none of it. :func:`read_rows` skips a torn line
 and the next append first ends a torn tail with a newline, so the row after
 it is whole.
 
+An episode's identity (:data:`KEY_COLUMNS`) is everything in its
+specification that determines it: task (with its version), configuration,
+split, mode, perturbation, policy, context length, training and evaluation
+seeds, the setting it ran at (:data:`SETTING_COLUMNS`: control rate,
+observation mode, preset, training steps) and, for an expert-prefix episode,
+the prefix and takeover stage.
+
 Expert-prefix episodes (``ltbench eval --expert-prefix``,
-:func:`ltbench.vector_eval.run_prefix_episodes`) fill four columns that full
+:func:`ltbench.vector_eval.run_prefix_episodes`) fill five columns that full
 episodes leave empty: ``prefix`` (``expert``), ``takeover_stage`` (the stage
-at whose start the policy took over; both are part of an episode's key, so
-a prefix episode never stands in for the full episode of the same seed),
-``takeover_step`` (the episode step at which it took over) and
-``takeover_completed`` (1 when the policy completed that stage). They came
-after the first schema (:data:`ADDED_COLUMNS`): a file written before them
-still reads (they read as empty) and still takes rows that leave them
-empty, in its own column order.
+at whose start the policy took over), ``takeover_step`` (the episode step at
+which it took over), ``takeover_completed`` (1 when the policy completed that
+stage) and ``takeover_outcome`` (:data:`envs.rubric.TAKEOVER_OUTCOMES`:
+completed, wrong_branch, motor_failure or broken_rule).
+
+Columns came after the first schema (:data:`ADDED_COLUMNS`). A file written
+before them still reads (they read as empty: unknown), still takes rows that
+leave them empty, in its own column order, and is rewritten with the whole
+header (atomically, by a rename) the first time a row fills one.
 """
 
 from __future__ import annotations
@@ -38,18 +47,31 @@ from ltbench.errors import ConfigError
 
 COLUMNS = (
     "task", "config", "split", "mode", "perturbation", "prefix", "takeover_stage", "policy",
-    "context_length", "train_seed", "eval_seed", "score", "success", "stages", "steps",
-    "takeover_step", "takeover_completed", "wall_s", "latency_ms_mean", "latency_ms_p95",
-    "fired", "recovered", "sha256",
+    "context_length", "train_seed", "eval_seed", "control_hz", "obs_mode", "preset",
+    "train_steps", "score", "success", "stages", "steps",
+    "takeover_step", "takeover_completed", "takeover_outcome", "wall_s", "latency_ms_mean",
+    "latency_ms_p95", "fired", "recovered", "sha256",
     "ltbench_version", "code_revision", "mujoco_version", "renderer", "hostname",
 )
+SETTING_COLUMNS = ("control_hz", "obs_mode", "preset", "train_steps")
+"""How the episode was run beyond its cell's name: the control rate, the
+observation mode, the preset and the training steps (empty for a policy that
+is not trained). Part of the key: rows of one setting never stand in for another's."""
 KEY_COLUMNS = ("task", "config", "split", "mode", "perturbation", "prefix", "takeover_stage",
-               "policy", "context_length", "train_seed", "eval_seed")
-"""The columns that identify an episode: a rerun skips rows whose key exists."""
-PREFIX_COLUMNS = ("prefix", "takeover_stage", "takeover_step", "takeover_completed")
+               "policy", "context_length", "train_seed", "eval_seed", *SETTING_COLUMNS)
+"""The columns that identify an episode: a rerun skips rows whose key exists.
+The code revision and library versions are recorded, not part of the key (a
+commit must not orphan the rows already written); a change of an episode's
+behaviour bumps the task's version (``-v0`` to ``-v1``), which is."""
+PREFIX_COLUMNS = ("prefix", "takeover_stage", "takeover_step", "takeover_completed",
+                  "takeover_outcome")
 """What an expert-prefix episode fills and a full episode leaves empty."""
-ADDED_COLUMNS = PREFIX_COLUMNS
+ADDED_COLUMNS = ("prefix", "takeover_stage", "takeover_step", "takeover_completed",
+                 *SETTING_COLUMNS, "takeover_outcome")
 """Columns added after the first schema: a file may lack them (module docstring)."""
+UNKNOWN = "?"
+"""The setting of a row written before :data:`SETTING_COLUMNS` (a report shows it as
+unknown; no run's key matches it)."""
 
 
 @cache
@@ -102,48 +124,68 @@ def append_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, Any]],
 
     ``columns`` is the file's schema (another table, such as the probe's,
     passes its own). With ``key_columns``, a row whose key is already in the
-    file, or earlier in ``rows``, is skipped, decided under the same lock.
+    file, or earlier in ``rows``, is skipped, decided under the same lock. A
+    file written before some of :data:`ADDED_COLUMNS` that these rows fill is
+    first rewritten with the whole header (:func:`_migrate`).
     """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     rows = list(rows)
     for r in rows:
         format_row(r, columns)  # unknown columns raise before the file is touched
-    fd = os.open(p, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+    while True:
+        fd = os.open(p, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            if os.fstat(fd).st_ino != _inode(p):
+                continue  # another writer migrated the file while we waited: reopen
+            written = _file_columns(p, columns, rows)
+            if written is None:
+                _migrate(p, columns)
+                continue  # the lock is on the old file: take the new one's
+            return _append_locked(fd, p, rows, columns, written, key_columns)
+        finally:
+            os.close(fd)
+
+
+def _inode(path: Path) -> int:
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        written = _file_columns(p, columns, rows)
-        lines = [format_row({k: v for k, v in r.items() if k in written}, written)
-                 for r in rows]
-        if key_columns is not None:
-            seen = {row_key(r, key_columns) for r in read_rows(p, columns)}
-            kept = []
-            for row, line in zip(rows, lines, strict=True):
-                key = row_key(row, key_columns)
-                if key not in seen:
-                    seen.add(key)
-                    kept.append(line)
-            lines = kept
-        size = os.fstat(fd).st_size
-        if size == 0:
-            os.write(fd, (",".join(columns) + "\n").encode())
-        elif os.pread(fd, 1, size - 1) != b"\n":
-            # a writer killed mid-line left a torn tail: end it, so that it stays
-            # a line of its own (skipped on read) and the next row is whole
-            os.write(fd, b"\n")
-        for line in lines:
-            os.write(fd, line.encode())
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        return os.stat(path).st_ino
+    except FileNotFoundError:
+        return -1
+
+
+def _append_locked(fd: int, p: Path, rows: list[Mapping[str, Any]], columns: tuple[str, ...],
+                   written: tuple[str, ...], key_columns: tuple[str, ...] | None) -> int:
+    lines = [format_row({k: v for k, v in r.items() if k in written}, written) for r in rows]
+    if key_columns is not None:
+        seen = {row_key(r, key_columns) for r in read_rows(p, columns)}
+        kept = []
+        for row, line in zip(rows, lines, strict=True):
+            key = row_key(row, key_columns)
+            if key not in seen:
+                seen.add(key)
+                kept.append(line)
+        lines = kept
+    size = os.fstat(fd).st_size
+    if size == 0:
+        os.write(fd, (",".join(columns) + "\n").encode())
+    elif os.pread(fd, 1, size - 1) != b"\n":
+        # a writer killed mid-line left a torn tail: end it, so that it stays
+        # a line of its own (skipped on read) and the next row is whole
+        os.write(fd, b"\n")
+    for line in lines:
+        os.write(fd, line.encode())
+    os.fsync(fd)
     return len(lines)
 
 
 def _file_columns(path: Path, columns: tuple[str, ...],
-                  rows: list[Mapping[str, Any]]) -> tuple[str, ...]:
+                  rows: list[Mapping[str, Any]]) -> tuple[str, ...] | None:
     """The columns to write rows in: ``columns``, or those of the file's header
-    when it was written before :data:`ADDED_COLUMNS` (the rows must leave the
-    columns it lacks empty)."""
+    when it was written before some of :data:`ADDED_COLUMNS` and the rows
+    leave those empty; ``None`` when the rows fill one (the file needs the
+    whole header first)."""
     header = file_header(path)
     if header is None or header == columns:
         return columns
@@ -151,11 +193,34 @@ def _file_columns(path: Path, columns: tuple[str, ...],
     if set(header) - set(columns) or set(lacking) - set(ADDED_COLUMNS):
         raise ConfigError(f"{path} has columns {list(header)}, not those of this table "
                           f"({list(columns)})")
-    filled = sorted({c for r in rows for c in lacking if _cell(r.get(c)) != ""})
-    if filled:
-        raise ConfigError(f"{path} was written before the columns {filled}, which these "
-                          f"rows fill: write them to a new file")
+    if any(_cell(r.get(c)) != "" for r in rows for c in lacking):
+        return None
     return header
+
+
+def _migrate(path: Path, columns: tuple[str, ...]) -> None:
+    """Rewrite ``path`` with the header ``columns``: its rows' missing
+    :data:`SETTING_COLUMNS` read :data:`UNKNOWN` (``?``, so that they never
+    match a run's key), their other missing fields empty. The new file is
+    written beside it and renamed over it, so a kill leaves either the old
+    file or the new one, never a mix; the caller holds the old file's lock,
+    and a writer waiting on it reopens the new one."""
+    header = file_header(path) or ()
+    unknown = dict.fromkeys((c for c in SETTING_COLUMNS if c in columns and c not in header),
+                            UNKNOWN)
+    tmp = path.with_name(f".{path.name}.migrating")
+    with tmp.open("w", newline="") as f:
+        f.write(",".join(columns) + "\n")
+        for row in read_rows(path, columns):
+            f.write(format_row({**row, **unknown}, columns))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
 
 
 def file_header(path: str | os.PathLike[str]) -> tuple[str, ...] | None:

@@ -180,6 +180,8 @@ def _episode(env: Any, pol: Any, task: str, policy: str, seed: int, mode: str,
         split=str(getattr(env.unwrapped, "split", "test")), policy=policy,
         wall_s=time.perf_counter() - start, latency_ms_mean=mean_ms, latency_ms_p95=p95_ms,
         extra={"broken": info.get("broken")},
+        control_hz=getattr(env.unwrapped, "control_hz", None),
+        obs_mode=str(getattr(env.unwrapped, "obs_mode", "")),
     )
 
 
@@ -197,14 +199,27 @@ def episode_json(r: EpisodeResult) -> dict[str, Any]:
     }
 
 
+def rate(control_hz: float | None) -> int | float | None:
+    """A control rate as a results cell writes it (``5``, not ``5.0``)."""
+    if control_hz is None:
+        return None
+    return int(control_hz) if float(control_hz).is_integer() else float(control_hz)
+
+
 def episode_row(r: EpisodeResult, perturbation: str | None = None,
-                context_length: int = 1, train_seed: int | None = None) -> dict[str, Any]:
-    """The results-CSV row of an episode."""
+                context_length: int = 1, train_seed: int | None = None,
+                preset: str | None = None, train_steps: int | None = None) -> dict[str, Any]:
+    """The results-CSV row of an episode: ``preset`` and ``train_steps`` (the
+    checkpoint's training, empty for a policy that is not trained) complete its
+    setting (:data:`ltbench.results.SETTING_COLUMNS`) beside the rate and
+    observation mode it ran at."""
     return {
         "task": r.task, "config": r.config, "split": r.split, "mode": r.mode,
         "perturbation": perturbation or "", "policy": r.policy,
         "context_length": context_length, "train_seed": "" if train_seed is None else train_seed,
-        "eval_seed": r.seed, "score": r.score, "success": r.success, "stages": r.stages,
+        "eval_seed": r.seed, "control_hz": rate(r.control_hz), "obs_mode": r.obs_mode,
+        "preset": preset, "train_steps": train_steps, "score": r.score, "success": r.success,
+        "stages": r.stages,
         "steps": r.steps, "wall_s": round(r.wall_s, 4),
         "latency_ms_mean": round(r.latency_ms_mean, 4),
         "latency_ms_p95": round(r.latency_ms_p95, 4),

@@ -61,8 +61,10 @@ Backends: ``local`` (default), a :class:`concurrent.futures.ProcessPoolExecutor`
 of ``spawn``-started workers that die with the parent (``PR_SET_PDEATHSIG``
 where Linux offers it, and a thread that polls ``os.getppid()``
 everywhere), each writing its rows as episodes finish; and ``ray``, one Ray
-task per training, whose rows travel back to the driver, which writes them
-(Ray workers may sit on other machines). Without ``--address`` Ray starts a
+task per training, whose rows travel to the driver one by one as their
+episodes end (on a Ray queue), and the driver writes them (Ray workers may
+sit on other machines), so a killed worker loses none of the episodes it
+played. Without ``--address`` Ray starts a
 local instance on loopback (``127.0.0.1``, no dashboard, usage stats off);
 when Ray is already initialised in the process the sweep uses that
 instance and leaves it running.
@@ -300,12 +302,18 @@ class Cell:
         return (f"{self.label}|{short}|{self.mode}|{self.perturbation or 'none'}|"
                 f"L{self.context_length}|s{seed}|{self.split}{takeover}")
 
+    @property
+    def setting(self) -> dict[str, Any]:
+        """The cell's :data:`ltbench.results.SETTING_COLUMNS`."""
+        return {"control_hz": self.control_hz, "obs_mode": self.obs_mode, "preset": self.preset,
+                "train_steps": None if self.training is None else self.training.steps}
+
     def row_identity(self, eval_seed: int, takeover_stage: str = "") -> dict[str, Any]:
         return {"task": self.task, "split": self.split, "mode": self.mode,
                 "perturbation": self.perturbation, "policy": self.label,
                 "context_length": self.context_length,
                 "train_seed": "" if self.train_seed is None else self.train_seed,
-                "eval_seed": eval_seed,
+                "eval_seed": eval_seed, **self.setting,
                 "prefix": "expert" if takeover_stage else "", "takeover_stage": takeover_stage}
 
 
@@ -670,17 +678,22 @@ class Outcome:
 
 
 class Sink:
-    """Where a job's output goes: the sweep folder itself (``out``), or memory."""
+    """Where a job's output goes: the sweep folder itself (``out``), or memory;
+    with ``rows`` (a Ray queue the driver drains), each row goes there as its
+    episode ends, so that a worker killed mid-job loses none it had played."""
 
-    def __init__(self, out: str | None) -> None:
+    def __init__(self, out: str | None, rows: Any = None) -> None:
         self.out = None if out is None else Path(out)
+        self.rows = rows
         self.outcome = Outcome()
 
     def row(self, row: dict[str, Any]) -> None:
-        if self.out is None:
-            self.outcome.rows.append(row)
-        else:
+        if self.out is not None:
             append_rows(self.out / "results.csv", [row])
+        elif self.rows is not None:
+            self.rows.put(row)
+        else:
+            self.outcome.rows.append(row)
 
     def record(self, record: dict[str, Any]) -> None:
         self.outcome.records.append(record)  # small; the driver reads the failures
@@ -741,17 +754,18 @@ def worker_identity(backend: str) -> dict[str, Any]:
     return ident
 
 
-def run_job(job: Job, out: str | None, backend: str = "local") -> Outcome:
+def run_job(job: Job, out: str | None, backend: str = "local", rows: Any = None) -> Outcome:
     """Train (or reuse) the job's checkpoint, probe it, play its missing episodes.
 
     ``out`` is the sweep folder to write into, or ``None`` to send everything
-    back in the :class:`Outcome`. A failure is recorded for each of the
-    job's cells, never raised."""
+    back in the :class:`Outcome` (each row through ``rows`` where given,
+    :class:`Sink`). A failure is recorded for each of the job's cells, never
+    raised."""
     import torch
 
     torch.set_num_threads(1)
     os.environ["LTBENCH_CACHE"] = job.cache
-    sink = Sink(out)
+    sink = Sink(out, rows)
     ident = worker_identity(backend)
     started, cpu = time.time(), cpu_seconds()
     checkpoint: Path | None = None
@@ -856,7 +870,8 @@ def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int],
                                      env_kwargs={"control_hz": cell.control_hz},
                                      policy_kwargs=kwargs):
             row = episode_row(r, cell.perturbation, context_length=cell.context_length,
-                              train_seed=cell.train_seed)
+                              train_seed=cell.train_seed, preset=cell.preset,
+                              train_steps=cell.setting["train_steps"])
             yield {**provenance(), **row, "policy": cell.label}
         return
     for first, count in _runs(seeds):
@@ -866,7 +881,8 @@ def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int],
                               env_kwargs={"control_hz": cell.control_hz},
                               policy_kwargs=kwargs, split=cell.split):
             row = episode_row(r, cell.perturbation, context_length=cell.context_length,
-                              train_seed=cell.train_seed)
+                              train_seed=cell.train_seed, preset=cell.preset,
+                              train_steps=cell.setting["train_steps"])
             yield {**provenance(), **row, "policy": cell.label}
 
 
@@ -1019,9 +1035,10 @@ def _init_local_worker(parent: int) -> None:
     torch.set_num_threads(1)
 
 
-def _ray_job(job: Job) -> Outcome:
-    """The Ray task: the job, run in a Ray worker, everything sent back."""
-    return run_job(job, None, backend="ray")
+def _ray_job(job: Job, rows: Any) -> Outcome:
+    """The Ray task: the job, run in a Ray worker; each row is put on the
+    driver's queue ``rows`` as its episode ends, the rest sent back."""
+    return run_job(job, None, backend="ray", rows=rows)
 
 
 # ------------------------------------------------------------------ driver
@@ -1190,12 +1207,16 @@ def _run_ray(jobs: Sequence[Job], out: Path, workers: int, address: str | None,
     elif own:
         ray.init(num_cpus=workers, _node_ip_address="127.0.0.1", include_dashboard=False,
                  log_to_driver=False)
+    from ray.util.queue import Queue
+
     failed: list[str] = []
     try:
+        rows = Queue(actor_options={"num_cpus": 0})
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
-        pending = {task.remote(job): job for job in jobs}
+        pending = {task.remote(job, rows): job for job in jobs}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=_WATCH_S)
+            _drain(rows, out)  # the rows of the episodes played so far
             for ref in ready:
                 job = pending.pop(ref)
                 try:
@@ -1203,14 +1224,23 @@ def _run_ray(jobs: Sequence[Job], out: Path, workers: int, address: str | None,
                 except Exception as err:  # the task died: every cell of the job failed
                     failed += [f"{c.cell_id}: {type(err).__name__}: {err}" for c in job.cells]
                 else:
+                    _drain(rows, out)  # the job's last rows came before its return
                     _write_outcome(out, outcome)
                     failed += _failed(outcome.records)
                 bars.cells.update(len(job.cells))
-                bars.poll()
+            bars.poll()
+        _drain(rows, out)
     finally:
         if own:
             ray.shutdown()
     return failed
+
+
+def _drain(rows: Any, out: Path) -> None:
+    """Append the rows waiting on the Ray queue to the sweep's results."""
+    waiting = rows.qsize()
+    if waiting:
+        append_rows(out / "results.csv", rows.get_nowait_batch(waiting))
 
 
 CELL_FIELDS = ("policies", "tasks", "modes", "perturbations", "context_lengths",

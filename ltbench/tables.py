@@ -24,7 +24,7 @@ import csv
 import json
 import re
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -119,14 +119,26 @@ def _probe_accuracy(root: Path, task: str, policy: str) -> str:
     return "-"
 
 
+def _outcomes(rows: Sequence[dict[str, str]]) -> str:
+    """The takeovers' outcomes as counts (``not recorded``: rows from before the
+    ``takeover_outcome`` column)."""
+    from envs.rubric import TAKEOVER_OUTCOMES
+
+    counts = Counter(r["takeover_outcome"] for r in rows)
+    parts = [f"{o.replace('_', ' ')} {counts.pop(o)}" for o in TAKEOVER_OUTCOMES if o in counts]
+    if counts.get(""):
+        parts.append(f"not recorded {counts.pop('')}")
+    return ", ".join(parts + [f"{o} {n}" for o, n in sorted(counts.items())])
+
+
 def pilot_table(root: Path) -> str:
     """Per task and policy: takeover-stage completion (Wilson 95%), mean
     score (bootstrap 95%), per stage, the probe; and the memory gap."""
     from ltbench.stats import bootstrap_interval, difference_interval, proportion_interval
 
     lines = ["| task | mode | policy | stage completed [95% CI] | mean score [95% CI] "
-             "| by takeover stage | probe accuracy [95% CI] (decisions) |",
-             "|---|---|---|---|---|---|---|"]
+             "| by takeover stage | outcomes | probe accuracy [95% CI] (decisions) |",
+             "|---|---|---|---|---|---|---|---|"]
     gaps = []
     for (task, mode), policies in sorted(_pilot_rows(root).items()):
         done: dict[str, list[float]] = {}
@@ -141,7 +153,7 @@ def pilot_table(root: Path) -> str:
             by_stage = ", ".join(f"{st} {int(sum(v))}/{len(v)}" for st, v in stages.items())
             lines.append(f"| {task} | {mode} | {policy} | {int(sum(ok))}/{len(ok)}, "
                          f"{iv.format(3)} | {score.format(3)} | {by_stage} | "
-                         f"{_probe_accuracy(root, task, policy)} |")
+                         f"{_outcomes(rows)} | {_probe_accuracy(root, task, policy)} |")
         if "oracle_stage" in done and "single_step" in done:
             gap = difference_interval(done["oracle_stage"], done["single_step"])
             gaps.append(f"| {task} | {mode} | {gap.format(3)} |")

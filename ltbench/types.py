@@ -80,3 +80,5 @@ class EpisodeResult:
     latency_ms_mean: float = 0.0
     latency_ms_p95: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    control_hz: float | None = None
+    obs_mode: str = ""

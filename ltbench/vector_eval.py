@@ -60,7 +60,9 @@ and the probe's closed-loop trial. With ``horizon="episode"`` the policy
 drives to the episode's own end. Either way the score is the rubric's for
 the whole episode (the prefix's milestones included), ``steps`` counts the
 prefix, ``takeover_step`` says where the policy took over,
-``takeover_completed`` whether it completed that stage, and the latency
+``takeover_completed`` whether it completed that stage,
+``takeover_outcome`` how it ended (:meth:`envs.base.LtbenchEnv.takeover_outcome`:
+completed, wrong_branch, broken_rule or motor_failure), and the latency
 figures cover the steps the policy drove.
 """
 
@@ -191,7 +193,7 @@ def run_prefix_episodes(
     seed is the first takeover's. ``horizon`` is ``stage`` (the episode ends
     with the stage the policy took over in) or ``episode``. Each result's
     ``extra`` holds ``prefix`` (``"expert"``), ``takeover_stage``,
-    ``takeover_step`` and ``takeover_completed``. ``env_kwargs`` should give
+    ``takeover_step``, ``takeover_completed`` and ``takeover_outcome``. ``env_kwargs`` should give
     the ``control_hz`` the plan was made at.
     """
     if horizon not in HORIZONS:
@@ -287,6 +289,7 @@ class _Loop:
         if slot.takeover_step is None:
             if result.stage >= takeover.stage:
                 slot.takeover_step = slot.steps
+                _base_env(self.envs, i).begin_takeover()
             elif done and slot.index is not None:
                 raise RuntimeError(
                     f"the expert did not reach stage {takeover.stage_name!r} on seed "
@@ -318,15 +321,18 @@ class _Loop:
                 takeover = slot.plan.takeover
                 if takeover is not None and _base_env(envs, i).result.stage >= takeover.stage:
                     slot.takeover_step = 0  # a takeover at the start: no prefix
+                    _base_env(envs, i).begin_takeover()
         return obs
 
     def _result(self, i: int, slot: _Slot, info: dict[str, Any]) -> EpisodeResult:
         result = _result(self.envs, i, slot, info, self.policy, self.mode)
         takeover = slot.plan.takeover
         if takeover is not None:
+            outcome = _base_env(self.envs, i).takeover_outcome(takeover.stage_name,
+                                                                slot.completed)
             result.extra.update(prefix="expert", takeover_stage=takeover.stage_name,
                                 takeover_step=slot.takeover_step,
-                                takeover_completed=slot.completed)
+                                takeover_completed=slot.completed, takeover_outcome=outcome)
         return result
 
 
@@ -372,4 +378,6 @@ def _result(envs: Any, i: int, slot: _Slot, info: dict[str, Any], policy: str,
         wall_s=time.perf_counter() - slot.start,
         latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
         extra={"broken": info.get("broken")},
+        control_hz=_attr(envs, "control_hz", i, None),
+        obs_mode=str(_attr(envs, "obs_mode", i, "")),
     )

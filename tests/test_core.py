@@ -92,3 +92,29 @@ def test_concurrent_appends_never_interleave(tmp_path: Path) -> None:
     assert len(rows) == 400
     assert len({row_key(r) for r in rows}) == 400
     assert Path(path).read_text().count("task,config") == 1
+
+
+def _setting_writer(path: str, start: int) -> None:
+    for i in range(start, start + 100):
+        append_rows(path, [{**_row(i), "control_hz": 5, "obs_mode": "state"}])
+
+
+def test_concurrent_writers_migrating_an_old_file_lose_no_row(tmp_path: Path) -> None:
+    from ltbench.results import ADDED_COLUMNS
+
+    path = tmp_path / "r.csv"
+    old = tuple(c for c in COLUMNS if c not in ADDED_COLUMNS)
+    path.write_text(",".join(old) + "\n")
+    append_rows(path, [_row(i) for i in range(10)], columns=COLUMNS)  # in the old columns
+    assert path.read_text().splitlines()[0] == ",".join(old)
+    procs = [mp.get_context("spawn").Process(target=_setting_writer, args=(str(path), k * 1000))
+             for k in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    rows = read_rows(path)
+    assert path.read_text().splitlines()[0] == ",".join(COLUMNS)  # migrated once, by one
+    assert len(rows) == 210 and len({row_key(r) for r in rows}) == 210
+    assert {r["control_hz"] for r in rows[:10]} == {"?"}
+    assert {r["control_hz"] for r in rows[10:]} == {"5"}

@@ -310,6 +310,29 @@ def test_after_wheel_b2_looks_as_after_a2_but_the_expert_differs(
     assert episode["infos"][j]["stage_name"] == "head"
 
 
+def test_takeover_outcomes_after_the_last_wheel_of_a_side(episode: dict[str, Any]) -> None:
+    """After A2 the expert flips, after B2 it fetches the head: carrying the
+    head off at ``flip_2``, or turning the chassis over at ``head``, is the
+    wrong branch; standing still is a motor failure."""
+    u = _bot(episode["env"])
+    u.set_state(episode["starts"]["flip_2"])
+    u.begin_takeover()
+    _idle(u, 3)
+    assert u.takeover_outcome("flip_2", completed=False) == "motor_failure"
+    set_free_pose(u.model, u.data, "head", u.body_pos("head") + np.array([0.05, 0.0, 0.0]))
+    mujoco.mj_forward(u.model, u.data)
+    assert u.takeover_outcome("flip_2", completed=False) == "wrong_branch"
+
+    u.set_state(episode["starts"]["head"])
+    u.begin_takeover()
+    assert u.takeover_outcome("head", completed=False) == "motor_failure"
+    flipped = quat_mul(np.array([0.0, 1.0, 0.0, 0.0]), u.data.body("chassis").xquat.copy())
+    set_free_pose(u.model, u.data, "chassis", u.body_pos("chassis"), flipped)
+    mujoco.mj_forward(u.model, u.data)
+    assert u.takeover_outcome("head", completed=False) == "wrong_branch"
+    assert u.takeover_outcome("head", completed=True) == "completed"
+
+
 def test_lower_face_is_hidden_from_every_camera(episode: dict[str, Any]) -> None:
     """After flip 2 side A's gear and wheels are under the chassis: no
     camera sees them, and they have no row; the upper face's rows are empty."""

@@ -117,6 +117,7 @@ def test_the_expert_completes_every_prefix_episode(plan: list[probe.Takeover]) -
         (t.seed, t.stage_name) for t in plan]
     assert [r.extra["takeover_step"] for r in results] == [t.step for t in plan]
     assert all(r.extra["prefix"] == "expert" and r.extra["takeover_completed"] for r in results)
+    assert {r.extra["takeover_outcome"] for r in results} == {"completed"}
     assert [r.score for r in results] == [SCORE_AFTER[t.stage_name] for t in plan]
     # the horizon is the stage: the tap on B ends the tap_b episodes
     assert [r.stages[-1] for r in results] == ["tap_a_again", "done"] * len(SEEDS)
@@ -138,8 +139,27 @@ def test_the_wrong_branch_fails_the_stage_it_took_over(plan: list[probe.Takeover
     for r, t in zip(results, plan, strict=True):
         assert not r.extra["takeover_completed"]
         assert r.extra["broken"] is not None  # the button too early, or pad B out of turn
+        assert r.extra["takeover_outcome"] == "wrong_branch"
         assert r.stages == list(("tap_b", "tap_a_again", "press_button")[:t.stage])
         assert r.score == pytest.approx(0.25 * t.stage)  # the prefix's milestones only
+
+
+class StillPolicy(Policy):
+    """Holds every arm still: the right branch is never taken, nor the wrong one."""
+
+    metadata = PolicyMetadata(name="still")
+
+    def _reset(self, mask: BoolMask, seeds: Sequence[int | None] | None) -> None:
+        pass
+
+    def act(self, obs: ObsBatch) -> np.ndarray:
+        return np.zeros((self.num_envs, 16), np.float32)
+
+
+def test_a_policy_that_never_moves_is_a_motor_failure(plan: list[probe.Takeover]) -> None:
+    results = _run(lambda envs, n: StillPolicy(n), plan[:2])
+    assert [r.extra["takeover_outcome"] for r in results] == ["motor_failure"] * 2
+    assert all(r.extra["broken"] is None for r in results)
 
 
 def test_the_policy_observed_the_prefix_the_reset_option_plays(
@@ -229,27 +249,43 @@ def test_eval_cli_marks_prefix_episodes_in_the_csv(tmp_path: Path,
     assert "--prefix-horizon needs --expert-prefix" in capsys.readouterr().err
 
 
-def test_results_written_before_the_prefix_columns_still_read(tmp_path: Path) -> None:
+def test_results_written_before_the_added_columns_still_read_and_migrate(
+        tmp_path: Path) -> None:
     from ltbench.report import load_episodes
+    from ltbench.results import ADDED_COLUMNS
     from ltbench.types import EpisodeResult
 
-    old = [c for c in COLUMNS if c not in ("prefix", "takeover_stage", "takeover_step",
-                                           "takeover_completed")]
+    old = [c for c in COLUMNS if c not in ADDED_COLUMNS]  # the first schema
     full = EpisodeResult(task=TASK, config=0, seed=1, score=0.5, success=False, stages=["tap_b"],
                          fired=[], recovered=[], steps=10, sha256="x", policy="random")
-    row = episode_row(full)
+    row = episode_row(full)  # no rate or observation mode recorded: the setting is empty
     path = tmp_path / "old.csv"
     path.write_text(",".join(old) + "\n")
-    append_rows(path, [row])  # a full episode: written in the file's own columns
+    append_rows(path, [row])  # fills none of the added columns: written in the file's own
     assert path.read_text().splitlines()[0] == ",".join(old)
     (back,) = read_rows(path)
-    assert back["prefix"] == back["takeover_step"] == "" and back["score"] == "0.5"
+    assert back["prefix"] == back["takeover_step"] == back["control_hz"] == ""
+    episodes, _ = load_episodes([path])
+    assert [e.key.setting for e in episodes] == ["setting unknown"]
+
     prefixed = {**row, "prefix": "expert", "takeover_stage": "tap_b", "takeover_step": 4,
-                "takeover_completed": True}
-    with pytest.raises(ConfigError, match="written before the columns"):
-        append_rows(path, [prefixed])
+                "takeover_completed": True, "takeover_outcome": "completed",
+                "control_hz": 5, "obs_mode": "state"}
+    assert append_rows(path, [prefixed]) == 1  # the file is rewritten with the whole header
+    lines = path.read_text().splitlines()
+    assert lines[0] == ",".join(COLUMNS) and len(lines) == 3
+    first, second = read_rows(path)
+    assert (first["score"], first["control_hz"], first["preset"], first["prefix"]) == (
+        "0.5", "?", "?", "")  # the old row's setting is unknown, not empty
+    assert (second["takeover_outcome"], second["control_hz"]) == ("completed", "5")
+    assert not list(tmp_path.glob(".*migrating"))
+
     new = tmp_path / "new.csv"
     append_rows(new, [row, prefixed])  # the same seed twice: a prefix episode is its own key
-    episodes, _ = load_episodes([path, new])
-    # the full episode is in both files and counts once; the prefix one is apart
-    assert sorted(e.key.mode for e in episodes) == ["language", "language+prefix@tap_b"]
+    episodes, notes = load_episodes([path, new])
+    # the old full episode (setting unknown) and the new one (no setting) stay apart; the
+    # prefix episode is in both files and counts once
+    assert sorted((e.key.mode, e.key.setting) for e in episodes) == [
+        ("language", ""), ("language", "setting unknown"),
+        ("language+prefix@tap_b", "5 Hz · state")]
+    assert notes == ["1 duplicate rows (same episode key) counted once"]

@@ -218,6 +218,30 @@ def test_drill_turns_a_screw_only_within_its_tolerance(
     assert u.result.score == pytest.approx(expected)
 
 
+def test_takeover_outcomes_at_a_screw(episode: dict[str, Any]) -> None:
+    """The aliased decision at a screw: drill on (not yet tight) or lift away
+    (tight). Lifting before tight, or staying on once tight, is the wrong
+    branch; a tip that stays on a loose screw without turning it is a motor
+    failure."""
+    u = _car(episode["env"])
+    u.set_state(episode["saved"]["tighten_roof_screw"])
+    u.begin_takeover()
+    assert u.takeover_outcome("tighten_roof_screw", completed=False) == "motor_failure"
+    assert u.takeover_outcome("tighten_roof_screw", completed=True) == "completed"
+    _teleport(u, "left", np.array([0.0, 0.0, 0.03]))  # lifted 3 cm off the loose screw
+    assert u.holding("left") == "drill"
+    assert u.takeover_outcome("tighten_roof_screw", completed=False) == "wrong_branch"
+
+    u.set_state(episode["saved"]["tighten_roof_screw"])
+    for _ in range(300):  # drill on until tight, then stay there
+        if u.task_state.reached > M["tighten_roof_screw"]:
+            break
+        _idle(u, 1, left=(1.0, 1.0))
+    assert u.result.stage_name == "hand_drill_right" and u.drill_on("roof_screw_head")
+    u.begin_takeover()
+    assert u.takeover_outcome("hand_drill_right", completed=False) == "wrong_branch"
+
+
 # ------------------------------------------------------------- rubric rules
 def test_later_milestone_first_adds_nothing(episode: dict[str, Any]) -> None:
     """A screw tightened before the roof is in, or the drill picked before the

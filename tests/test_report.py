@@ -88,7 +88,7 @@ def test_report_writes_markdown_summary_and_plots(tiny_report: Any) -> None:
     assert [int(r["context_length"]) for r in robottt] == [4, 16, 64]
     assert all(int(r["episodes"]) == 12 and int(r["train_seeds"]) == 3 for r in robottt)
     text = files["report"].read_text()
-    assert "| ltbench/Relay-v0 | test | language | — | single_step | 1 | 4 | 1 | " in text
+    assert "| ltbench/Relay-v0 | test | language | — | — | single_step | 1 | 4 | 1 | " in text
     assert "smoke test (tiny preset)" in text
     assert "fewer than 3 training seeds" in text
 
@@ -240,3 +240,30 @@ def test_bad_results_files_raise_a_clear_error(make: Any, match: str, tmp_path: 
 def test_no_results_files_raise() -> None:
     with pytest.raises(ResultsError, match="no results files given"):
         load_episodes([])
+
+
+def test_rollouts_at_other_rates_and_observation_modes_are_grouped_apart(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from ltbench import cli
+
+    csv_path = tmp_path / "mixed.csv"
+    base = ["rollout", "--task", "Relay-v0", "--policy", "random", "--json", "--csv",
+            str(csv_path)]
+    assert cli.main([*base, "--episodes", "3", "--control-hz", "5"]) == 0
+    assert cli.main([*base, "--episodes", "3", "--control-hz", "30"]) == 0
+    assert cli.main([*base, "--episodes", "1", "--control-hz", "10",
+                     "--obs-mode", "privileged"]) == 0
+    capsys.readouterr()
+    report = make_report([csv_path], tmp_path / "out", n_resamples=100)
+    groups = {s.key.setting: s.episodes for s in report.summaries}
+    assert groups == {"5 Hz · state": 3, "30 Hz · state": 3, "10 Hz · privileged": 1}
+    assert report.notes == []  # nothing dropped: the same seeds, three settings
+
+    copy = tmp_path / "again.csv"
+    copy.write_text(csv_path.read_text())
+    args = _cli(["report", str(csv_path), str(copy), "--out", str(tmp_path / "twice"),
+                 "--resamples", "100"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "note: 7 duplicate rows (same episode key) counted once" in out
+    assert out.count("success 0/3") == 2 and out.count("success 0/1") == 1

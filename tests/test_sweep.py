@@ -13,6 +13,7 @@ import time
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -435,3 +436,26 @@ def test_a_rerun_with_another_spec_is_refused_unless_it_only_adds_cells(tmp_path
     assert {r["policy"] for r in read_rows(out / "results.csv")} == {"random", "expert"}
     still = sweep("--policies", "random", "--preset", "small", "--add-cells")
     assert still.returncode == 2 and "preset" in still.stderr
+
+
+def test_ray_rows_reach_the_folder_as_episodes_end_even_if_the_worker_dies(
+        tmp_path: Path, local_ray: Any) -> None:
+    from ray.util.queue import Queue
+
+    from ltbench.sweep import Sink, _drain
+
+    rows = Queue(actor_options={"num_cpus": 0})
+    played = [{"task": "ltbench/Relay-v0", "policy": "random", "eval_seed": s, "score": 0.0,
+               "success": False, "steps": 3} for s in (1, 2)]
+
+    @local_ray.remote(max_retries=0)
+    def plays_two_then_dies(queue: Any) -> None:
+        sink = Sink(None, queue)
+        for row in played:
+            sink.row(row)
+        os._exit(1)
+
+    with pytest.raises(Exception, match=r"(?i)died|exit|crash"):
+        local_ray.get(plays_two_then_dies.remote(rows))
+    _drain(rows, tmp_path)
+    assert [r["eval_seed"] for r in read_rows(tmp_path / "results.csv")] == ["1", "2"]
