@@ -2,7 +2,9 @@
 
 :class:`FlattenForSB3` is the documented flattening wrapper that makes every
 ltbench task usable with stable-baselines3, whose policies take one ``Box``
-(or a flat ``Dict`` of ``Box`` es) and no text.
+(or a flat ``Dict`` of ``Box`` es) and no text; :class:`StateFlattener` is
+its flattening for a space alone, which the ``sb3`` policy applies to run a
+model trained on the wrapper.
 """
 
 from __future__ import annotations
@@ -65,7 +67,26 @@ class FlattenForSB3(gym.ObservationWrapper[Any, np.ndarray, dict[str, Any]]):
     def __init__(self, env: gym.Env[dict[str, Any], Any],
                  buckets: int = INSTRUCTION_BUCKETS) -> None:
         super().__init__(env)
-        source = env.observation_space
+        self.flattener = StateFlattener(env.observation_space, buckets)
+        self.buckets = self.flattener.buckets
+        self.image_keys = self.flattener.image_keys
+        self.state_layout = self.flattener.state_layout
+        self.observation_space = self.flattener.observation_space
+
+    def flatten_state(self, obs: dict[str, Any]) -> np.ndarray:
+        """The state vector of one observation (a new float32 array)."""
+        return self.flattener.flatten_state(obs)
+
+    def observation(self, observation: dict[str, Any]) -> Any:
+        return self.flattener.flatten(observation)
+
+
+class StateFlattener:
+    """:class:`FlattenForSB3`'s flattening for an observation space alone (no
+    environment): what the ``sb3`` policy applies to a model trained on the
+    wrapper (:func:`ltbench.policy.load_sb3`)."""
+
+    def __init__(self, source: spaces.Space[Any], buckets: int = INSTRUCTION_BUCKETS) -> None:
         if not isinstance(source, spaces.Dict):
             raise TypeError(f"FlattenForSB3 needs a Dict observation space, got {source}")
         self.buckets = int(buckets)
@@ -79,15 +100,12 @@ class FlattenForSB3(gym.ObservationWrapper[Any, np.ndarray, dict[str, Any]]):
             start += low.size
             lows.append(low.ravel())
             highs.append(high.ravel())
-        state = spaces.Box(np.concatenate(lows).astype(np.float32),
-                           np.concatenate(highs).astype(np.float32), dtype=np.float32)
-        self._state_space = state
-        if self.image_keys:
-            self.observation_space = spaces.Dict(
-                {"state": state, **{k: source.spaces[k] for k in self.image_keys}}
-            )
-        else:
-            self.observation_space = state
+        self.state_space = spaces.Box(np.concatenate(lows).astype(np.float32),
+                                      np.concatenate(highs).astype(np.float32), dtype=np.float32)
+        self.observation_space: spaces.Space[Any] = (
+            spaces.Dict({"state": self.state_space,
+                         **{k: source.spaces[k] for k in self.image_keys}})
+            if self.image_keys else self.state_space)
 
     def _parts(self, src: dict[str, spaces.Space[Any]]) -> list[
         tuple[str, np.ndarray, np.ndarray]
@@ -126,7 +144,8 @@ class FlattenForSB3(gym.ObservationWrapper[Any, np.ndarray, dict[str, Any]]):
                 blocks.append(np.asarray(obs[name], np.float32).ravel())
         return np.concatenate(blocks)
 
-    def observation(self, observation: dict[str, Any]) -> Any:
+    def flatten(self, observation: dict[str, Any]) -> Any:
+        """One observation as the wrapper gives it: the vector, or ``state`` and the images."""
         state = self.flatten_state(observation)
         if not self.image_keys:
             return state

@@ -204,7 +204,8 @@ def _summary(results: Sequence[Any], label: str) -> str:
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
-    results = _run_and_report(args, args.policy, args.episodes)
+    kwargs = {"checkpoint": args.checkpoint} if args.checkpoint is not None else None
+    results = _run_and_report(args, args.policy, args.episodes, kwargs)
     print(_summary(results, f"{args.policy} on {args.task}"),
           file=sys.stderr if args.json else sys.stdout)
     return 0
@@ -338,6 +339,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from ltbench.learned import read_spec
 
+    if Path(args.checkpoint).suffix == ".zip":  # a stable-baselines3 model: the sb3 policy
+        args.obs_mode = args.obs_mode or "state"
+        results = _run_and_report(args, "sb3", args.episodes, {"checkpoint": args.checkpoint})
+        print(_summary(results, f"sb3 ({args.checkpoint}) on {args.task}"),
+              file=sys.stderr if args.json else sys.stdout)
+        return 0
     spec = read_spec(args.checkpoint)
     args.policy, args.perturb = spec.name, args.perturb
     args.obs_mode = args.obs_mode or spec.obs_mode
@@ -426,6 +433,9 @@ def build_parser() -> ArgumentParser:
     _common(p)
     p.set_defaults(seed=EVAL_SEED_START)
     p.add_argument("--policy", required=True)
+    p.add_argument("--checkpoint", default=None, metavar="PATH",
+                   help="what the policy loads: sb3 a model .zip (ALGO.save), a learned "
+                        "policy its checkpoint folder")
     p.add_argument("--episodes", type=positive_int, default=1)
     p.add_argument("--perturb", default=None, metavar="HOOK")
     p.add_argument("--video", default=None, metavar="PATH",
@@ -507,7 +517,9 @@ def build_parser() -> ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint on evaluation seeds")
-    p.add_argument("--checkpoint", required=True, metavar="DIR")
+    p.add_argument("--checkpoint", required=True, metavar="DIR",
+                   help="a checkpoint folder (ltbench train), or a stable-baselines3 "
+                        "model .zip (run as the sb3 policy)")
     p.add_argument("--task", required=True)
     p.add_argument("--episodes", type=positive_int, default=20)
     p.add_argument("--seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -140,14 +141,17 @@ class PredictPolicy(Policy):
 
     def __init__(self, model: Any, num_envs: int, *, name: str = "predict",
                  keys: Sequence[str] | None = None, deterministic: bool = True,
-                 context_length: int = 1) -> None:
+                 context_length: int = 1, flatten: Any = None) -> None:
         super().__init__(num_envs)
         if not callable(getattr(model, "predict", None)):
             raise ConfigError(f"{type(model).__name__} has no predict method to wrap")
         space = getattr(model, "observation_space", None)
-        if keys is None and space is not None and hasattr(space, "spaces"):
+        if keys is None and space is not None and hasattr(space, "spaces") and flatten is None:
             keys = list(space.spaces)
         self.model, self.keys, self.deterministic = model, keys, deterministic
+        self.flatten = flatten
+        """A :class:`envs.wrappers.StateFlattener` for a model trained on
+        ``FlattenForSB3`` (each observation is flattened as the wrapper does)."""
         self.context_length = context_length
         count = sum(p.numel() for p in model.policy.parameters()) \
             if hasattr(getattr(model, "policy", None), "parameters") else 0
@@ -159,14 +163,25 @@ class PredictPolicy(Policy):
     def _reset(self, mask: BoolMask, seeds: Sequence[int | None] | None) -> None:
         self._start |= mask
 
+    def _flattened(self, obs: ObsBatch) -> Any:
+        rows = [self.flatten.flatten({k: v[i] for k, v in obs.items()})
+                for i in range(self.num_envs)]
+        if isinstance(rows[0], dict):
+            return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+        return np.stack(rows)
+
     def act(self, obs: ObsBatch) -> ActionBatch:
+        if self.flatten is not None:
+            return self._predict(self._flattened(obs))
         keys = self.keys if self.keys is not None else [
             k for k, v in obs.items() if not isinstance(v, tuple | list)]
         missing = [k for k in keys if k not in obs]
         if missing:
             raise ConfigError(f"the wrapped model reads {missing}, which the observation lacks "
                               f"(it has {sorted(obs)})")
-        batch = {k: np.asarray(obs[k]) for k in keys}
+        return self._predict({k: np.asarray(obs[k]) for k in keys})
+
+    def _predict(self, batch: Any) -> ActionBatch:
         actions, self._state = self.model.predict(batch, state=self._state,
                                                   episode_start=self._start.copy(),
                                                   deterministic=self.deterministic)
@@ -178,18 +193,56 @@ class PredictPolicy(Policy):
         return np.clip(out, -1.0, 1.0)
 
 
-def load_sb3(env: Any = None, *, checkpoint: str, algo: str = "PPO", seed: int | None = None,
-             num_envs: int | None = None, **kwargs: Any) -> PredictPolicy:
-    """The ``sb3`` policy: a saved stable-baselines3 model (``ALGO.save`` zip)."""
+def load_sb3(env: Any = None, *, checkpoint: str | None = None, algo: str = "PPO",
+             seed: int | None = None, num_envs: int | None = None,
+             **kwargs: Any) -> PredictPolicy:
+    """The ``sb3`` policy: a saved stable-baselines3 model (``ALGO.save`` zip).
+
+    A model trained on ``envs.wrappers.FlattenForSB3`` (a ``Box``, or a
+    ``Dict`` of ``state`` and images) sees each observation flattened as the
+    wrapper does; one trained on a ``Dict`` of the env's own arrays (through
+    ``FilterObservation``) gets those keys."""
     import stable_baselines3
 
+    if checkpoint is None:
+        raise ConfigError("the sb3 policy needs a model: --checkpoint MODEL.zip (saved by "
+                          "stable-baselines3's ALGO.save)")
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise ConfigError(f"sb3 model {path} does not exist (need the .zip ALGO.save wrote)")
     cls = getattr(stable_baselines3, algo, None)
     if cls is None:
         raise ConfigError(f"stable-baselines3 has no algorithm {algo!r}")
-    model = cls.load(checkpoint, device="cpu")
+    try:
+        model = cls.load(path, device="cpu")
+    except Exception as err:  # a zip of something else, or another algorithm's
+        raise ConfigError(f"cannot read {path} as a stable-baselines3 {algo} model "
+                          f"({type(err).__name__}: {err})") from err
     if seed is not None:
         model.set_random_seed(seed)
-    return PredictPolicy(model, num_envs or _num_envs(env), name=f"sb3-{algo}", **kwargs)
+    return PredictPolicy(model, num_envs or _num_envs(env), name=f"sb3-{algo}",
+                         flatten=_flattener_for(model.observation_space, env, path), **kwargs)
+
+
+def _flattener_for(space: Any, env: Any, path: Path) -> Any:
+    """The :class:`envs.wrappers.StateFlattener` a model trained on
+    ``FlattenForSB3`` needs (``None`` for a model on the env's own keys)."""
+    from gymnasium import spaces
+
+    from envs.wrappers import StateFlattener
+
+    flat = isinstance(space, spaces.Box) or (
+        isinstance(space, spaces.Dict) and "state" in space.spaces)
+    if not flat or env is None:
+        return None
+    source = getattr(env, "single_observation_space", env.observation_space)
+    flattener = StateFlattener(source)
+    theirs = space if isinstance(space, spaces.Box) else space.spaces["state"]
+    if theirs.shape != flattener.state_space.shape:
+        raise ConfigError(f"{path} reads a state of shape {theirs.shape}, but FlattenForSB3 "
+                          f"gives {flattener.state_space.shape} here: was it trained on "
+                          f"another task or observation mode?")
+    return flattener
 
 
 def _num_envs(env: Any) -> int:

@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from sb3_model import sb3_checkpoint
+from sb3_model import sb3_checkpoint, sb3_flat_checkpoint
 
 import ltbench
 from ltbench.errors import ConfigError
@@ -40,6 +40,49 @@ def test_the_sb3_policy_runs_episodes_through_the_runner() -> None:
     results = list(run_episodes(TASK, "sb3", seed=1_000_000, episodes=1, env_kwargs={
         "control_hz": 5}, policy_kwargs={"checkpoint": sb3_checkpoint()}))
     assert results[0].steps > 0 and results[0].policy == "sb3"
+
+
+def test_a_ppo_trained_on_flatten_for_sb3_acts_as_on_the_wrapper() -> None:
+    from stable_baselines3 import PPO
+
+    from envs.wrappers import FlattenForSB3
+
+    env = ltbench.make(TASK, control_hz=5)
+    flat = FlattenForSB3(env)
+    obs, _ = env.reset(seed=3)
+    policy = make_policy("sb3", env, checkpoint=sb3_flat_checkpoint())
+    model = PPO.load(sb3_flat_checkpoint(), device="cpu")
+    for _ in range(5):
+        expected, _ = model.predict(flat.observation(obs)[None], deterministic=True)
+        action = policy.act(batch_obs(obs))
+        np.testing.assert_allclose(action, np.clip(expected, -1, 1), atol=1e-6)
+        obs, *_ = env.step(action[0])
+    env.close()
+
+
+def test_rollout_runs_an_sb3_model_file_and_refuses_a_bad_one(
+        tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:
+    from ltbench import cli
+
+    base = ["rollout", "--task", "Relay-v0", "--policy", "sb3", "--control-hz", "5"]
+    assert cli.main([*base, "--checkpoint", sb3_flat_checkpoint(), "--episodes", "2",
+                     "--json"]) == 0
+    assert len(capsys.readouterr().out.strip().splitlines()) == 2  # one JSON line an episode
+    assert cli.main(["eval", "--task", "Relay-v0", "--checkpoint", sb3_flat_checkpoint(),
+                     "--control-hz", "5", "--episodes", "1", "--num-envs", "1"]) == 0
+    capsys.readouterr()
+    for argv, message in (
+            (base, "the sb3 policy needs a model: --checkpoint MODEL.zip"),
+            ([*base, "--checkpoint", str(tmp_path / "none.zip")], "does not exist"),
+            ([*base, "--checkpoint", sb3_flat_checkpoint(), "--obs-mode", "privileged"],
+             "was it trained on another task or observation mode?")):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"not a zip")
+    assert cli.main([*base, "--checkpoint", str(junk)]) == 2
+    assert "cannot read" in capsys.readouterr().err
 
 
 class Recurrent:
