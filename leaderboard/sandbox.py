@@ -12,7 +12,12 @@ The sandbox (Linux, util-linux's ``unshare`` and ``setpriv``):
   the evaluator's code;
 - **no privileges**: all capabilities are dropped (bounding set emptied,
   ``no_new_privs``) before Python starts, so the read-only mounts cannot be
-  undone;
+  undone; a mount that cannot be made read-only refuses the sandbox (it
+  never starts less isolated than this says);
+- **its own processes only**: a PID namespace of its own (``unshare --pid
+  --fork --mount-proc``), so ``/proc`` lists only the policy's processes,
+  no evaluator or host process can be signalled (or its environment read),
+  and the namespace dies with the sandbox (``--kill-child``);
 - **its own code only**: ``python -I`` (no ``PYTHON*`` variables, no user
   site, no current folder on ``sys.path``) with the staged copy of the
   submission folder first on ``sys.path``; the installed packages (numpy,
@@ -72,9 +77,12 @@ STDERR_TAIL_BYTES = 16 * 1024
 _SANDBOX_SCRIPT = r"""
 set -u
 scratch="$1"; shift
-awk '{print $5}' /proc/self/mountinfo | while read -r mp; do
-  mount -o remount,bind,ro "$(printf '%b' "$mp")" 2>/dev/null || true
-done
+failed=$(awk '{print $5}' /proc/self/mountinfo | while read -r mp; do
+  mount -o remount,bind,ro "$(printf '%b' "$mp")" 2>/dev/null || printf '%s ' "$mp"
+done)
+if [ -n "$failed" ]; then
+  echo "sandbox: could not make these mounts read-only: $failed" >&2; exit 1
+fi
 mount -t tmpfs -o size=64m,mode=1777 ltbench-scratch "$scratch" || exit 1
 exec setpriv --bounding-set=-all --inh-caps=-all --no-new-privs -- "$@"
 """
@@ -141,7 +149,8 @@ class PolicyProcess:
         self.limits = limits
         self._scratch = Path(tempfile.mkdtemp(prefix="ltbench-sandbox-"))
         command = [
-            "unshare", "--net", "--mount", "--propagation", "private", "--",
+            "unshare", "--net", "--mount", "--propagation", "private",
+            "--pid", "--fork", "--kill-child", "--mount-proc", "--",
             "sh", "-c", _SANDBOX_SCRIPT, "sandbox", str(self._scratch),
             sys.executable, "-I", "-m", "leaderboard.child", str(folder), entry_point,
         ]

@@ -15,10 +15,12 @@ import contextlib
 import hashlib
 import io
 import json
+import os
 import re
 import shutil
 import socket
 import subprocess
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -103,6 +105,13 @@ BEHAVIOURS = {
     "network": "        import socket\n"
                "        socket.create_connection(('127.0.0.1', {port}), timeout=2)",
     "writer": "        open({target!r}, 'w').write('overwritten')",
+    # every process it can see gets SIGKILL; the evaluator must not be among them
+    "signals": "        import os, signal\n"
+               "        seen = sorted(int(p) for p in os.listdir('/proc') if p.isdigit())\n"
+               "        for pid in seen:\n"
+               "            if pid != os.getpid():\n"
+               "                os.kill(pid, signal.SIGKILL)\n"
+               "        raise RuntimeError(f'saw processes {{seen}}')",
 }
 
 
@@ -262,6 +271,7 @@ def test_a_refused_folder_does_not_stop_the_others(board: dict[str, Any]) -> Non
     ("memory", "memory", "exceeded the memory limit (2048 MiB): MemoryError"),
     ("network", "raised", "Network is unreachable"),
     ("writer", "raised", "Read-only file system"),
+    ("signals", "raised", "saw processes [1]"),  # itself alone, as PID 1 of its namespace
 ])
 def test_misbehaving_policies_are_recorded(board: dict[str, Any], behaviour: str, kind: str,
                                            message: str) -> None:
@@ -274,6 +284,36 @@ def test_misbehaving_policies_are_recorded(board: dict[str, Any], behaviour: str
         assert relay["failures"] == {kind: 1}  # the next one runs in a fresh sandbox
     else:
         assert relay["failures"] == {kind: 2}
+
+
+ENVIRON_BEHAVIOUR = (
+    "        import glob, os\n"
+    "        found = [os.environ.get('LTBENCH_TEST_CANARY', '')]\n"
+    "        for path in glob.glob('/proc/*/environ'):\n"
+    "            try:\n"
+    "                found.append(open(path, 'rb').read().decode(errors='replace'))\n"
+    "            except OSError:\n"
+    "                pass\n"
+    "        leaked = any('canary-1234' in text for text in found)\n"
+    "        raise RuntimeError('canary found' if leaked else 'no canary')")
+"""Reads every environment it can see, its own and any process's in ``/proc``."""
+
+
+def test_the_evaluators_environment_does_not_reach_the_policy(tmp_path: Path) -> None:
+    # the canary is in the evaluating process's environment from its start (so
+    # that /proc/PID/environ holds it), hence a subprocess
+    folder = write_submission(tmp_path, "environ", name="bad: environ",
+                              behaviour=ENVIRON_BEHAVIOUR)
+    entries = tmp_path / "entries"
+    env = {**os.environ, "LTBENCH_TEST_CANARY": "canary-1234"}
+    done = subprocess.run([sys.executable, "-m", "ltbench.cli", "submit", str(folder),
+                           "--board", str(entries), *BATTERY_PLAN],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    [entry] = [p for p in entries.iterdir() if not p.name.startswith(".")]
+    relay = json.loads((entry / "entry.json").read_text())["tasks"]["ltbench/Relay-v0"]
+    assert relay["failures"] == {"raised": 2}
+    assert all("no canary" in m for m in relay["messages"]), relay["messages"]
 
 
 def test_the_network_attempt_failed_inside_the_sandbox(board: dict[str, Any]) -> None:
