@@ -133,7 +133,19 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
                                                preset=preset, train_steps=train_steps)])
         bar.update(1)
     bar.close()
+    if video is not None:
+        print(f"video: {', '.join(map(str, _videos(Path(video), len(results))))}",
+              file=sys.stderr)
     return results
+
+
+def _videos(video: Path, episodes: int) -> list[Path]:
+    """Where ``--video`` put each episode's file (:func:`ltbench.runner._video_paths`)."""
+    if video.suffix.lower() != ".mp4":
+        return sorted(video.glob("*.mp4"), key=lambda f: int(f.stem.rsplit("-", 1)[-1]))
+    if episodes == 1:
+        return [video]
+    return [video.with_name(f"{video.stem}-{i}.mp4") for i in range(episodes)]
 
 
 def _prefix_plan(args: argparse.Namespace, task: str, episodes: int,
@@ -422,7 +434,11 @@ def _bench_defaults() -> dict[str, Any]:
 
 
 def build_parser() -> ArgumentParser:
-    parser = ArgumentParser(prog="ltbench", description=__doc__.splitlines()[0])
+    import ltbench
+
+    parser = ArgumentParser(prog="ltbench",
+                            description=__doc__.splitlines()[0].replace("``", ""))
+    parser.add_argument("--version", action="version", version=f"ltbench {ltbench.__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
     p = sub.add_parser("list", help="tasks, policies and presets")

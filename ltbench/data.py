@@ -36,7 +36,7 @@ way back. Episode metadata
 Dataset metadata key ``ltbench`` holds the env id and kwargs, split, seed
 range, collection settings, intervention rule, correction fractions, the
 content hash, and :func:`ltbench.results.provenance` (ltbench version, code
-revision, mujoco version, renderer).
+revision, mujoco version, renderer; not the host's name).
 
 Seeds: episode ``i`` of a collection with seed ``S`` uses seed ``S + i`` for
 the environment and the policy alike. Collection seeds lie in
@@ -853,8 +853,6 @@ def _run_in_worker(index: int) -> dict[str, Any]:
 
 
 def _dataset_metadata(config: CollectConfig, metas: list[dict[str, Any]]) -> dict[str, Any]:
-    from ltbench.results import provenance
-
     steps = sum(int(m["steps"]) for m in metas)
     corrections = sum(int(m["corrections"]) for m in metas)
     content = hashlib.sha256("".join(m["sha256"] for m in metas).encode()).hexdigest()
@@ -877,8 +875,16 @@ def _dataset_metadata(config: CollectConfig, metas: list[dict[str, Any]]) -> dic
         "content_sha256": content, "settings": config.settings(),
         "algorithm": f"ltbench-{config.kind}" + (f"-{config.policy}" if config.policy else ""),
         "description": f"{config.task} {config.split}: {descriptions[config.kind]}",
-        **provenance(),
+        **_dataset_provenance(),
     }
+
+
+def _dataset_provenance() -> dict[str, str]:
+    """:func:`ltbench.results.provenance` without the host's name: a dataset is
+    shared, and where it was collected is nobody's business."""
+    from ltbench.results import provenance
+
+    return {k: v for k, v in provenance().items() if k != "hostname"}
 
 
 def _report(config: CollectConfig, path: Path, status: str, resumed: int,
@@ -980,7 +986,6 @@ def merge_datasets(sources: Sequence[str | os.PathLike[str]], out: str | os.Path
             for episode, meta in iterate_raw(folder):
                 yield _raw_to_shard(episode, meta, source)
 
-    from ltbench.results import provenance
 
     steps = sum(int(m["steps"]) for m in metas)
     corrections = sum(int(m["correction_steps"]) for m in metas)
@@ -998,7 +1003,7 @@ def merge_datasets(sources: Sequence[str | os.PathLike[str]], out: str | os.Path
         .hexdigest(),
         "settings": {"dataset_id": dataset_id, "merged": ids},
         "algorithm": "ltbench-merge", "description": f"merge of {', '.join(ids)}",
-        **provenance(),
+        **_dataset_provenance(),
     }
     env = ltbench.make(first["env_id"], **first["env_kwargs"])
     staging = out / STAGING / (dataset_id.replace("/", "__") + ".merge")

@@ -167,3 +167,15 @@ def test_rollout_video_writes_the_named_file_or_one_per_episode(tmp_path: Path) 
             "--episodes", "2", "--video", str(tmp_path / "many"))
     assert sorted(p.name for p in (tmp_path / "many").iterdir()) == [
         "random-episode-0.mp4", "random-episode-1.mp4"]
+    done = ltbench("rollout", "--task", "Relay-v0", "--policy", "random", "--control-hz", "5",
+                   "--episodes", "2", "--video", str(tmp_path / "two.mp4"))
+    written = [tmp_path / "two-0.mp4", tmp_path / "two-1.mp4"]
+    assert all(p.stat().st_size > 1000 for p in written)
+    assert f"video: {written[0]}, {written[1]}" in done.stderr  # says where each went
+
+
+def test_version_and_help_read_as_plain_text() -> None:
+    import ltbench as package
+
+    assert ltbench("--version").stdout.strip() == f"ltbench {package.__version__}"
+    assert "`" not in ltbench("--help").stdout

@@ -106,6 +106,11 @@ def test_dataset_metadata_names_env_split_seeds_and_versions(expert_root: Path) 
     assert meta["ltbench_version"] == ltbench.__version__
     assert meta["mujoco_version"] == mujoco.__version__ and meta["code_revision"]
     assert meta["episodes"] == 2 and meta["complete"] and meta["noise"] == 0.1
+    import platform  # the host's name is in no metadata of a shared dataset
+
+    folder = next(expert_root.glob("ltbench/Relay-v0/*"))
+    assert "hostname" not in meta and all(
+        platform.node() not in p.read_text() for p in folder.rglob("*.json"))
 
 
 def test_same_seed_gives_the_same_dataset_with_one_or_two_workers(tmp_path: Path) -> None:
