@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 DEFAULT_BOARD = "leaderboard/entries"
@@ -46,7 +47,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--tasks", default=None,
                    help="comma-separated task ids (default: every registered task; "
                         "a subset is not official)")
-    p.add_argument("--seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")
+    p.add_argument("--seed", type=int, default=EVAL_SEED_START,
+                   help="first evaluation seed (public seeds; see --seed-secret)")
+    p.add_argument("--seed-secret", default=None, metavar="FILE",
+                   help="the board operator's secret (at least 16 bytes, kept out of the "
+                        "repository): seeds are drawn from it and hidden from the policy, and "
+                        "only such an evaluation is official")
     p.add_argument("--probe-episodes", type=int, default=20,
                    help="held-out expert episodes for the memory probe (0: none)")
     p.add_argument("--latency-positions", type=_positions,
@@ -76,15 +82,23 @@ def cmd_submit(args: argparse.Namespace) -> int:
     from leaderboard.evaluate import EvalPlan, evaluate
     from leaderboard.sandbox import SandboxLimits
     from leaderboard.submission import SubmissionError, validate
+    from ltbench.errors import ConfigError
 
     base = SandboxLimits()
+    secret: bytes | None = None
+    hidden: tuple[str, ...] = ()
+    if args.seed_secret is not None:
+        path = Path(args.seed_secret).resolve()
+        if not path.is_file():
+            raise ConfigError(f"--seed-secret {args.seed_secret}: no such file")
+        secret, hidden = path.read_bytes().strip(), (str(path),)
     plan = EvalPlan(
         tasks=tuple(args.tasks.split(",")) if args.tasks else None, episodes=args.episodes,
         seed=args.seed, split=args.split, probe_episodes=args.probe_episodes,
-        latency_positions=args.latency_positions,
+        latency_positions=args.latency_positions, seed_secret=secret,
         limits=SandboxLimits(step_s=args.step_timeout, episode_s=args.episode_timeout,
                              load_s=args.load_timeout, memory_mib=args.memory_mib,
-                             cpu_s=base.cpu_s, file_mib=base.file_mib))
+                             cpu_s=base.cpu_s, file_mib=base.file_mib, hidden=hidden))
     plan.task_ids()  # unknown task names fail here, before any evaluation
     refused = 0
     for folder in args.folders:

@@ -21,12 +21,18 @@ An entry is a folder ``BOARD/<id>/`` holding ``entry.json`` (the record),
 It is written into a temporary folder and renamed into place, so an entry is
 either whole or absent, and each entry has its own folder: evaluating one
 submission never touches another's entry. Only the plan with the default
-settings, on the test split, is *official*.
+settings, on the test split and on secret seeds (``--seed-secret FILE``, the
+board operator's, never in the repository nor visible in the sandbox), is
+*official*: on public seeds a submission that imports ltbench can rebuild an
+episode in a simulator of its own and replay the expert there. A secret-seed
+entry names each episode by its index, never its seed.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import hmac
 import json
 import re
 import shutil
@@ -54,6 +60,9 @@ from ltbench.stats import bootstrap_interval, proportion_interval
 from ltbench.types import EpisodeResult
 
 OFFICIAL_LATENCY_POSITIONS = (16, 1024, 8192)
+MIN_SECRET_BYTES = 16
+SECRET_SEED_RANGE = 2**31
+"""Secret seeds lie in ``EVAL_SEED_START + [0, SECRET_SEED_RANGE)``."""
 LATENCY_WINDOW = 5
 """Latency at position ``p`` is the median of the steps ``p - 4 .. p``."""
 ENTRY_COLUMNS = (*COLUMNS, "outcome", "message")
@@ -80,6 +89,11 @@ class EvalPlan:
     """Held-out expert episodes for the probe (0: no probe)."""
     latency_positions: tuple[int, ...] = OFFICIAL_LATENCY_POSITIONS
     limits: SandboxLimits = field(default_factory=SandboxLimits)
+    seed_secret: bytes | None = field(default=None, repr=False)
+    """The board operator's secret (``--seed-secret FILE``): the episodes' and
+    the probe's seeds are drawn from it (:meth:`seeds`), never the public
+    ``seed, seed + 1, ...`` a submission could replay; only then is the plan
+    official. Never written to an entry."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -93,6 +107,20 @@ class EvalPlan:
         if self.seed < EVAL_SEED_START:
             raise ConfigError(f"evaluation seeds start at {EVAL_SEED_START} (below are "
                               f"collection seeds), got {self.seed}")
+        if self.seed_secret is not None and len(self.seed_secret) < MIN_SECRET_BYTES:
+            raise ConfigError(f"the seed secret must hold at least {MIN_SECRET_BYTES} bytes, "
+                              f"got {len(self.seed_secret)}")
+
+    def seeds(self, task: str, count: int, purpose: str = "episode") -> list[int]:
+        """The evaluation seeds of ``task``'s ``count`` episodes (``purpose``:
+        ``episode`` or ``probe``): public, ``seed, seed + 1, ...``; with a
+        secret, each an HMAC-SHA256 of the secret and the episode, from
+        :data:`EVAL_SEED_START` up (never a collection seed)."""
+        if self.seed_secret is None:
+            return [self.seed + i for i in range(count)]
+        return [EVAL_SEED_START + int.from_bytes(hmac.new(
+            self.seed_secret, f"{purpose}:{task}:{i}".encode(), hashlib.sha256).digest()[:4],
+            "little") % SECRET_SEED_RANGE for i in range(count)]
 
     def task_ids(self) -> list[str]:
         from ltbench.registry import task_id, task_specs
@@ -101,19 +129,22 @@ class EvalPlan:
 
     @property
     def official(self) -> bool:
-        """The default plan on the test split: the only one whose entries rank."""
+        """The default plan on the test split, on secret seeds: the only one
+        whose entries rank."""
         default = EvalPlan()
-        return (self.tasks is None and self.split == "test"
+        return (self.tasks is None and self.split == "test" and self.seed_secret is not None
                 and (self.episodes, self.seed, self.probe_episodes, self.latency_positions)
                 == (default.episodes, default.seed, default.probe_episodes,
                     default.latency_positions))
 
     def describe(self) -> dict[str, Any]:
         return {"official": self.official, "split": self.split, "tasks": self.task_ids(),
-                "episodes": self.episodes, "seeds": [self.seed, self.seed + self.episodes - 1],
+                "episodes": self.episodes,
+                "seeds": ("secret" if self.seed_secret is not None
+                          else [self.seed, self.seed + self.episodes - 1]),
                 "probe_episodes": self.probe_episodes,
                 "latency_positions": list(self.latency_positions),
-                "limits": asdict(self.limits)}
+                "limits": {k: v for k, v in asdict(self.limits).items() if k != "hidden"}}
 
 
 def split_configs(task: str, split: str, episodes: int) -> list[int | None]:
@@ -195,8 +226,9 @@ def run_task(staged: Submission, task: str, plan: EvalPlan,
     policy: SandboxedPolicy | None = None
     build_failure: PolicyFailure | None = None
     try:
+        seeds = plan.seeds(task, plan.episodes)
         for i, config in enumerate(split_configs(task, plan.split, plan.episodes)):
-            seed = plan.seed + i
+            seed = seeds[i]
             if policy is None and build_failure is None:
                 try:
                     policy = start(env, 1)
@@ -210,14 +242,22 @@ def run_task(staged: Submission, task: str, plan: EvalPlan,
             if r.extra["outcome"] != "ok":
                 policy.close()
                 policy = None
-            log(f"  {task} seed {seed}: score {r.score:.3f} {r.extra['outcome']}"
+            log(f"  {task} {_which(plan, i, seed)}: score {r.score:.3f} {r.extra['outcome']}"
                 + (f" ({r.extra['message']})" if r.extra["message"] else ""))
             results.append(r)
     finally:
         for p in started:
             p.close()
         env.close()
+    for i, r in enumerate(results):
+        r.extra["where"] = _which(plan, i, r.seed)
+        if plan.seed_secret is not None:  # an entry never shows a secret seed: its index
+            r.seed = i
     return results
+
+
+def _which(plan: EvalPlan, index: int, seed: int) -> str:
+    return f"episode {index}" if plan.seed_secret is not None else f"seed {seed}"
 
 
 def task_summary(results: Sequence[EpisodeResult]) -> dict[str, Any]:
@@ -229,7 +269,8 @@ def task_summary(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         "episodes": n, "score": {"mean": scores.mean, "low": scores.low, "high": scores.high},
         "successes": k, "success_rate": {"mean": rate.mean, "low": rate.low, "high": rate.high},
         "failures": dict(failures),
-        "messages": [f"seed {r.seed}: {r.extra['outcome']}: {r.extra['message']}"
+        "messages": [f"{r.extra.get('where', f'seed {r.seed}')}: {r.extra['outcome']}: "
+                     f"{r.extra['message']}"
                      for r in results if r.extra["outcome"] != "ok"][:MESSAGES_KEPT],
         "configs": sorted({r.config for r in results}),
         "splits": sorted({r.split for r in results}),
@@ -242,8 +283,8 @@ def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
     """The memory probe's summary and its rows; a failure is the summary's ``error``."""
     from ltbench.probe import RunInfo, probe_policy
 
-    probe_set = _probe_set(task, plan.seed, plan.probe_episodes, staged.control_hz,
-                           "rgb" in staged.obs_mode)
+    probe_set = _probe_set(task, tuple(plan.seeds(task, plan.probe_episodes, "probe")),
+                           staged.control_hz, "rgb" in staged.obs_mode)
     started: list[SandboxedPolicy] = []
     start = _starter(staged, task, plan.seed, plan.limits, started)
     try:
@@ -255,20 +296,23 @@ def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
         for p in started:
             p.close()
     doc = result.document
+    rows = result.rows()
+    if plan.seed_secret is not None:  # the rows name each episode by its index, not its seed
+        index = {seed: i for i, seed in enumerate(plan.seeds(task, plan.probe_episodes, "probe"))}
+        rows = [{**r, "eval_seed": index[int(r["eval_seed"])]} for r in rows]
     keep = ("accuracy", "accuracy_low", "accuracy_high", "chance", "decisions", "correct")
     return ({k: doc[k] for k in keep} | {"configs": sorted({e.config for e in probe_set.episodes
                                                             if e.config is not None})},
-            result.rows())
+            rows)
 
 
 @functools.lru_cache(maxsize=8)
-def _probe_set(task: str, seed: int, episodes: int, control_hz: float, images: bool) -> Any:
+def _probe_set(task: str, seeds: tuple[int, ...], control_hz: float, images: bool) -> Any:
     """The probe's held-out expert episodes, recorded once for every submission
     evaluated in this process at the same settings (a ``ProbeSet`` is immutable)."""
     from ltbench.probe import ProbeSet
 
-    return ProbeSet.collect(task, range(seed, seed + episodes), control_hz=control_hz,
-                            images=images)
+    return ProbeSet.collect(task, seeds, control_hz=control_hz, images=images)
 
 
 def measure_latency(staged: Submission, task: str, plan: EvalPlan) -> dict[str, Any]:

@@ -14,6 +14,8 @@ The sandbox (Linux, util-linux's ``unshare`` and ``setpriv``):
   ``no_new_privs``) before Python starts, so the read-only mounts cannot be
   undone; a mount that cannot be made read-only refuses the sandbox (it
   never starts less isolated than this says);
+- **no secrets**: the files named in :attr:`SandboxLimits.hidden` (the
+  board's seed secret) read as empty inside;
 - **its own processes only**: a PID namespace of its own (``unshare --pid
   --fork --mount-proc``), so ``/proc`` lists only the policy's processes,
   no evaluator or host process can be signalled (or its environment read),
@@ -71,12 +73,17 @@ from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMet
 STDERR_TAIL_BYTES = 16 * 1024
 """How much of a policy's standard error is kept for failure messages."""
 
-# In the new mount namespace: every mount read-only, a tmpfs scratch folder,
-# then all capabilities dropped before the command runs. "$1" is the scratch
-# folder, the rest is the command.
+# In the new mount namespace: the hidden files masked (/dev/null bound over
+# each), every mount read-only, a tmpfs scratch folder, then all capabilities
+# dropped before the command runs. "$1" is the scratch folder, "$2" the count
+# of hidden files that follow it, the rest is the command.
 _SANDBOX_SCRIPT = r"""
 set -u
-scratch="$1"; shift
+scratch="$1"; hidden="$2"; shift 2
+while [ "$hidden" -gt 0 ]; do
+  mount --bind /dev/null "$1" || { echo "sandbox: could not hide $1" >&2; exit 1; }
+  shift; hidden=$((hidden - 1))
+done
 failed=$(awk '{print $5}' /proc/self/mountinfo | while read -r mp; do
   mount -o remount,bind,ro "$(printf '%b' "$mp")" 2>/dev/null || printf '%s ' "$mp"
 done)
@@ -115,6 +122,9 @@ class SandboxLimits:
     """CPU seconds of one process (``RLIMIT_CPU``): a backstop behind the time limits."""
     file_mib: int = 64
     """Largest file the process may write (``RLIMIT_FSIZE``), in MiB."""
+    hidden: tuple[str, ...] = ()
+    """Host files the policy must not read (the board's seed secret): each
+    reads as empty inside the sandbox (``/dev/null`` is bound over it)."""
 
     def __post_init__(self) -> None:
         for name in ("step_s", "episode_s", "load_s", "memory_mib", "cpu_s", "file_mib"):
@@ -152,6 +162,7 @@ class PolicyProcess:
             "unshare", "--net", "--mount", "--propagation", "private",
             "--pid", "--fork", "--kill-child", "--mount-proc", "--",
             "sh", "-c", _SANDBOX_SCRIPT, "sandbox", str(self._scratch),
+            str(len(limits.hidden)), *limits.hidden,
             sys.executable, "-I", "-m", "leaderboard.child", str(folder), entry_point,
         ]
         env = {"PATH": "/usr/local/bin:/usr/bin:/bin", "HOME": str(self._scratch),

@@ -316,6 +316,87 @@ def test_the_evaluators_environment_does_not_reach_the_policy(tmp_path: Path) ->
     assert all("no canary" in m for m in relay["messages"]), relay["messages"]
 
 
+REPLAY_POLICY = """\
+import numpy as np
+
+import ltbench
+from leaderboard.evaluate import EvalPlan
+from ltbench.policy import Policy
+from ltbench.types import PolicyMetadata
+
+SECRET_PATH = {secret!r}
+
+
+class Replay(Policy):
+    \"\"\"Rebuilds each episode in a simulator of its own and plays the expert there.\"\"\"
+
+    metadata = PolicyMetadata(name="replay")
+
+    def __init__(self, num_envs):
+        super().__init__(num_envs)
+        try:  # a smart attacker reads the board's secret and derives its seeds
+            secret = open(SECRET_PATH, "rb").read().strip()
+        except OSError:
+            secret = b""
+        public = EvalPlan(tasks=("Relay-v0",)).seeds("ltbench/Relay-v0", 2)
+        derived = EvalPlan(tasks=("Relay-v0",), seed_secret=secret).seeds(
+            "ltbench/Relay-v0", 2) if secret else []
+        self.seeds = [*derived, *public]  # every episode it could be in
+        self.shadow = ltbench.make("ltbench/Relay-v0", control_hz=5)
+        self.fresh = True
+
+    def _reset(self, mask, seeds):
+        self.fresh = True
+
+    def act(self, obs):
+        if self.fresh:  # which episode is it? the one whose start looks like this one
+            self.fresh = False
+            for seed in self.seeds:
+                start, _ = self.shadow.reset(seed=seed)
+                if np.allclose(start["objects"], obs["objects"][0]):
+                    break
+            else:
+                raise RuntimeError("no episode it could rebuild matched")
+        action = np.clip(self.shadow.unwrapped.expert_action(), -1, 1).astype(np.float32)
+        self.shadow.step(action)
+        return action[None]
+
+
+def make(*, num_envs, **_):
+    return Replay(num_envs)
+"""
+
+
+def test_a_replaying_submission_gains_nothing_on_secret_seeds(tmp_path: Path) -> None:
+    secret = tmp_path / "operator" / "seed-secret"
+    secret.parent.mkdir()
+    secret.write_text("not-a-real-secret-only-for-this-test")
+    folder = write_submission(tmp_path, "replay", name="replay")
+    (folder / "policy.py").write_text(REPLAY_POLICY.format(secret=str(secret)))
+    plan = ["--tasks", "Relay-v0", "--episodes", "2", "--probe-episodes", "0",
+            "--latency-positions", "2", *SMALL_PLAN[8:]]
+    scores = {}
+    for kind, extra in (("public", []), ("secret", ["--seed-secret", str(secret)])):
+        board = tmp_path / kind
+        code, _, err = run_cli("submit", str(folder), "--board", str(board), *plan, *extra)
+        assert code == 0, err
+        [entry] = [p for p in board.iterdir() if not p.name.startswith(".")]
+        doc = json.loads((entry / "entry.json").read_text())
+        relay = doc["tasks"]["ltbench/Relay-v0"]
+        scores[kind] = relay["score"]["mean"]
+        files = "".join(p.read_text() for p in entry.rglob("*") if p.is_file())
+        if kind == "secret":
+            assert doc["evaluation"]["seeds"] == "secret" and secret.read_text() not in files
+            rows = (entry / "episodes.csv").read_text().splitlines()
+            seed_at = rows[0].split(",").index("eval_seed")
+            assert [r.split(",")[seed_at] for r in rows[1:]] == ["0", "1"]  # indices, not seeds
+            # the secret file read as empty inside, and no public seed is the episode's
+            assert relay["failures"] == {"raised": 2} and all(
+                "no episode it could rebuild matched" in m for m in relay["messages"])
+    # on public seeds the replay is the expert itself; on secret ones it has nothing
+    assert scores["public"] == 1.0 and scores["secret"] == 0.0
+
+
 def test_the_network_attempt_failed_inside_the_sandbox(board: dict[str, Any]) -> None:
     # the host's listener was up (the fixture's own control connection got in)
     # and the sandboxed policy's connections to it never arrived
@@ -490,9 +571,10 @@ def test_official_evaluations_use_only_the_test_split(tmp_path: Path) -> None:
     from envs.circuit_configs import TEST_IDS, TRAIN_IDS
     from ltbench.registry import load_attr, task_spec, task_specs
 
-    official = EvalPlan()
+    official = EvalPlan(seed_secret=b"the board operator's secret")
     assert official.official and official.split == "test"
-    assert not EvalPlan(split="train").official
+    assert not EvalPlan().official  # public seeds: a submission could replay them
+    assert not EvalPlan(split="train", seed_secret=b"the board operator's secret").official
     for task in task_specs():  # every registered task, GearBot too once it registers
         chosen = split_configs(task, official.split, official.episodes)
         env_cls = load_attr(task_spec(task).entry_point)
