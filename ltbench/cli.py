@@ -289,7 +289,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     paths = run_demo(Path(args.out), steps=args.steps, episodes=args.episodes,
-                     workers=args.workers, cache=args.cache, progress=not args.no_progress)
+                     workers=args.workers, cache=args.cache, progress=not args.no_progress,
+                     demos=args.demos, probe_episodes=args.probe_episodes)
     report = paths["report"].read_text() if paths["report"].exists() else ""
     print("\n".join(line for line in report.splitlines() if line.startswith("|")))
     probes = probe_rows(Path(args.out))
@@ -491,6 +492,10 @@ def build_parser() -> ArgumentParser:
                    help="training steps per policy")
     p.add_argument("--episodes", type=positive_int, default=DEMO_EPISODES,
                    help="evaluation episodes per cell")
+    p.add_argument("--demos", type=positive_int, default=None,
+                   help="expert demonstrations (default: the tiny preset's 60)")
+    p.add_argument("--probe-episodes", type=positive_int, default=None,
+                   help="held-out expert episodes per memory probe (default: the probe's)")
     p.add_argument("--workers", type=positive_int, default=2)
     p.add_argument("--cache", default=None, help="checkpoint and dataset cache (default "
                                                  "$LTBENCH_CACHE)")

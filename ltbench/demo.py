@@ -31,12 +31,16 @@ DEMO_EPISODES = 10
 
 def run_demo(out: Path, *, steps: int = DEMO_STEPS, episodes: int = DEMO_EPISODES,
              contexts: tuple[int, ...] = DEMO_CONTEXTS, workers: int = 2,
-             cache: str | None = None, progress: bool = True) -> dict[str, Path]:
-    """Run the demo sweep into ``out``; returns its files (results, report, plots)."""
+             cache: str | None = None, progress: bool = True,
+             demos: int | None = None, probe_episodes: int | None = None) -> dict[str, Path]:
+    """Run the demo sweep into ``out``; returns its files (results, report, plots).
+    ``demos`` and ``probe_episodes`` shrink the preset's demonstrations and the
+    probe's episodes (a smoke test of the command; ``None`` keeps them)."""
     from ltbench.reproduce import Overrides, reproduce
 
     overrides = Overrides(steps=steps, episodes=episodes, context_lengths=contexts,
-                          policies=DEMO_POLICIES)
+                          policies=DEMO_POLICIES, demo_episodes=demos,
+                          probe_episodes=probe_episodes)
     result = reproduce("scaling", "tiny", out, overrides=overrides, workers=workers,
                        cache=cache, progress=progress)
     if result.failed:

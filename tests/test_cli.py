@@ -82,12 +82,14 @@ def test_a_wrong_argument_prints_one_line_and_exits_2(
 
 
 def test_demo_runs_a_context_sweep_and_writes_results_report_and_plots(tmp_path: Path) -> None:
-    """``make demo``'s command, shrunk to one training step and one episode a cell."""
+    """``make demo``'s command, shrunk to one training step and one episode a
+    cell, 8 demonstrations and 2 probe episodes."""
     from ltbench.demo import DEMO_CONTEXTS, DEMO_POLICIES
     from ltbench.results import read_rows
 
     out = tmp_path / "demo"
     printed = ltbench("demo", "--out", str(out), "--steps", "1", "--episodes", "1",
+                      "--demos", "8", "--probe-episodes", "2",
                       "--cache", str(tmp_path / "cache"), "--no-progress").stdout
     rows = read_rows(out / "results.csv")
     assert {r["policy"] for r in rows} == set(DEMO_POLICIES)
@@ -167,7 +169,7 @@ def test_rollout_video_writes_the_named_file_or_one_per_episode(tmp_path: Path) 
             "--episodes", "2", "--video", str(tmp_path / "many"))
     assert sorted(p.name for p in (tmp_path / "many").iterdir()) == [
         "random-episode-0.mp4", "random-episode-1.mp4"]
-    done = ltbench("rollout", "--task", "Relay-v0", "--policy", "random", "--control-hz", "5",
+    done = ltbench("rollout", "--task", "Relay-v0", "--policy", "expert", "--control-hz", "5",
                    "--episodes", "2", "--video", str(tmp_path / "two.mp4"))
     written = [tmp_path / "two-0.mp4", tmp_path / "two-1.mp4"]
     assert all(p.stat().st_size > 1000 for p in written)

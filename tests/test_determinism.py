@@ -45,10 +45,15 @@ def rollout_hash(task: str, seed: int, obs_mode: str, steps: int) -> str:
     return h.hexdigest()
 
 
+EPISODE_HZ = {"control_hz": 5}
+"""The runner's whole episodes run at 5 Hz: the same simulator and code paths
+as at 30 Hz (``substeps`` physics steps a control step), six times fewer steps."""
+
+
 def episode_hashes(task: str) -> dict[str, str]:
     """Whole-episode hashes from the runner, for the expert and the random policy."""
     return {
-        policy: next(run_episodes(task, policy, seed=11)).sha256
+        policy: next(run_episodes(task, policy, seed=11, env_kwargs=EPISODE_HZ)).sha256
         for policy in ("expert", "random")
     }
 
@@ -66,15 +71,9 @@ def test_same_seed_same_hash(task_id: str, obs_mode: str) -> None:
     assert rollout_hash(task_id, 4, obs_mode, SHORT[obs_mode]) != a
 
 
-def test_runner_hash_is_reproducible(task_id: str) -> None:
-    first = episode_hashes(task_id)
-    assert episode_hashes(task_id) == first
-    assert first["expert"] != first["random"]
-    other = next(run_episodes(task_id, "expert", seed=12)).sha256
-    assert other != first["expert"]
-
-
 def test_fresh_process_gives_the_same_hashes(task_id: str) -> None:
+    """Rollouts and the runner's whole episodes (expert and random) hash the same
+    in a fresh process, with another string-hash salt; seeds tell episodes apart."""
     code = (
         "import json, sys; sys.path.insert(0, sys.argv[1]);"
         "from test_determinism import all_hashes;"
@@ -86,7 +85,11 @@ def test_fresh_process_gives_the_same_hashes(task_id: str) -> None:
         capture_output=True, text=True, check=True, env=env, timeout=300,
     )
     theirs = json.loads(out.stdout.strip().splitlines()[-1])
-    assert theirs == all_hashes(task_id)
+    mine = all_hashes(task_id)
+    assert theirs == mine  # the runner's whole episodes too, in another process
+    assert mine["expert"] != mine["random"]
+    other = next(run_episodes(task_id, "expert", seed=12, env_kwargs=EPISODE_HZ)).sha256
+    assert other != mine["expert"]
 
 
 # ------------------------------------------------------------------ the seed
