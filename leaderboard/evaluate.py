@@ -283,8 +283,8 @@ def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
     """The memory probe's summary and its rows; a failure is the summary's ``error``."""
     from ltbench.probe import RunInfo, probe_policy
 
-    probe_set = _probe_set(task, tuple(plan.seeds(task, plan.probe_episodes, "probe")),
-                           staged.control_hz, "rgb" in staged.obs_mode)
+    seeds = tuple(plan.seeds(task, plan.probe_episodes, "probe"))
+    probe_set = _probe_set(task, seeds, staged.control_hz, "rgb" in staged.obs_mode)
     started: list[SandboxedPolicy] = []
     start = _starter(staged, task, plan.seed, plan.limits, started)
     try:
@@ -298,7 +298,7 @@ def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
     doc = result.document
     rows = result.rows()
     if plan.seed_secret is not None:  # the rows name each episode by its index, not its seed
-        index = {seed: i for i, seed in enumerate(plan.seeds(task, plan.probe_episodes, "probe"))}
+        index = {seed: i for i, seed in enumerate(seeds)}
         rows = [{**r, "eval_seed": index[int(r["eval_seed"])]} for r in rows]
     keep = ("accuracy", "accuracy_low", "accuracy_high", "chance", "decisions", "correct")
     return ({k: doc[k] for k in keep} | {"configs": sorted({e.config for e in probe_set.episodes

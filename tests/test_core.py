@@ -6,6 +6,7 @@ import multiprocessing as mp
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -80,14 +81,19 @@ def _writer(path: str, start: int) -> None:
         append_rows(path, [_row(i)])
 
 
-def test_concurrent_appends_never_interleave(tmp_path: Path) -> None:
-    path = str(tmp_path / "r.csv")
-    procs = [mp.get_context("spawn").Process(target=_writer, args=(path, k * 1000))
+def _two_writers(target: Any, path: str) -> None:
+    """Run ``target(path, start)`` in two spawned processes at once (starts 0 and 1000)."""
+    procs = [mp.get_context("spawn").Process(target=target, args=(path, k * 1000))
              for k in range(2)]
     for p in procs:
         p.start()
     for p in procs:
         p.join(60)
+
+
+def test_concurrent_appends_never_interleave(tmp_path: Path) -> None:
+    path = str(tmp_path / "r.csv")
+    _two_writers(_writer, path)
     rows = read_rows(path)
     assert len(rows) == 400
     assert len({row_key(r) for r in rows}) == 400
@@ -107,12 +113,7 @@ def test_concurrent_writers_migrating_an_old_file_lose_no_row(tmp_path: Path) ->
     path.write_text(",".join(old) + "\n")
     append_rows(path, [_row(i) for i in range(10)], columns=COLUMNS)  # in the old columns
     assert path.read_text().splitlines()[0] == ",".join(old)
-    procs = [mp.get_context("spawn").Process(target=_setting_writer, args=(str(path), k * 1000))
-             for k in range(2)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(60)
+    _two_writers(_setting_writer, str(path))
     rows = read_rows(path)
     assert path.read_text().splitlines()[0] == ",".join(COLUMNS)  # migrated once, by one
     assert len(rows) == 210 and len({row_key(r) for r in rows}) == 210
