@@ -64,7 +64,7 @@ from envs.scene import (
 )
 from envs.visibility import Visibility
 from ltbench.errors import ActionError, ConfigError, UnknownNameError
-from ltbench.types import ACTION_DIM, ARM_NAMES, CAMERAS, OBS_MODES
+from ltbench.types import ACTION_DIM, ARM_NAMES, CAMERAS, OBS_MODES, TaskSpec
 
 MAX_SPEED = 0.15
 """Largest mocap speed in m/s (an action of 1 on one axis)."""
@@ -105,6 +105,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012
 
+    task: ClassVar[TaskSpec]
+    """The registry entry: its ``episode_seconds`` is the episode's time limit."""
     task_id: ClassVar[str]
     object_names: ClassVar[tuple[str, ...]]
     stage_names: ClassVar[tuple[str, ...]]
@@ -153,6 +155,13 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.image_size = int(image_size)
         self.render_size = render_size
         self.metadata = {**self.metadata, "render_fps": round(self.control_hz)}
+        self.max_episode_steps = self.task.max_episode_steps(self.control_hz)
+        """The time limit in control steps: the task's simulated seconds at
+        this control rate. The env truncates there itself (as dm_control
+        does), so ``gym.make``, ``gym.make_vec`` and Minari's
+        ``recover_environment`` end an episode where ``ltbench.make`` does,
+        at every rate. It counts from the episode's first step: the steps of
+        a reset's expert prefix count too."""
         self._default_perturbations = resolve_schedules(perturbations, self.hooks)
 
         self.model, self.grippers = self._build_model()
@@ -281,7 +290,9 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._result = result
         self._note_stage(result)
         terminated = result.success or result.broken is not None
-        return self._observation(), result.score - previous, terminated, False, self._info(result)
+        truncated = not terminated and self.step_count >= self.max_episode_steps
+        return (self._observation(), result.score - previous, terminated, truncated,
+                self._info(result))
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -539,7 +550,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
                 f"options['until_stage'] must be a stage name or index in "
                 f"[0, {len(self.stage_names) - 1}], got {options.get('until_stage')!r}"
             )
-        limit = int(options.get("prefix_max_steps", 100_000))
+        limit = min(int(options.get("prefix_max_steps", 100_000)), self.max_episode_steps)
         while self.result.stage < until:
             if self.step_count >= limit or self.result.broken is not None:
                 raise RuntimeError(

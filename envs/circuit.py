@@ -45,7 +45,7 @@ from envs.scene import (
 )
 from envs.specs import CIRCUIT
 from ltbench.errors import ConfigError
-from ltbench.types import ARM_NAMES
+from ltbench.types import ARM_NAMES, TaskSpec
 
 # ------------------------------------------------------------------ constants
 PARTS = ("red_led", "green_led", "colorful_led", "lamp", "motor", "wire_a", "wire_b",
@@ -277,8 +277,8 @@ class CircuitEnv(LtbenchEnv):
     robot phase. The demonstration lasts 10 to 20 s.
 
     ## Episode End
-    Success, or a broken rule (terminated). The time limit (90 s, in control
-    steps at 30 Hz; ``ltbench.make`` rescales it) truncates; in ``one_shot``
+    Success, or a broken rule (terminated). The time limit (90 s of simulated
+    time, at every control rate) truncates; in ``one_shot``
     mode it includes the demonstration. The expert needs 20 to 35 s in
     ``language`` mode and 35 to 55 s in ``one_shot`` mode.
 
@@ -299,6 +299,7 @@ class CircuitEnv(LtbenchEnv):
     - v0: first version.
     """
 
+    task: ClassVar[TaskSpec] = CIRCUIT
     task_id: ClassVar[str] = CIRCUIT.id
     object_names: ClassVar[tuple[str, ...]] = PARTS + EXTRA_OBJECTS
     stage_names: ClassVar[tuple[str, ...]] = (

@@ -33,7 +33,7 @@ from envs.scene import (
 )
 from envs.specs import GEAR_BOT
 from envs.visibility import Visibility
-from ltbench.types import ARM_NAMES, CAMERAS
+from ltbench.types import ARM_NAMES, CAMERAS, TaskSpec
 
 # ------------------------------------------------------------------ geometry
 CHASSIS_HALF = (0.09, 0.05, 0.065)
@@ -334,9 +334,8 @@ class GearBotEnv(LtbenchEnv):
     either side, fingers down.
 
     ## Episode End
-    Success after ``remote``. The time limit (450 s, registered in control
-    steps at 30 Hz; ``ltbench.make`` rescales it to ``control_hz``)
-    truncates. The expert needs about five minutes (8841 to 9087 control
+    Success after ``remote``. The time limit (450 s of simulated time, at
+    every control rate) truncates. The expert needs about five minutes (8841 to 9087 control
     steps at 30 Hz over seeds 0-19, 295 to 303 s).
 
     ## Perturbations
@@ -357,6 +356,7 @@ class GearBotEnv(LtbenchEnv):
     - v0: first version.
     """
 
+    task: ClassVar[TaskSpec] = GEAR_BOT
     task_id: ClassVar[str] = GEAR_BOT.id
     object_names: ClassVar[tuple[str, ...]] = ROLES
     stage_names: ClassVar[tuple[str, ...]] = (*EVENTS, "done")

@@ -41,7 +41,7 @@ from envs.scene import (
     quat_mul,
 )
 from envs.specs import PUP_GO_CAR
-from ltbench.types import ARM_NAMES
+from ltbench.types import ARM_NAMES, TaskSpec
 
 # ------------------------------------------------------------------ geometry
 CAR_HALF = (0.07, 0.035, 0.04)
@@ -283,8 +283,8 @@ class PupGoCarEnv(LtbenchEnv):
 
     ## Episode End
     Success after ``hand_drill_left``, or a broken rule (a second failed
-    wheel attempt). The time limit (180 s, registered in control steps at
-    30 Hz; ``ltbench.make`` rescales it to ``control_hz``) truncates. The
+    wheel attempt). The time limit (180 s of simulated time, at every
+    control rate) truncates. The
     expert needs about 90 s (2650 to 2710 control steps at 30 Hz).
 
     ## Perturbations
@@ -307,6 +307,7 @@ class PupGoCarEnv(LtbenchEnv):
     - v0: first version.
     """
 
+    task: ClassVar[TaskSpec] = PUP_GO_CAR
     task_id: ClassVar[str] = PUP_GO_CAR.id
     object_names: ClassVar[tuple[str, ...]] = ("car_body", "roof", "tire", "drill")
     stage_names: ClassVar[tuple[str, ...]] = (*(name for name, _ in MILESTONES), "done")

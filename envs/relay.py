@@ -18,6 +18,7 @@ from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import PrefixRubric, RubricResult
 from envs.scene import TABLE_Z, TIP_BELOW_PALM, add_grippers, build_arena, compile_model
 from envs.specs import RELAY
+from ltbench.types import TaskSpec
 
 PAD_HALF = (0.035, 0.035, 0.008)
 BUTTON_SIZE = (0.028, 0.008)
@@ -115,9 +116,8 @@ class RelayEnv(LtbenchEnv):
     from behind, descending on a slant and rising straight up.
 
     ## Episode End
-    Success after the button press, or a broken rule. The time limit (32 s,
-    registered in control steps at 30 Hz; ``ltbench.make`` rescales it to
-    ``control_hz``) truncates. The expert needs about 20 s.
+    Success after the button press, or a broken rule. The time limit (32 s
+    of simulated time, at every control rate) truncates. The expert needs about 20 s.
 
     ## Perturbations
     ``push_gripper``: moves the right gripper's target 6 cm in a random
@@ -134,6 +134,7 @@ class RelayEnv(LtbenchEnv):
     - v0: first version.
     """
 
+    task: ClassVar[TaskSpec] = RELAY
     task_id: ClassVar[str] = RELAY.id
     object_names: ClassVar[tuple[str, ...]] = ("pad_a", "pad_b", "button")
     stage_names: ClassVar[tuple[str, ...]] = (

@@ -22,15 +22,11 @@ register_gymnasium()
 
 
 def make(task: str, **kwargs: Any) -> gym.Env[Any, Any]:
-    """``gymnasium.make`` with the time limit scaled to ``control_hz``.
+    """``gymnasium.make`` of a task given with or without ``ltbench/``.
 
-    Gymnasium registers each task's time limit at its default control rate;
-    this helper recomputes it when ``control_hz`` is given, so an episode
-    lasts the same simulated time at every rate.
-    """
+    The episode ends at the task's time limit in simulated seconds at every
+    ``control_hz``: the env truncates itself (``env.unwrapped.max_episode_steps``),
+    the same through plain ``gymnasium.make``."""
     from ltbench.registry import task_spec
 
-    spec = task_spec(task)
-    hz = kwargs.get("control_hz")
-    steps = spec.max_episode_steps(float(hz) if hz is not None else None)
-    return gym.make(spec.id, max_episode_steps=steps, **kwargs)
+    return gym.make(task_spec(task).id, **kwargs)

@@ -55,16 +55,17 @@ def task_spec(name: str) -> TaskSpec:
 
 
 def register_gymnasium() -> None:
-    """Register every task with gymnasium under the ``ltbench/`` namespace."""
+    """Register every task with gymnasium under the ``ltbench/`` namespace.
+
+    With no ``max_episode_steps``: a task's time limit is in simulated
+    seconds (``TaskSpec.episode_seconds``) and the env truncates itself at
+    its control rate, so no ``TimeLimit`` wrapper counts steps of one rate
+    (a ``max_episode_steps`` given to ``gym.make`` still adds one)."""
     import gymnasium as gym
 
     for spec in task_specs().values():
         if spec.id not in gym.registry:
-            gym.register(
-                id=spec.id,
-                entry_point=spec.entry_point,
-                max_episode_steps=spec.max_episode_steps(),
-            )
+            gym.register(id=spec.id, entry_point=spec.entry_point)
 
 
 @cache

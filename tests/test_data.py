@@ -95,6 +95,25 @@ def test_expert_dataset_loads_with_minari_and_round_trips_exactly(
     assert episodes[0].instruction == raw.observations["instruction"][0]
 
 
+def test_the_recovered_environment_truncates_at_the_time_limit_at_5_hz(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _collect(tmp_path, episodes=1, control_hz=5)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    dataset = minari.load_dataset("ltbench/Relay-v0/expert-train-v0")
+    env = dataset.recover_environment()
+    limit = round(task_specs()[RELAY_ID].episode_seconds * 5)
+    try:
+        assert env.unwrapped.control_hz == 5
+        env.reset(seed=0)
+        zeros = np.zeros(env.action_space.shape, np.float32)
+        for t in range(1, limit + 1):
+            _, _, terminated, truncated, _ = env.step(zeros)
+            assert not terminated and truncated == (t == limit), t
+    finally:
+        env.close()
+
+
 def test_dataset_metadata_names_env_split_seeds_and_versions(expert_root: Path) -> None:
     import mujoco
 

@@ -302,16 +302,21 @@ def test_random_action_soak(task_id: str) -> None:
     assert episodes >= 2
 
 
-@pytest.mark.parametrize("control_hz", [None, 10])
-def test_time_limit_truncates(task_id: str, control_hz: int | None) -> None:
+@pytest.mark.parametrize("control_hz", [None, 5])
+def test_time_limit_truncates_through_plain_gymnasium(task_id: str,
+                                                      control_hz: int | None) -> None:
+    """The env truncates itself at the task's simulated seconds, so plain
+    ``gym.make`` (what SB3, RecordVideo scripts and Minari use) ends an
+    episode where ``ltbench.make`` does, at every control rate."""
     spec = task_spec(task_id)
-    assert gym.spec(spec.id).max_episode_steps == spec.max_episode_steps()
+    assert gym.spec(spec.id).max_episode_steps is None  # no TimeLimit counting one rate's steps
     kwargs = {} if control_hz is None else {"control_hz": control_hz}
-    env = _make(task_id, **kwargs)
     hz = spec.default_control_hz if control_hz is None else control_hz
     limit = round(spec.episode_seconds * hz)
-    assert env.spec is not None and env.spec.max_episode_steps == limit
+    env = gym.make(spec.id, **kwargs)
+    ours = _make(task_id, **kwargs)
     try:
+        assert env.unwrapped.max_episode_steps == ours.unwrapped.max_episode_steps == limit
         env.reset(seed=0)
         for t in range(1, limit + 1):
             _, _, terminated, truncated, _ = env.step(np.zeros(ACTION_DIM, np.float32))
@@ -319,5 +324,37 @@ def test_time_limit_truncates(task_id: str, control_hz: int | None) -> None:
             assert truncated == (t == limit), t
         # the same simulated time at every control rate
         assert env.unwrapped.data.time == pytest.approx(spec.episode_seconds, abs=1.0 / hz)
+    finally:
+        env.close()
+        ours.close()
+
+
+def test_make_vec_truncates_at_the_time_limit_at_5_hz() -> None:
+    spec = task_spec("Relay-v0")
+    limit = round(spec.episode_seconds * 5)
+    envs = gym.make_vec(spec.id, num_envs=2, vectorization_mode="sync", control_hz=5)
+    try:
+        envs.reset(seed=0)
+        zeros = np.zeros((2, ACTION_DIM), np.float32)
+        for t in range(1, limit + 1):
+            _, _, terminated, truncated, _ = envs.step(zeros)
+            assert not terminated.any(), t
+            assert truncated.tolist() == [t == limit] * 2, t
+    finally:
+        envs.close()
+
+
+def test_a_prefix_counts_towards_the_time_limit() -> None:
+    """The time limit counts from the episode's first step: after an expert
+    prefix of k steps, the episode truncates k steps earlier."""
+    env = _make("Relay-v0", control_hz=5)
+    try:
+        env.reset(seed=0, options={"prefix": "expert", "until_stage": "tap_b"})
+        u = env.unwrapped
+        played = u.step_count
+        assert played > 0
+        for t in range(played + 1, u.max_episode_steps + 1):
+            _, _, terminated, truncated, _ = env.step(np.zeros(ACTION_DIM, np.float32))
+            assert not terminated and truncated == (t == u.max_episode_steps), t
     finally:
         env.close()
