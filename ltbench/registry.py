@@ -45,8 +45,9 @@ def task_id(name: str) -> str:
     """The full id of a task given with or without the ``ltbench/`` prefix."""
     full = name if name.startswith(NAMESPACE) else NAMESPACE + name
     specs = task_specs()
-    if full not in specs:
-        raise UnknownNameError("task", name, specs)
+    if full not in specs:  # suggest from the short names, which are what users type
+        short = [s.removeprefix(NAMESPACE) for s in specs]
+        raise UnknownNameError("task", name.removeprefix(NAMESPACE), short)
     return full
 
 

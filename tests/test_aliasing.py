@@ -92,7 +92,7 @@ def test_relay_stage_probe_meets_the_targets() -> None:
 
 
 def test_unknown_task_is_named() -> None:
-    with pytest.raises(UnknownNameError, match="Did you mean 'ltbench/Relay-v0'"):
+    with pytest.raises(UnknownNameError, match="Did you mean 'Relay-v0'"):
         collect_expert_trajectories("ltbench/Rellay-v0", [0])
 
 
