@@ -1,21 +1,27 @@
 """Run a submission's policy in a sandboxed subprocess and talk to it over a pipe.
 
-The sandbox (Linux, util-linux's ``unshare`` and ``setpriv``):
+The sandbox (Linux, util-linux's ``unshare`` and ``setpriv``, coreutils' ``chroot``):
 
 - **no network**: the process gets a network namespace of its own
   (``unshare --net``), whose only interface, loopback, is down: every
   connection fails with ``Network is unreachable``, to 127.0.0.1 as to
   anywhere else;
-- **a read-only filesystem**: in a mount namespace of its own every mount is
-  remounted read-only, but for an empty ``tmpfs`` scratch folder (``HOME``
-  and ``TMPDIR``), so a policy cannot touch the board, the other entries or
-  the evaluator's code;
-- **no privileges**: all capabilities are dropped (bounding set emptied,
-  ``no_new_privs``) before Python starts, so the read-only mounts cannot be
-  undone; a mount that cannot be made read-only refuses the sandbox (it
-  never starts less isolated than this says);
+- **a root of its own**: in a mount namespace of its own, a read-only tmpfs
+  holding read-only binds of only what the policy needs (:func:`sandbox_binds`:
+  the system's programs and libraries, the Python runtime and virtual
+  environment, ltbench's own packages, the staged submission), ``/dev``'s
+  five harmless devices, its own ``/proc`` and a scratch ``tmpfs`` at ``/tmp``
+  (``HOME`` and ``TMPDIR``; :attr:`SandboxLimits.scratch_mib`), entered with
+  ``chroot``: no host home folder, host ``/tmp``, Unix socket, board or
+  secret is there to read, write or connect to. Any step of building it that
+  fails refuses the sandbox (it never starts less isolated than this says);
+- **an unprivileged uid of its own** (from :data:`SANDBOX_UID_BASE`, no host
+  user's) with no supplementary groups, all capabilities dropped (bounding
+  set emptied, ``no_new_privs``) before Python starts, so nothing of the
+  above can be undone;
 - **no secrets**: the files named in :attr:`SandboxLimits.hidden` (the
-  board's seed secret) read as empty inside;
+  board's seed secret) are not in its root, and read as empty should one
+  lie inside a bound folder;
 - **its own processes only**: a PID namespace of its own (``unshare --pid
   --fork --mount-proc``), so ``/proc`` lists only the policy's processes,
   no evaluator or host process can be signalled (or its environment read),
@@ -26,7 +32,8 @@ The sandbox (Linux, util-linux's ``unshare`` and ``setpriv``):
   torch, ltbench) are importable as libraries;
 - **resource limits** (``setrlimit`` before the sandbox starts, inherited and
   not raisable without privileges): address space (``RLIMIT_AS``, the memory
-  limit), CPU seconds (``RLIMIT_CPU``, a backstop) and file size;
+  limit), CPU seconds (``RLIMIT_CPU``, a backstop), file size and processes
+  (``RLIMIT_NPROC`` of its own uid: a fork bomb stops there);
 - **time limits**, kept by the evaluator: every answer must arrive within
   the per-step limit (the load limit for building the policy), and an
   episode's answers together within the per-episode limit.
@@ -43,6 +50,8 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import importlib.util
+import itertools
 import os
 import resource
 import shutil
@@ -73,26 +82,91 @@ from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMet
 STDERR_TAIL_BYTES = 16 * 1024
 """How much of a policy's standard error is kept for failure messages."""
 
-# In the new mount namespace: the hidden files masked (/dev/null bound over
-# each), every mount read-only, a tmpfs scratch folder, then all capabilities
-# dropped before the command runs. "$1" is the scratch folder, "$2" the count
-# of hidden files that follow it, the rest is the command.
+# In the new mount and PID namespaces (this shell is PID 1's parent-to-be):
+# build a root of its own on a tmpfs holding only the read-only binds it is
+# given, a /dev of five devices, a /proc of the namespace and the scratch
+# tmpfs at /tmp; mask the hidden files that fall inside a bind; make the root
+# read-only; then chroot into it and drop to the sandbox's uid with no
+# capabilities before the command runs. Arguments: the root (an empty host
+# folder), the uid, the scratch size in MiB, the count of binds and the binds,
+# the count of hidden files and the files, the working folder, the command.
+# Any step that fails refuses the sandbox (set -e, and each mount checked).
 _SANDBOX_SCRIPT = r"""
-set -u
-scratch="$1"; hidden="$2"; shift 2
-while [ "$hidden" -gt 0 ]; do
-  mount --bind /dev/null "$1" || { echo "sandbox: could not hide $1" >&2; exit 1; }
-  shift; hidden=$((hidden - 1))
+set -eu
+fail() { echo "sandbox: $*" >&2; exit 1; }
+root="$1"; uid="$2"; scratch_mib="$3"; count="$4"; shift 4
+mount -t tmpfs -o size=1m,mode=755 ltbench-root "$root" || fail "no root tmpfs"
+mkdir "$root/tmp"  # the scratch first: a bind under /tmp (the staged submission) goes on it
+mount -t tmpfs -o "size=${scratch_mib}m,mode=1777,nosuid,nodev" ltbench-scratch "$root/tmp" \
+  || fail "no scratch tmpfs"
+while [ "$count" -gt 0 ]; do
+  src="$1"; shift; count=$((count - 1))
+  if [ -L "$src" ]; then  # a top-level link of a merged /usr (/bin -> usr/bin)
+    ln -s "$(readlink "$src")" "$root$src" || fail "could not link $src"; continue
+  fi
+  if [ -d "$src" ]; then mkdir -p "$root$src"
+  else mkdir -p "$root$(dirname "$src")"; : > "$root$src"; fi
+  mount --bind "$src" "$root$src" || fail "could not bind $src"
+  mount -o remount,bind,ro "$root$src" || fail "could not make $src read-only"
 done
-failed=$(awk '{print $5}' /proc/self/mountinfo | while read -r mp; do
-  mount -o remount,bind,ro "$(printf '%b' "$mp")" 2>/dev/null || printf '%s ' "$mp"
-done)
-if [ -n "$failed" ]; then
-  echo "sandbox: could not make these mounts read-only: $failed" >&2; exit 1
-fi
-mount -t tmpfs -o size=64m,mode=1777 ltbench-scratch "$scratch" || exit 1
-exec setpriv --bounding-set=-all --inh-caps=-all --no-new-privs -- "$@"
+count="$1"; shift
+while [ "$count" -gt 0 ]; do
+  if [ -e "$root$1" ]; then
+    mount --bind /dev/null "$root$1" || fail "could not hide $1"
+  fi
+  shift; count=$((count - 1))
+done
+workdir="$1"; shift
+mkdir "$root/dev" "$root/proc"
+mount -t tmpfs -o size=64k,mode=755 ltbench-dev "$root/dev" || fail "no /dev"
+for dev in null zero full random urandom; do
+  : > "$root/dev/$dev"; mount --bind "/dev/$dev" "$root/dev/$dev" || fail "no /dev/$dev"
+done
+mount -o remount,ro "$root/dev" || fail "could not make /dev read-only"
+mount -t proc -o nosuid,nodev,noexec proc "$root/proc" || fail "no /proc"
+mount -o remount,ro "$root" || fail "could not make the root read-only"
+exec chroot "$root" setpriv --reuid="$uid" --regid="$uid" --clear-groups \
+  --bounding-set=-all --inh-caps=-all --no-new-privs -- \
+  sh -c 'cd "$0" && exec "$@"' "$workdir" "$@"
 """
+
+SANDBOX_UID_BASE = 1_500_000_000
+"""Sandboxed policies run as uids from here up, none of them a host user's:
+each sandbox its own (from the evaluator's PID and a counter), so one
+sandbox's process limit (``RLIMIT_NPROC`` counts a uid's processes) and
+signals never reach another's."""
+
+_SYSTEM_PATHS = ("/usr", "/bin", "/sbin", "/lib", "/lib32", "/lib64", "/libx32",
+                 "/etc/ld.so.cache", "/sys/devices/system/cpu")
+"""Host paths every sandbox sees, read-only: the system's programs and shared
+libraries, the loader's cache, and the CPU list that torch reads."""
+
+_PACKAGES = ("leaderboard", "ltbench", "envs", "baselines", "robottt")
+"""The packages a policy may import from ltbench's own install."""
+
+_uids = itertools.count()
+
+
+def sandbox_binds(folder: Path) -> list[str]:
+    """The host paths a sandbox sees (read-only): the system's, the Python
+    runtime (its prefix, the virtual environment's, ``sys.path``), ltbench's
+    own packages, and the staged submission ``folder``. Nothing else of the
+    host: no home folder (the runtime may live in one: only its folder is
+    bound), no host ``/tmp``, no sockets, no secrets."""
+    paths = [p for p in _SYSTEM_PATHS if os.path.lexists(p)]
+    links = {p for p in paths if os.path.islink(p)}
+    python = [sys.base_prefix, sys.prefix]  # what ``python -I`` puts on sys.path
+    for name in _PACKAGES:
+        spec = importlib.util.find_spec(name)
+        python += list(spec.submodule_search_locations or []) if spec else []
+    real = sorted({os.path.realpath(p) for p in [*python, str(folder)] if os.path.exists(p)})
+    real = [p for p in real if p != "/"]
+    kept: list[str] = []
+    for path in real:  # a path inside another bound one comes with it
+        inside = [*kept, *(p for p in paths if p not in links)]
+        if not any(path == k or path.startswith(k.rstrip("/") + "/") for k in inside):
+            kept.append(path)
+    return [*paths, *kept]
 
 
 class PolicyFailure(LtbenchError):
@@ -122,12 +196,19 @@ class SandboxLimits:
     """CPU seconds of one process (``RLIMIT_CPU``): a backstop behind the time limits."""
     file_mib: int = 64
     """Largest file the process may write (``RLIMIT_FSIZE``), in MiB."""
+    processes: int = 64
+    """Processes and threads the policy may run at once (``RLIMIT_NPROC`` of
+    its own uid): a fork bomb stops there."""
+    scratch_mib: int = 64
+    """Size of the scratch tmpfs (``/tmp``, also ``HOME``): a policy that fills
+    it gets "No space left on device", and the host's disk is never touched."""
     hidden: tuple[str, ...] = ()
     """Host files the policy must not read (the board's seed secret): each
     reads as empty inside the sandbox (``/dev/null`` is bound over it)."""
 
     def __post_init__(self) -> None:
-        for name in ("step_s", "episode_s", "load_s", "memory_mib", "cpu_s", "file_mib"):
+        for name in ("step_s", "episode_s", "load_s", "memory_mib", "cpu_s", "file_mib",
+                     "processes", "scratch_mib"):
             value = getattr(self, name)
             if not value > 0:
                 raise ConfigError(f"sandbox limit {name} must be > 0, got {value}")
@@ -143,12 +224,23 @@ def derived_seed(seed: int | None) -> int | None:
 
 def check_sandbox_tools() -> None:
     """Raise :class:`ConfigError` unless the sandbox can be built here."""
-    missing = [t for t in ("unshare", "setpriv", "mount", "awk") if shutil.which(t) is None]
+    missing = [t for t in ("unshare", "setpriv", "mount", "chroot") if shutil.which(t) is None]
     if missing:
-        raise ConfigError(f"the sandbox needs {', '.join(missing)} (util-linux, mount, awk)")
+        raise ConfigError(f"the sandbox needs {', '.join(missing)} (util-linux, coreutils)")
     if os.geteuid() != 0:
         raise ConfigError("the sandbox needs root (network and mount namespaces, "
                           "read-only remounts); run ltbench submit as root or in a container")
+
+
+def _readable(folder: Path) -> None:
+    """Let the sandbox's uid read the staged submission (``tempfile`` makes
+    folders only its owner can read); its parents inside the sandbox are the
+    root's, which anyone may enter."""
+    for path in [folder, *folder.rglob("*")]:
+        if path.is_symlink():
+            continue
+        mode = path.stat().st_mode
+        path.chmod(mode | (0o555 if path.is_dir() else 0o444))
 
 
 class PolicyProcess:
@@ -157,17 +249,20 @@ class PolicyProcess:
     def __init__(self, folder: Path, entry_point: str, limits: SandboxLimits) -> None:
         check_sandbox_tools()
         self.limits = limits
-        self._scratch = Path(tempfile.mkdtemp(prefix="ltbench-sandbox-"))
+        self.uid = SANDBOX_UID_BASE + (os.getpid() % 100_000) * 1000 + next(_uids) % 1000
+        self._root = Path(tempfile.mkdtemp(prefix="ltbench-sandbox-"))  # where its root is mounted
+        _readable(folder)
+        binds = sandbox_binds(folder)
         command = [
             "unshare", "--net", "--mount", "--propagation", "private",
             "--pid", "--fork", "--kill-child", "--mount-proc", "--",
-            "sh", "-c", _SANDBOX_SCRIPT, "sandbox", str(self._scratch),
-            str(len(limits.hidden)), *limits.hidden,
+            "sh", "-c", _SANDBOX_SCRIPT, "sandbox", str(self._root), str(self.uid),
+            str(limits.scratch_mib), str(len(binds)), *binds,
+            str(len(limits.hidden)), *limits.hidden, str(folder),
             sys.executable, "-I", "-m", "leaderboard.child", str(folder), entry_point,
         ]
-        env = {"PATH": "/usr/local/bin:/usr/bin:/bin", "HOME": str(self._scratch),
-               "TMPDIR": str(self._scratch), "LANG": "C.UTF-8", "OMP_NUM_THREADS": "1",
-               "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        env = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+               "HOME": "/tmp", "TMPDIR": "/tmp", "LANG": "C.UTF-8", "OMP_NUM_THREADS": "1",
                "PYTHONDONTWRITEBYTECODE": "1"}
         self.proc = subprocess.Popen(
             command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -210,6 +305,9 @@ class PolicyProcess:
         resource.setrlimit(resource.RLIMIT_CPU, (self.limits.cpu_s, self.limits.cpu_s + 5))
         resource.setrlimit(resource.RLIMIT_FSIZE, (self.limits.file_mib * mib,) * 2)
         resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+        # counts the processes (and threads) of the sandbox's own uid; root,
+        # which builds the sandbox, is exempt until setpriv drops to that uid
+        resource.setrlimit(resource.RLIMIT_NPROC, (self.limits.processes,) * 2)
 
     def _drain_stderr(self) -> None:
         """Keep the last :data:`STDERR_TAIL_BYTES` of the process's stderr."""
@@ -296,7 +394,7 @@ class PolicyProcess:
         for stream in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
             if stream is not None:
                 stream.close()
-        shutil.rmtree(self._scratch, ignore_errors=True)
+        shutil.rmtree(self._root, ignore_errors=True)
 
 
 class SandboxedPolicy(Policy):

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from leaderboard.evaluate import EVAL_SEED_START, EvalPlan, evaluate, split_configs
-from leaderboard.sandbox import SandboxLimits, derived_seed
+from leaderboard.sandbox import SANDBOX_UID_BASE, SandboxLimits, derived_seed
 from leaderboard.submission import SizeLimits, SubmissionError, validate
 from ltbench.cli import main
 
@@ -104,8 +104,52 @@ BEHAVIOURS = {
     "memory": "        self.hog = np.empty(3 * 2**30, dtype=np.uint8)",
     "network": "        import socket\n"
                "        socket.create_connection(('127.0.0.1', {port}), timeout=2)",
-    "writer": "        open({target!r}, 'w').write('overwritten')",
+    # the board's entry (not in the sandbox at all), then ltbench's own code (not the
+    # sandbox uid's, and on a read-only bind beneath)
+    "writer": "        import ltbench\n"
+              "        failed = []\n"
+              "        for target in ({target!r}, ltbench.__file__):\n"
+              "            try:\n"
+              "                open(target, 'a').write('overwritten')\n"
+              "            except OSError as err:\n"
+              "                failed.append(err.strerror)\n"
+              "        raise RuntimeError(f'writes failed: {{failed}}')",
     # every process it can see gets SIGKILL; the evaluator must not be among them
+    "unix_socket": "        import socket\n"
+                   "        with socket.socket(socket.AF_UNIX) as s:\n"
+                   "            s.settimeout(2)\n"
+                   "            s.connect({unix_path!r})",
+    # a file the evaluating user's home holds, and one in the host's /tmp
+    "canary": "        import os\n"
+              "        found = []\n"
+              "        for path in {canaries!r}:\n"
+              "            try:\n"
+              "                found.append(open(path).read())\n"
+              "            except OSError as err:\n"
+              "                found.append(type(err).__name__)\n"
+              "        seen = sorted(os.listdir('/'))\n"
+              "        raise RuntimeError(f'uid {{os.getuid()}} sees {{seen}} canaries {{found}}')",
+    # bounded, so that a missing limit fails the test instead of the machine
+    "fork_bomb": "        import os, time\n"
+                 "        made = 0\n"
+                 "        try:\n"
+                 "            while made < 1000:\n"
+                 "                if os.fork() == 0:\n"
+                 "                    time.sleep(60)\n"
+                 "                    os._exit(0)\n"
+                 "                made += 1\n"
+                 "        except OSError as err:\n"
+                 "            raise RuntimeError(f'fork failed after {{made}}: {{err}}')\n"
+                 "        raise RuntimeError(f'forked all {{made}}')",
+    "disk_fill": "        total = 0\n"
+                 "        try:\n"
+                 "            for i in range(1000):\n"
+                 "                with open(f'/tmp/fill-{{i}}', 'wb') as f:\n"
+                 "                    f.write(bytes(8 * 2**20))\n"
+                 "                total += 8\n"
+                 "        except OSError as err:\n"
+                 "            raise RuntimeError(f'filled {{total}} MiB: {{err}}')\n"
+                 "        raise RuntimeError(f'wrote all {{total}} MiB')",
     "signals": "        import os, signal\n"
                "        seen = sorted(int(p) for p in os.listdir('/proc') if p.isdigit())\n"
                "        for pid in seen:\n"
@@ -138,14 +182,19 @@ def run_cli(*argv: str) -> tuple[int, str, str]:
 
 
 class Listener:
-    """A TCP listener on the host's loopback that counts the connections it accepts."""
+    """A listener on the host that counts the connections it accepts: TCP on
+    the loopback, or a Unix socket at ``unix_path``."""
 
-    def __init__(self) -> None:
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
+    def __init__(self, unix_path: Path | None = None) -> None:
+        if unix_path is None:
+            self.sock = socket.socket()
+            self.sock.bind(("127.0.0.1", 0))
+            self.port = self.sock.getsockname()[1]
+        else:
+            self.sock = socket.socket(socket.AF_UNIX)
+            self.sock.bind(str(unix_path))
         self.sock.listen(8)
         self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
         self.accepted = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
@@ -177,11 +226,18 @@ def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     [example_dir] = [p for p in entries.iterdir() if not p.name.startswith(".")]
     before = tree_digest(example_dir)
 
-    listener = Listener()
+    listener, unix_path = Listener(), root / "host.sock"
+    unix = Listener(unix_path)
     with socket.create_connection(("127.0.0.1", listener.port), timeout=2):
         pass  # the control: outside the sandbox the listener is reachable
+    with socket.socket(socket.AF_UNIX) as control:
+        control.connect(str(unix_path))  # and the Unix socket too
+    canaries = [Path.home() / f".ltbench-test-canary-{os.getpid()}", root / "canary.txt"]
+    for canary in canaries:
+        canary.write_text("canary-5678")
     folders = {"markup": write_submission(root, "markup", name=MARKUP_NAME, context_length=8)}
-    fill = {"port": listener.port, "target": str(example_dir / "entry.json")}
+    fill = {"port": listener.port, "target": str(example_dir / "entry.json"),
+            "unix_path": str(unix_path), "canaries": [str(c) for c in canaries]}
     for name, code_text in BEHAVIOURS.items():
         folders[name] = write_submission(root, name, name=f"bad: {name}",
                                          behaviour=code_text.format(**fill))
@@ -193,6 +249,9 @@ def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                                *BATTERY_PLAN)
     finally:
         listener.close()
+        unix.close()
+        canaries_after = [c.read_text() for c in canaries]
+        canaries[0].unlink()
     build_code, _, _ = run_cli("leaderboard", "build", "--board", str(entries),
                                "--out", str(site))
     assert build_code == 0
@@ -203,7 +262,8 @@ def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             docs[doc["name"]] = doc | {"_dir": entry}
     return {"root": root, "entries": entries, "site": site, "submit_code": code,
             "submit_err": err, "docs": docs, "example_before": before,
-            "example_dir": example_dir, "accepted": listener.accepted}
+            "example_dir": example_dir, "accepted": listener.accepted,
+            "unix_accepted": unix.accepted, "canaries_after": canaries_after}
 
 
 def example_doc(board: dict[str, Any]) -> dict[str, Any]:
@@ -270,8 +330,12 @@ def test_a_refused_folder_does_not_stop_the_others(board: dict[str, Any]) -> Non
     ("wrong_shape", "bad_action", "must have shape (1, 16), got (1, 15)"),
     ("memory", "memory", "exceeded the memory limit (2048 MiB): MemoryError"),
     ("network", "raised", "Network is unreachable"),
-    ("writer", "raised", "Read-only file system"),
+    ("writer", "raised", "writes failed: ['No such file or directory', 'Permission denied']"),
     ("signals", "raised", "saw processes [1]"),  # itself alone, as PID 1 of its namespace
+    ("unix_socket", "raised", "No such file or directory"),  # the host's socket is not there
+    ("canary", "raised", "canaries ['FileNotFoundError', 'FileNotFoundError']"),
+    ("fork_bomb", "raised", "fork failed after"),
+    ("disk_fill", "raised", "No space left on device"),
 ])
 def test_misbehaving_policies_are_recorded(board: dict[str, Any], behaviour: str, kind: str,
                                            message: str) -> None:
@@ -403,6 +467,43 @@ def test_the_network_attempt_failed_inside_the_sandbox(board: dict[str, Any]) ->
     assert board["accepted"] == 1
     assert "Network is unreachable" in board["docs"]["bad: network"]["tasks"][
         "ltbench/Relay-v0"]["messages"][0]
+
+
+def _first_message(board: dict[str, Any], behaviour: str) -> str:
+    return str(board["docs"][f"bad: {behaviour}"]["tasks"]["ltbench/Relay-v0"]["messages"][0])
+
+
+def test_a_unix_socket_on_the_host_is_out_of_reach(board: dict[str, Any]) -> None:
+    # the listener took the fixture's control connection, and nothing else
+    assert board["unix_accepted"] == 1
+    assert "No such file or directory" in _first_message(board, "unix_socket")
+
+
+def test_the_policy_sees_no_host_file_and_runs_unprivileged(board: dict[str, Any]) -> None:
+    message = _first_message(board, "canary")
+    uid = int(re.search(r"uid (\d+) sees", message).group(1))  # type: ignore[union-attr]
+    assert uid >= SANDBOX_UID_BASE  # not root, and no host user
+    listing = re.search(r"sees (\[.*?\])", message).group(1)  # type: ignore[union-attr]
+    for host_only in ("home", "var", "run", "opt", "mnt", "media", "srv"):
+        assert f"'{host_only}'" not in listing, listing
+    # neither canary (the home folder's, the host /tmp's) could be opened, and
+    # both are still there, unread and unchanged
+    assert "canaries ['FileNotFoundError', 'FileNotFoundError']" in message
+    assert board["canaries_after"] == ["canary-5678"] * 2
+
+
+def test_a_fork_bomb_stops_at_the_process_limit(board: dict[str, Any]) -> None:
+    made = int(re.search(r"fork failed after (\d+)", _first_message(board, "fork_bomb"))
+               .group(1))  # type: ignore[union-attr]
+    assert 0 < made < SandboxLimits().processes
+    assert board["docs"]["bad: fork_bomb"]["tasks"]["ltbench/Relay-v0"]["episodes"] == 2
+
+
+def test_filling_the_disk_fills_only_the_scratch_tmpfs(board: dict[str, Any]) -> None:
+    message = _first_message(board, "disk_fill")
+    filled = int(re.search(r"filled (\d+) MiB", message).group(1))  # type: ignore[union-attr]
+    assert filled <= SandboxLimits().scratch_mib and "No space left on device" in message
+    assert board["docs"]["bad: disk_fill"]["tasks"]["ltbench/Relay-v0"]["episodes"] == 2
 
 
 def test_no_submission_corrupts_another_entry(board: dict[str, Any]) -> None:
@@ -612,7 +713,7 @@ def _chromium() -> str:
 
 def _screenshot(page: Path, out: Path) -> np.ndarray:
     subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
-                    "--hide-scrollbars", f"--screenshot={out}", "--window-size=1400,1100",
+                    "--hide-scrollbars", f"--screenshot={out}", "--window-size=1400,2200",
                     page.as_uri()], check=True, capture_output=True, timeout=120)
     from PIL import Image
 
