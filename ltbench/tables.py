@@ -14,7 +14,14 @@ test suite runs the check, so the README cannot drift from its data).
   ``results/memory_demand/``.
 - ``pilot``: the small pilot's takeovers and probes (``results/small_pilot*/``,
   ``ltbench sweep sweeps/small_pilot*.toml``), with the memory gap.
-- ``costs``: CPU minutes per cell, from each sweep folder's ``cells.jsonl``.
+- ``costs``: CPU minutes per cell of the ``small`` runs, from their ``cells.jsonl``.
+- ``tiny_scaling`` and ``demo``: the tiny context-scaling run on Relay
+  (``ltbench reproduce scaling --preset tiny --out results/tiny_scaling``)
+  and the main job's (``ltbench demo --out results/demo``), per policy and
+  context length: mean score, completions and the probe.
+
+``ltbench tables`` also redraws the README's plots of those two runs under
+``docs/`` (``--check`` compares the tables only: a picture is not text).
 """
 
 from __future__ import annotations
@@ -163,10 +170,10 @@ def pilot_table(root: Path) -> str:
 
 
 def costs_table(root: Path) -> str:
-    """CPU minutes per cell from the ``cells.jsonl`` under ``root``."""
+    """CPU minutes per cell of the ``small`` runs (``root/small*/cells.jsonl``)."""
     lines = ["| run | cell | demonstrations | training | probe | evaluation (seeds) "
              "| cell total (training + probe + evaluation) |", "|---|---|---|---|---|---|---|"]
-    for path in sorted(root.glob("*/cells.jsonl")):
+    for path in sorted(root.glob("small*/cells.jsonl")):
         for line in path.read_text().splitlines():
             try:
                 r = json.loads(line)
@@ -185,8 +192,77 @@ def costs_table(root: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-TABLES: dict[str, Callable[[Path], str]] = {"verify": verify_table, "demand": demand_table,
-                                            "pilot": pilot_table, "costs": costs_table}
+def _policy_order(folder: Path) -> list[str]:
+    """The policies of the runs that wrote ``folder``, in their specs' order
+    (``sweeps.jsonl``: an experiment's several sweeps, one after another)."""
+    path = folder / "sweeps.jsonl"
+    order: list[str] = []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            policies = json.loads(line)["spec"]["policies"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+        order += [p for p in policies if p not in order]
+    return order
+
+
+def scaling_table(folder: Path) -> str:
+    """Per policy and context length of the run in ``folder``: mean score
+    (bootstrap 95%), completions, and the probe's accuracy (Wilson 95%)."""
+    from ltbench.report import load_episodes, summarise
+    from ltbench.reproduce import probe_rows
+
+    if not (folder / "results.csv").is_file():
+        raise ConfigError(f"{folder}/results.csv does not exist (run it first)")
+    summaries = summarise(load_episodes([folder / "results.csv"])[0])
+    probes = {(p.policy, p.context_length): p for p in probe_rows(folder)}
+    order = _policy_order(folder)
+    rank = {p: i for i, p in enumerate(order)}
+    summaries.sort(key=lambda s: (rank.get(s.key.policy, len(rank)), s.key.policy,
+                                  s.key.context_length))
+    lines = ["| policy | context | mean score [95% CI] | completes | probe accuracy [95% CI] "
+             "(decisions) |", "|---|---|---|---|---|"]
+    for s in summaries:
+        p = probes.get((s.key.policy, s.key.context_length))
+        probe = "-" if p is None else (f"{p.accuracy:.3f} [{p.low:.3f}, {p.high:.3f}] "
+                                       f"({p.decisions})")
+        context = "-" if s.key.policy in ("expert", "random") else str(s.key.context_length)
+        lines.append(f"| {s.key.policy} | {context} | {s.score.format(3)} | "
+                     f"{s.successes}/{s.episodes} | {probe} |")
+    return "\n".join(lines) + "\n"
+
+
+#: The runs whose plots ``ltbench tables`` redraws: folder under results/ -> docs/ stem.
+PLOTTED = {"tiny_scaling": "tiny", "demo": "demo"}
+
+
+def draw_plots(root: Path, docs: Path) -> list[Path]:
+    """Redraw ``docs/STEM_context_scaling.png`` and ``docs/STEM_probe_scaling.png``
+    from each :data:`PLOTTED` run that is in ``root``."""
+    from ltbench.report import load_episodes, plot_context_scaling, save_figure, summarise
+    from ltbench.reproduce import plot_probes, probe_rows
+
+    written: list[Path] = []
+    for name, stem in PLOTTED.items():
+        folder = root / name
+        if not (folder / "results.csv").is_file():
+            continue
+        fig = plot_context_scaling(summarise(load_episodes([folder / "results.csv"])[0]),
+                                   preset="tiny")
+        written.append(save_figure(fig, docs / f"{stem}_context_scaling")[0])
+        probes = probe_rows(folder)
+        if probes:
+            written.append(plot_probes(probes, "tiny", docs / f"{stem}_probe_scaling")[0])
+    for png in written:  # the README shows the PNGs; no SVG copies to keep in step
+        png.with_suffix(".svg").unlink(missing_ok=True)
+    return written
+
+
+TABLES: dict[str, Callable[[Path], str]] = {
+    "verify": verify_table, "demand": demand_table, "pilot": pilot_table, "costs": costs_table,
+    "tiny_scaling": lambda root: scaling_table(root / "tiny_scaling"),
+    "demo": lambda root: scaling_table(root / "demo"),
+}
 
 
 def render(text: str, root: Path) -> tuple[str, list[str]]:
@@ -213,6 +289,7 @@ def register_tables(subparsers: Any) -> None:
     p.add_argument("--results", default="results")
     p.add_argument("--check", action="store_true",
                    help="exit 1 if a table differs from its data; write nothing")
+    p.add_argument("--docs", default="docs", help="where the plots are redrawn")
     p.set_defaults(func=cmd_tables)
 
 
@@ -226,4 +303,6 @@ def cmd_tables(args: argparse.Namespace) -> int:
         return 1 if changed else 0
     readme.write_text(new)
     print(f"rendered {', '.join(changed) or 'nothing new'}")
+    for path in draw_plots(Path(args.results), Path(args.docs)):
+        print(f"drew {path}")
     return 0

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import json
+import shutil
 from pathlib import Path
 
 from ltbench.results import append_rows
@@ -14,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_every_readme_table_equals_what_its_data_renders() -> None:
     text = (ROOT / "README.md").read_text()
     names = {m["name"] for m in MARKER.finditer(text)}
-    assert {"verify", "demand"} <= names
+    assert {"verify", "demand", "pilot", "costs", "tiny_scaling", "demo"} <= names
     _, changed = render(text, ROOT / "results")
     assert changed == [], f"run `ltbench tables`: {changed} differ from results/"
     for m in MARKER.finditer(text):  # each renders rows of data, not a bare header
@@ -49,3 +51,23 @@ def test_tables_render_from_the_files_and_a_changed_file_is_caught(tmp_path: Pat
     assert render(text, results) == (text, [])
     append_rows(results / "verify" / "Relay-v0-5hz.csv", _verify_rows(1))
     assert render(text, results)[1] == ["verify"]
+
+
+def test_a_scaling_table_follows_its_rows_and_probes(tmp_path: Path) -> None:
+    shutil.copytree(ROOT / "results" / "demo", tmp_path / "demo")
+    readme = "<!-- table:demo -->\n<!-- /table -->\n"
+    text, changed = render(readme, tmp_path)
+    assert changed == ["demo"] and "| gdn | 64 |" in text and "| expert | - |" in text
+    assert render(text, tmp_path) == (text, [])
+    # one more episode of GDN at 64, a success, changes its row
+    path = tmp_path / "demo" / "results.csv"
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    row = next(r for r in rows if r["policy"] == "gdn" and r["context_length"] == "64")
+    append_rows(path, [row | {"eval_seed": "999", "success": "1", "score": "1.0",
+                              "sha256": "0" * 64}])
+    assert render(text, tmp_path)[1] == ["demo"]
+    # and a probe file that goes missing drops its accuracy from the table
+    shutil.rmtree(tmp_path / "demo" / "probes")
+    assert "| gdn | 64 |" in render(text, tmp_path)[0]
+    assert render(text, tmp_path)[0].count("| - |") > text.count("| - |")
