@@ -41,6 +41,7 @@ from __future__ import annotations
 import copy
 import math
 import string
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -98,6 +99,30 @@ class ArmCommand:
 
     grip: float = 1.0
     trigger: bool = False
+
+
+SB3_RAW_ENV_HINT = (
+    "an ltbench observation holds the instruction as text, which stable-baselines3 cannot "
+    "take: wrap the env in envs.wrappers.FlattenForSB3 (one Box, or a Dict of the state and "
+    "the images), or keep array keys only with gymnasium.wrappers.FilterObservation(env, "
+    "['objects', 'phase', 'proprio'])")
+
+
+class InstructionSpace(spaces.Text):
+    """The instruction's space: gymnasium's ``Text``, which has no shape.
+
+    Stable-baselines3 asks every observation key for its shape and, given
+    ``None``, fails deep inside its vector env with "'NoneType' object is
+    not iterable". Asked by stable-baselines3, this space says instead what
+    to do (:data:`SB3_RAW_ENV_HINT`); to everyone else its shape is ``None``.
+    """
+
+    @property
+    def shape(self) -> tuple[int, ...] | None:
+        caller = sys._getframe(1).f_globals.get("__name__", "")
+        if caller.startswith("stable_baselines3"):
+            raise TypeError(SB3_RAW_ENV_HINT)
+        return None
 
 
 class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
@@ -568,7 +593,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         d: dict[str, spaces.Space[Any]] = {
             "proprio": spaces.Box(np.tile(PROPRIO_LOW, (n_arms, 1)),
                                   np.tile(PROPRIO_HIGH, (n_arms, 1)), dtype=np.float64),
-            "instruction": spaces.Text(self.instruction_max_length, charset=INSTRUCTION_CHARSET),
+            "instruction": InstructionSpace(self.instruction_max_length,
+                                            charset=INSTRUCTION_CHARSET),
             "phase": spaces.Discrete(2),
         }
         if self.obs_mode in ("state", "state+rgb", "privileged"):

@@ -34,6 +34,8 @@ from leaderboard.submission import SizeLimits, SubmissionError, validate
 from ltbench.cli import main
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "leaderboard" / "examples" / "single_step_tiny"
+SB3_EXAMPLE = EXAMPLE.parent / "sb3_ppo_relay"
+SB3_NAME = "PPO example (stable-baselines3, 2k steps, Relay)"
 SMALL_PLAN = ["--tasks", "Relay-v0", "--episodes", "2", "--probe-episodes", "2",
               "--latency-positions", "4,16", "--step-timeout", "2", "--episode-timeout", "60",
               "--load-timeout", "60", "--memory-mib", "2048"]
@@ -245,8 +247,8 @@ def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     (pickled / "weights.pt").write_bytes(b"\x80\x04K\x01.")
     folders["pickled"] = pickled
     try:
-        code, _, err = run_cli("submit", *map(str, folders.values()), "--board", str(entries),
-                               *BATTERY_PLAN)
+        code, _, err = run_cli("submit", *map(str, folders.values()), str(SB3_EXAMPLE),
+                               "--board", str(entries), *BATTERY_PLAN)
     finally:
         listener.close()
         unix.close()
@@ -301,6 +303,51 @@ def test_example_goes_through_submit_and_build(board: dict[str, Any]) -> None:
     assert "| single-step baseline (tiny, Relay) | ltbench maintainers |" in md
     csv_link = f"entries/{doc['id']}/episodes.csv"
     assert f"({csv_link})" in md and (board["site"] / csv_link).read_text().splitlines() == rows
+
+
+def test_the_sb3_example_runs_in_the_sandbox_and_is_on_the_page(board: dict[str, Any]) -> None:
+    relay = board["docs"][SB3_NAME]["tasks"]["ltbench/Relay-v0"]
+    assert relay["episodes"] == 2 and relay["failures"] == {}, relay["messages"]
+    assert board["docs"][SB3_NAME]["parameter_count"] > 0  # the rebuilt network, counted
+    assert SB3_NAME in (board["site"] / "index.html").read_text()
+
+
+def _example_module(name: str) -> Any:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"sb3_example_{name}",
+                                                  SB3_EXAMPLE / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_an_exported_sb3_model_acts_as_its_zip_does(tmp_path: Path) -> None:
+    from sb3_model import sb3_flat_checkpoint
+    from stable_baselines3 import PPO
+
+    import ltbench
+    from envs.wrappers import FlattenForSB3
+    from ltbench.policy import batch_obs
+
+    out = tmp_path / "weights" / "ppo.safetensors"
+    _example_module("export_weights").export(Path(sb3_flat_checkpoint()), "Relay-v0", out)
+    assert validate(SB3_EXAMPLE).name == SB3_NAME  # the committed example: no pickle in it
+    env = ltbench.make("ltbench/Relay-v0", control_hz=5)
+    policy = _example_module("policy").make(task="ltbench/Relay-v0", num_envs=1, weights=[out],
+                                            observation_space=env.observation_space)
+    model, flat = PPO.load(sb3_flat_checkpoint(), device="cpu"), FlattenForSB3(env)
+    obs, _ = env.reset(seed=EVAL_SEED_START)
+    for _ in range(5):
+        expected, _ = model.predict(flat.observation(obs)[None], deterministic=True)
+        action = policy.act(batch_obs(obs))
+        np.testing.assert_array_equal(action, np.clip(expected, -1, 1))
+        obs, *_ = env.step(action[0])
+    with pytest.raises(ValueError, match="was trained on Relay-v0, not ltbench/Circuit-v0"):
+        _example_module("policy").make(task="ltbench/Circuit-v0", num_envs=1, weights=[out],
+                                       observation_space=env.observation_space)
+    env.close()
 
 
 def test_a_task_the_policy_cannot_be_built_for_is_recorded(board: dict[str, Any]) -> None:

@@ -127,3 +127,13 @@ def test_bad_models_and_outputs_are_refused() -> None:
         PredictPolicy(Short(), 1).act({"proprio": np.zeros((1, 2, 9))})
     with pytest.raises(ConfigError, match="lacks"):
         PredictPolicy(Recurrent(), 1).act({"objects": np.zeros((1, 3, 8))})
+
+
+def test_ppo_on_the_raw_env_says_to_use_the_wrapper() -> None:
+    from stable_baselines3 import PPO
+
+    env = ltbench.make("ltbench/Relay-v0", control_hz=5)
+    assert env.observation_space["instruction"].shape is None  # to gymnasium, still Text's
+    with pytest.raises(TypeError, match=r"wrap the env in envs\.wrappers\.FlattenForSB3"):
+        PPO("MultiInputPolicy", env, n_steps=64, batch_size=32, device="cpu")
+    env.close()
