@@ -170,17 +170,21 @@ def pilot_table(root: Path) -> str:
 
 
 def costs_table(root: Path) -> str:
-    """CPU minutes per cell of the ``small`` runs (``root/small*/cells.jsonl``)."""
+    """CPU minutes per cell of the ``small`` runs (``root/small*/cells.jsonl``; a
+    cell run again is shown by its latest run, the one whose rows are kept)."""
     lines = ["| run | cell | demonstrations | training | probe | evaluation (seeds) "
              "| cell total (training + probe + evaluation) |", "|---|---|---|---|---|---|---|"]
     for path in sorted(root.glob("small*/cells.jsonl")):
+        latest: dict[str, dict[str, Any]] = {}  # a rerun of a cell supersedes its earlier line
         for line in path.read_text().splitlines():
             try:
                 r = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            if r.get("status") != "ok" or "eval_cpu_s" not in r:
-                continue
+            if r.get("status") == "ok" and "eval_cpu_s" in r:
+                latest.pop(r["cell"], None)
+                latest[r["cell"]] = r
+        for r in latest.values():
             m = {k: float(r.get(f"{k}_cpu_s") or 0.0) / 60 for k in ("data", "train", "probe",
                                                                      "eval")}
             seeds = len(set(r.get("eval_seeds") or []))
