@@ -130,8 +130,9 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012
 
-    task: ClassVar[TaskSpec]
-    """The registry entry: its ``episode_seconds`` is the episode's time limit."""
+    task: ClassVar[TaskSpec | None] = None
+    """The registry entry: its ``episode_seconds`` is the episode's time limit
+    (an env without one, a test scene, has no limit of its own)."""
     task_id: ClassVar[str]
     object_names: ClassVar[tuple[str, ...]]
     stage_names: ClassVar[tuple[str, ...]]
@@ -180,7 +181,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.image_size = int(image_size)
         self.render_size = render_size
         self.metadata = {**self.metadata, "render_fps": round(self.control_hz)}
-        self.max_episode_steps = self.task.max_episode_steps(self.control_hz)
+        self.max_episode_steps: int | None = (
+            None if self.task is None else self.task.max_episode_steps(self.control_hz))
         """The time limit in control steps: the task's simulated seconds at
         this control rate. The env truncates there itself (as dm_control
         does), so ``gym.make``, ``gym.make_vec`` and Minari's
@@ -315,7 +317,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._result = result
         self._note_stage(result)
         terminated = result.success or result.broken is not None
-        truncated = not terminated and self.step_count >= self.max_episode_steps
+        truncated = (not terminated and self.max_episode_steps is not None
+                     and self.step_count >= self.max_episode_steps)
         return (self._observation(), result.score - previous, terminated, truncated,
                 self._info(result))
 
@@ -575,7 +578,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
                 f"options['until_stage'] must be a stage name or index in "
                 f"[0, {len(self.stage_names) - 1}], got {options.get('until_stage')!r}"
             )
-        limit = min(int(options.get("prefix_max_steps", 100_000)), self.max_episode_steps)
+        limit = min(int(options.get("prefix_max_steps", 100_000)),
+                    self.max_episode_steps or 100_000)
         while self.result.stage < until:
             if self.step_count >= limit or self.result.broken is not None:
                 raise RuntimeError(
