@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install demo test soak lint clean sysdeps
+.PHONY: install demo test soak board lint clean sysdeps
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -33,5 +33,18 @@ test: $(STAMP) sysdeps lint
 soak: $(STAMP)
 	$(BIN)/ltbench soak --steps 100000
 
+# The committed board (leaderboard/entries): ltbench's baselines from their
+# tiny Relay checkpoints, in the sandbox, and the in-process references, on
+# Relay with the default plan otherwise (public seeds, so unofficial).
+BOARD_SUBMISSIONS := single_step_tiny history_tiny gdn_tiny_L4 gdn_tiny_L16 gdn_tiny_L64 \
+	robottt_tiny_L4 robottt_tiny_L16 robottt_tiny_L64
+board: $(STAMP)
+	$(BIN)/ltbench leaderboard reference expert --tasks Relay-v0
+	$(BIN)/ltbench leaderboard reference random --tasks Relay-v0
+	$(BIN)/ltbench leaderboard reference leaderboard/reference_weights/oracle_stage_tiny_relay.safetensors \
+		--name "stage oracle (tiny, Relay; observes the stage)" --tasks Relay-v0
+	$(BIN)/ltbench submit $(addprefix leaderboard/examples/,$(BOARD_SUBMISSIONS)) --tasks Relay-v0
+	$(BIN)/ltbench leaderboard build --out board_site
+
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) demo_out board_site .pytest_cache .mypy_cache .ruff_cache

@@ -10,7 +10,10 @@ under ``--out``:
   count, code revision, failed episodes, a link to the entry's raw CSV);
   official entries first, then by mean score;
 - ``scaling.png`` and ``scaling.svg``: mean score per task and probe
-  accuracy against each entry's claimed context length;
+  accuracy against each entry's claimed context length (entries at the same
+  length side by side); references (:mod:`leaderboard.references`: the
+  expert, random and the stage oracle, ltbench's own policies run
+  in-process) as dashed lines across, their intervals as bands;
 - ``entries/<id>/episodes.csv`` (and ``probe.csv``): copies of the raw CSVs
   the pages link to.
 
@@ -111,9 +114,12 @@ def _latency_cell(entry: dict[str, Any]) -> str:
 
 def _evaluation_cell(entry: dict[str, Any]) -> str:
     ev = entry["evaluation"]
+    tasks = ", ".join(t.removeprefix("ltbench/") for t in ev["tasks"])
+    if entry.get("reference"):
+        return f"reference (ltbench's own, in-process): {ev['split']} split, " \
+               f"{ev['episodes']} episodes, {tasks}"
     if ev["official"]:
         return "official"
-    tasks = ", ".join(t.removeprefix("ltbench/") for t in ev["tasks"])
     return f"unofficial: {ev['split']} split, {ev['episodes']} episodes, {tasks}"
 
 
@@ -216,6 +222,18 @@ def plot_label(name: str) -> str:
     return short.replace("$", r"\$")
 
 
+def _side_by_side(entries: list[dict[str, Any]], spread: float = 0.5) -> dict[str, float]:
+    """Each entry's x on the log2 axis: entries that claim the same context
+    length are spread over ``spread`` octaves around it, so none hides another."""
+    out: dict[str, float] = {}
+    for length in {int(e["context_length"]) for e in entries}:
+        same = [e for e in entries if int(e["context_length"]) == length]
+        for k, e in enumerate(same):
+            offset = spread * (k / (len(same) - 1) - 0.5) if len(same) > 1 else 0.0
+            out[e["id"]] = length * 2 ** offset
+    return out
+
+
 def plot_scaling(board: Board, stem: Path) -> tuple[Path, Path]:
     import matplotlib
 
@@ -225,25 +243,26 @@ def plot_scaling(board: Board, stem: Path) -> tuple[Path, Path]:
     tasks = board.tasks
     fig, axes = plt.subplots(1, len(tasks) + 1, figsize=(4.5 * (len(tasks) + 1), 4),
                              squeeze=False)
+    placed = _side_by_side([e for e in board.entries if not e.get("reference")])
     for i, entry in enumerate(board.entries):
         color, label = f"C{i % 10}", plot_label(entry["name"])
-        x = entry["context_length"]
-        for ax, task in zip(axes[0], tasks, strict=False):
-            t = entry["tasks"].get(task)
-            if t is not None:
-                s = t["score"]
-                yerr = [[s["mean"] - s["low"]], [s["high"] - s["mean"]]]
-                ax.errorbar([x], [s["mean"]], yerr=yerr, fmt="o", color=color, capsize=4,
-                            markersize=8, label=label)
-        probe_ax = axes[0][-1]
-        for task, p in entry.get("probe", {}).items():
-            if p.get("accuracy") is not None:
-                probe_ax.errorbar([x], [p["accuracy"]],
-                                  yerr=[[p["accuracy"] - p["accuracy_low"]],
-                                        [p["accuracy_high"] - p["accuracy"]]],
-                                  fmt="s", color=color, capsize=4, markersize=8,
-                                  label=f"{label} ({task.removeprefix('ltbench/')})")
-    lengths = sorted({int(e["context_length"]) for e in board.entries}) or [1]
+        reference = bool(entry.get("reference"))
+        x = placed.get(entry["id"], entry["context_length"])
+        probes = {task: p for task, p in entry.get("probe", {}).items()
+                  if p.get("accuracy") is not None}
+        points = [(ax, entry["tasks"][task]["score"], "mean", "low", "high", "o", label)
+                  for ax, task in zip(axes[0], tasks, strict=False) if task in entry["tasks"]]
+        points += [(axes[0][-1], p, "accuracy", "accuracy_low", "accuracy_high", "s",
+                    f"{label} ({task.removeprefix('ltbench/')})") for task, p in probes.items()]
+        for ax, d, mid, low, high, marker, text in points:
+            if reference:
+                ax.axhline(d[mid], color=color, linestyle="--", linewidth=1.2, label=text)
+                ax.axhspan(d[low], d[high], color=color, alpha=0.12, linewidth=0)
+            else:
+                ax.errorbar([x], [d[mid]], yerr=[[d[mid] - d[low]], [d[high] - d[mid]]],
+                            fmt=marker, color=color, capsize=4, markersize=8, label=text)
+    lengths = sorted({int(e["context_length"]) for e in board.entries
+                      if not e.get("reference")}) or [1]
     for ax, title in zip(axes[0], [*tasks, "memory probe"], strict=True):
         ax.set_xscale("log", base=2)
         ax.set_xlim(lengths[0] / 2, lengths[-1] * 2)

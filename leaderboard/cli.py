@@ -1,6 +1,6 @@
-"""``ltbench submit`` and ``ltbench leaderboard build``, added to the ltbench CLI
-through the ``ltbench.commands`` entry-point group (the core never imports
-``leaderboard``)."""
+"""``ltbench submit``, ``ltbench leaderboard build`` and ``ltbench leaderboard
+reference``, added to the ltbench CLI through the ``ltbench.commands``
+entry-point group (the core never imports ``leaderboard``)."""
 
 from __future__ import annotations
 
@@ -32,14 +32,39 @@ def _positions(text: str) -> tuple[int, ...]:
 
 
 def register(subparsers: Any) -> None:
-    from leaderboard.evaluate import EVAL_SEED_START, OFFICIAL_LATENCY_POSITIONS
-    from leaderboard.sandbox import SandboxLimits
     from ltbench.cli import ArgumentParser
 
-    limits = SandboxLimits()
     p = subparsers.add_parser(
         "submit", help="validate submissions, evaluate each in a sandbox, write board entries")
     p.add_argument("folders", nargs="+", metavar="DIR", help="submission folders")
+    _plan_arguments(p)
+    p.set_defaults(func=cmd_submit)
+
+    board = subparsers.add_parser("leaderboard", help="the leaderboard's pages and references")
+    sub = board.add_subparsers(dest="leaderboard_command", required=True,
+                               parser_class=ArgumentParser)
+    b = sub.add_parser("build", help="render Markdown and a static HTML page from the entries")
+    b.add_argument("--board", default=DEFAULT_BOARD, help=f"entries folder ({DEFAULT_BOARD})")
+    b.add_argument("--out", required=True, metavar="DIR")
+    b.set_defaults(func=cmd_build)
+    r = sub.add_parser(
+        "reference", help="evaluate one of ltbench's own reference policies (the expert, "
+                          "random, a privileged learned policy) in-process and write its entry")
+    r.add_argument("which", metavar="expert|random|WEIGHTS",
+                   help="expert, random, or a weights file written by leaderboard.weights")
+    r.add_argument("--name", default=None, help="the entry's name (default from the policy)")
+    r.add_argument("--control-hz", type=float, default=5.0,
+                   help="control rate of expert and random (a weights file's own rate wins)")
+    _plan_arguments(r, sandbox=False)
+    r.set_defaults(func=cmd_reference)
+
+
+def _plan_arguments(p: Any, sandbox: bool = True) -> None:
+    """The evaluation plan's options, shared by ``submit`` and ``leaderboard reference``."""
+    from leaderboard.evaluate import EVAL_SEED_START, OFFICIAL_LATENCY_POSITIONS
+    from leaderboard.sandbox import SandboxLimits
+
+    limits = SandboxLimits()
     p.add_argument("--board", default=DEFAULT_BOARD, help=f"entries folder ({DEFAULT_BOARD})")
     p.add_argument("--split", choices=["test", "train"], default="test",
                    help="configurations to evaluate on; only test-split entries are official")
@@ -58,6 +83,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--latency-positions", type=_positions,
                    default=OFFICIAL_LATENCY_POSITIONS,
                    help="context positions to time (default 16,1024,8192)")
+    p.add_argument("--json", action="store_true", help="one JSON line per entry")
+    if not sandbox:
+        return
     p.add_argument("--step-timeout", type=float, default=limits.step_s, help="seconds per step")
     p.add_argument("--episode-timeout", type=float, default=limits.episode_s,
                    help="seconds of policy time per episode")
@@ -65,23 +93,12 @@ def register(subparsers: Any) -> None:
                    help="seconds to start the sandbox and build the policy")
     p.add_argument("--memory-mib", type=_positive_int, default=limits.memory_mib,
                    help="address-space limit of the policy process")
-    p.add_argument("--json", action="store_true", help="one JSON line per submission")
-    p.set_defaults(func=cmd_submit)
-
-    board = subparsers.add_parser("leaderboard", help="the leaderboard's pages")
-    sub = board.add_subparsers(dest="leaderboard_command", required=True,
-                               parser_class=ArgumentParser)
-    b = sub.add_parser("build", help="render Markdown and a static HTML page from the entries")
-    b.add_argument("--board", default=DEFAULT_BOARD, help=f"entries folder ({DEFAULT_BOARD})")
-    b.add_argument("--out", required=True, metavar="DIR")
-    b.set_defaults(func=cmd_build)
 
 
-def cmd_submit(args: argparse.Namespace) -> int:
-    """Each folder in turn; a refused or failing one never stops the others."""
-    from leaderboard.evaluate import EvalPlan, evaluate
+def _plan(args: argparse.Namespace) -> Any:
+    """The :class:`leaderboard.evaluate.EvalPlan` of ``submit``'s or ``reference``'s options."""
+    from leaderboard.evaluate import EvalPlan
     from leaderboard.sandbox import SandboxLimits
-    from leaderboard.submission import SubmissionError, validate
     from ltbench.errors import ConfigError
 
     base = SandboxLimits()
@@ -92,14 +109,23 @@ def cmd_submit(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise ConfigError(f"--seed-secret {args.seed_secret}: no such file")
         secret, hidden = path.read_bytes().strip(), (str(path),)
+    limits = base if not hasattr(args, "step_timeout") else SandboxLimits(
+        step_s=args.step_timeout, episode_s=args.episode_timeout, load_s=args.load_timeout,
+        memory_mib=args.memory_mib, cpu_s=base.cpu_s, file_mib=base.file_mib, hidden=hidden)
     plan = EvalPlan(
         tasks=tuple(args.tasks.split(",")) if args.tasks else None, episodes=args.episodes,
         seed=args.seed, split=args.split, probe_episodes=args.probe_episodes,
-        latency_positions=args.latency_positions, seed_secret=secret,
-        limits=SandboxLimits(step_s=args.step_timeout, episode_s=args.episode_timeout,
-                             load_s=args.load_timeout, memory_mib=args.memory_mib,
-                             cpu_s=base.cpu_s, file_mib=base.file_mib, hidden=hidden))
+        latency_positions=args.latency_positions, seed_secret=secret, limits=limits)
     plan.task_ids()  # unknown task names fail here, before any evaluation
+    return plan
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    """Each folder in turn; a refused or failing one never stops the others."""
+    from leaderboard.evaluate import evaluate
+    from leaderboard.submission import SubmissionError, validate
+
+    plan = _plan(args)
     refused = 0
     for folder in args.folders:
         try:
@@ -120,6 +146,20 @@ def cmd_submit(args: argparse.Namespace) -> int:
                   f"{doc['failures']} failed episodes, "
                   f"{'official' if doc['evaluation']['official'] else 'unofficial'})")
     return 2 if refused else 0
+
+
+def cmd_reference(args: argparse.Namespace) -> int:
+    from leaderboard.references import evaluate_reference
+
+    path = evaluate_reference(args.which, _plan(args), args.board, name=args.name,
+                              control_hz=args.control_hz)
+    doc = json.loads((path / "entry.json").read_text())
+    if args.json:
+        print(json.dumps({"reference": args.which, "entry": str(path),
+                          "mean_score": doc["mean_score"]}))
+    else:
+        print(f"{doc['name']}: entry {path} (mean score {doc['mean_score']:.3f}, reference)")
+    return 0
 
 
 def cmd_build(args: argparse.Namespace) -> int:

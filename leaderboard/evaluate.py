@@ -166,12 +166,16 @@ def entry_id(submission: Submission) -> str:
 
 
 # ---------------------------------------------------------------- episodes
-PolicyStarter = Callable[[Any, int], SandboxedPolicy]
-"""``start(env, num_envs)``: a fresh sandboxed policy for an env's task."""
+PolicyStarter = Callable[[Any, int], Any]
+"""``start(env, num_envs)``: a fresh policy for an env's task."""
+Starter = Callable[[Submission, str, int, SandboxLimits, list[Any]], PolicyStarter]
+"""``starter(staged, task, seed, limits, started)``: the ``start`` of one task's
+policies, each appended to ``started`` (closed by the caller)."""
 
 
-def _starter(staged: Submission, task: str, seed: int, limits: SandboxLimits,
-             started: list[SandboxedPolicy]) -> PolicyStarter:
+def sandbox_starter(staged: Submission, task: str, seed: int, limits: SandboxLimits,
+                    started: list[Any]) -> PolicyStarter:
+    """A submission's policies, each in a fresh sandbox."""
     def start(env: Any, num_envs: int) -> SandboxedPolicy:
         base = env.unwrapped
         policy = SandboxedPolicy(
@@ -185,7 +189,14 @@ def _starter(staged: Submission, task: str, seed: int, limits: SandboxLimits,
     return start
 
 
-def _episode(env: Any, policy: SandboxedPolicy, seed: int, config: int | None,
+def _close(policies: list[Any]) -> None:
+    for p in policies:
+        close = getattr(p, "close", None)
+        if close is not None:
+            close()
+
+
+def _episode(env: Any, policy: Any, seed: int, config: int | None,
              ) -> EpisodeResult:
     """One closed-loop episode; a :class:`PolicyFailure` is returned as a failed result."""
     start = time.perf_counter()
@@ -214,16 +225,16 @@ def _failed(task: str, seed: int, config: int | None, split: str,
                                 "message": f"{BUILD_FAILED}: {failure}"})
 
 
-def run_task(staged: Submission, task: str, plan: EvalPlan,
-             log: Callable[[str], None]) -> list[EpisodeResult]:
+def run_task(staged: Submission, task: str, plan: EvalPlan, log: Callable[[str], None],
+             starter: Starter = sandbox_starter) -> list[EpisodeResult]:
     """Every episode of one task; failures recorded, never raised."""
     import ltbench
 
     env = ltbench.make(task, obs_mode=staged.obs_mode, control_hz=staged.control_hz)
-    started: list[SandboxedPolicy] = []
-    start = _starter(staged, task, plan.seed, plan.limits, started)
+    started: list[Any] = []
+    start = starter(staged, task, plan.seed, plan.limits, started)
     results: list[EpisodeResult] = []
-    policy: SandboxedPolicy | None = None
+    policy: Any = None
     build_failure: PolicyFailure | None = None
     try:
         seeds = plan.seeds(task, plan.episodes)
@@ -240,14 +251,13 @@ def run_task(staged: Submission, task: str, plan: EvalPlan,
             assert policy is not None
             r = _episode(env, policy, seed, config)
             if r.extra["outcome"] != "ok":
-                policy.close()
+                _close([policy])
                 policy = None
             log(f"  {task} {_which(plan, i, seed)}: score {r.score:.3f} {r.extra['outcome']}"
                 + (f" ({r.extra['message']})" if r.extra["message"] else ""))
             results.append(r)
     finally:
-        for p in started:
-            p.close()
+        _close(started)
         env.close()
     for i, r in enumerate(results):
         r.extra["where"] = _which(plan, i, r.seed)
@@ -279,22 +289,22 @@ def task_summary(results: Sequence[EpisodeResult]) -> dict[str, Any]:
 
 # ------------------------------------------------------------ probe, latency
 def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
-              ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+              starter: Starter = sandbox_starter) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The memory probe's summary and its rows; a failure is the summary's ``error``."""
     from ltbench.probe import RunInfo, probe_policy
 
     seeds = tuple(plan.seeds(task, plan.probe_episodes, "probe"))
     probe_set = _probe_set(task, seeds, staged.control_hz, "rgb" in staged.obs_mode)
-    started: list[SandboxedPolicy] = []
-    start = _starter(staged, task, plan.seed, plan.limits, started)
+    started: list[Any] = []
+    start = starter(staged, task, plan.seed, plan.limits, started)
     try:
         result = probe_policy(probe_set, start, RunInfo(ident, staged.obs_mode,
-                                                        staged.context_length))
+                                                        staged.context_length),
+                              replay_expert=getattr(starter, "replays_expert", False))
     except PolicyFailure as failure:
         return {"error": failure.kind, "message": str(failure)}, []
     finally:
-        for p in started:
-            p.close()
+        _close(started)
     doc = result.document
     rows = result.rows()
     if plan.seed_secret is not None:  # the rows name each episode by its index, not its seed
@@ -315,16 +325,17 @@ def _probe_set(task: str, seeds: tuple[int, ...], control_hz: float, images: boo
     return ProbeSet.collect(task, seeds, control_hz=control_hz, images=images)
 
 
-def measure_latency(staged: Submission, task: str, plan: EvalPlan) -> dict[str, Any]:
+def measure_latency(staged: Submission, task: str, plan: EvalPlan,
+                    starter: Starter = sandbox_starter) -> dict[str, Any]:
     """Milliseconds per ``act`` (across the pipe) at each context position: the
     policy drives the task without a reset of its memory for ``max(positions)``
     steps (the env restarts on new seeds when an episode ends)."""
     import ltbench
 
     env = ltbench.make(task, obs_mode=staged.obs_mode, control_hz=staged.control_hz)
-    started: list[SandboxedPolicy] = []
+    started: list[Any] = []
     try:
-        policy = _starter(staged, task, plan.seed, plan.limits, started)(env, 1)
+        policy = starter(staged, task, plan.seed, plan.limits, started)(env, 1)
         policy.episode_limit = None  # thousands of steps: only the per-step limit applies
         seed = plan.seed
         obs, _ = env.reset(seed=seed)
@@ -341,8 +352,7 @@ def measure_latency(staged: Submission, task: str, plan: EvalPlan) -> dict[str, 
     except PolicyFailure as failure:
         return {"error": failure.kind, "message": str(failure)}
     finally:
-        for p in started:
-            p.close()
+        _close(started)
         env.close()
     return {str(p): 1e3 * statistics.median(times[max(0, p - LATENCY_WINDOW):p])
             for p in plan.latency_positions}
@@ -350,8 +360,13 @@ def measure_latency(staged: Submission, task: str, plan: EvalPlan) -> dict[str, 
 
 # -------------------------------------------------------------------- entry
 def evaluate(submission: Submission, plan: EvalPlan, board: str | Path,
-             log: Callable[[str], None] | None = None) -> Path:
-    """Evaluate ``submission`` under ``plan`` and write its entry under ``board``."""
+             log: Callable[[str], None] | None = None, starter: Starter | None = None,
+             ) -> Path:
+    """Evaluate ``submission`` under ``plan`` and write its entry under ``board``.
+
+    Its policies run each in a sandbox, from a staged copy of its folder;
+    ``starter`` replaces that for ltbench's own reference policies
+    (:mod:`leaderboard.references`), which run in this process."""
     say = log or (lambda text: print(text, file=sys.stderr, flush=True))
     started = time.perf_counter()
     board = Path(board)
@@ -359,13 +374,17 @@ def evaluate(submission: Submission, plan: EvalPlan, board: str | Path,
     ident = entry_id(submission)
     work = Path(tempfile.mkdtemp(prefix=f".{ident}-", dir=board))
     try:
-        staged = stage(submission, Path(tempfile.mkdtemp(prefix="ltbench-submission-")))
-        try:
-            doc = _evaluate_staged(staged, plan, ident, work, say)
-        finally:
-            shutil.rmtree(staged.folder, ignore_errors=True)
+        if starter is not None:
+            doc = _evaluate_staged(submission, plan, ident, work, say, starter)
+        else:
+            staged = stage(submission, Path(tempfile.mkdtemp(prefix="ltbench-submission-")))
+            try:
+                doc = _evaluate_staged(staged, plan, ident, work, say)
+            finally:
+                shutil.rmtree(staged.folder, ignore_errors=True)
         doc["wall_s"] = round(time.perf_counter() - started, 2)
         doc["submission_sha256"] = submission.sha256
+        doc["reference"] = starter is not None
         (work / ENTRY_FILE).write_text(json.dumps(doc, indent=1, sort_keys=True))
         return _publish(work, board / ident)
     finally:
@@ -373,7 +392,8 @@ def evaluate(submission: Submission, plan: EvalPlan, board: str | Path,
 
 
 def _evaluate_staged(staged: Submission, plan: EvalPlan, ident: str, work: Path,
-                     say: Callable[[str], None]) -> dict[str, Any]:
+                     say: Callable[[str], None], starter: Starter = sandbox_starter,
+                     ) -> dict[str, Any]:
     from ltbench.probe import append_probe_rows
 
     tasks = plan.task_ids()
@@ -382,7 +402,7 @@ def _evaluate_staged(staged: Submission, plan: EvalPlan, ident: str, work: Path,
     built: list[str] = []  # the tasks the policy could be built for
     for task in tasks:
         say(f"{staged.name}: {task}, {plan.episodes} episodes on the {plan.split} split")
-        results = run_task(staged, task, plan, say)
+        results = run_task(staged, task, plan, say, starter)
         rows = [episode_row(r, context_length=staged.context_length) | {
             "policy": ident, "outcome": r.extra["outcome"], "message": r.extra["message"]}
             for r in results]
@@ -398,13 +418,13 @@ def _evaluate_staged(staged: Submission, plan: EvalPlan, ident: str, work: Path,
             probes[task] = {"error": first["outcome"], "message": first["message"]}
             continue
         say(f"{staged.name}: {task}, memory probe on {plan.probe_episodes} episodes")
-        probes[task], probe_rows = run_probe(staged, task, plan, ident)
+        probes[task], probe_rows = run_probe(staged, task, plan, ident, starter)
         if probe_rows:
             append_probe_rows(work / PROBE_FILE, probe_rows)
     latency_task = (built or tasks)[0]
     say(f"{staged.name}: latency on {latency_task} at context positions "
         f"{list(plan.latency_positions)}")
-    latency = measure_latency(staged, latency_task, plan)
+    latency = measure_latency(staged, latency_task, plan, starter)
     prov = provenance()
     return {
         "schema": SCHEMA_VERSION, "id": ident, "name": staged.name,

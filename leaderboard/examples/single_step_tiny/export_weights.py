@@ -3,24 +3,13 @@
     python export_weights.py CHECKPOINT_DIR TASK weights/relay.safetensors
 
 The tensors are the checkpoint's ``model.safetensors``; the file's metadata
-carries the checkpoint's ``config.json`` (``ltbench_spec``) and the task
-(``ltbench_task``), which ``policy.py`` reads back.
+carries the checkpoint's ``config.json`` and the task, which
+:func:`leaderboard.weights.make` reads back (:func:`leaderboard.weights.export`).
 """
 
-from __future__ import annotations
-
 import sys
-from pathlib import Path
 
-from safetensors.torch import load_file, save_file
-
-
-def export(checkpoint: Path, task: str, out: Path) -> None:
-    tensors = load_file(str(checkpoint / "model.safetensors"))
-    spec = (checkpoint / "config.json").read_text()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_file(tensors, str(out), metadata={"ltbench_spec": spec, "ltbench_task": task})
-
+from leaderboard.weights import export
 
 if __name__ == "__main__":
-    export(Path(sys.argv[1]), sys.argv[2], Path(sys.argv[3]))
+    print(export(sys.argv[1], sys.argv[2], sys.argv[3]))
