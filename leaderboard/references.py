@@ -83,7 +83,8 @@ def reference(which: str, *, name: str | None = None, control_hz: float = 5.0,
     spec, task = read_record(path)
     with safe_open(str(path), "pt") as f:
         parameters = sum(_product(f.get_slice(k).get_shape()) for k in f.keys())
-    record = _record(name or f"{spec.name} (reference, {spec.preset}, {task})",
+    record = _record(name or f"{spec.name} (reference, {spec.preset}, "
+                     f"{task.removeprefix('ltbench/')})",
                      f"reference:{spec.name}", spec.context_length, spec.control_hz,
                      spec.obs_mode, compute or spec.trained_on, path.read_bytes(), parameters)
     return record, InProcess(lambda env, n, seed: load(path, num_envs=n, seed=seed))

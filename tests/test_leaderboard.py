@@ -32,6 +32,8 @@ from leaderboard.evaluate import EVAL_SEED_START, EvalPlan, evaluate, split_conf
 from leaderboard.sandbox import SANDBOX_UID_BASE, SandboxLimits, derived_seed
 from leaderboard.submission import SizeLimits, SubmissionError, validate
 from ltbench.cli import main
+from ltbench.errors import ConfigError
+from ltbench.policy import batch_obs
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "leaderboard" / "examples" / "single_step_tiny"
 SB3_EXAMPLE = EXAMPLE.parent / "sb3_ppo_relay"
@@ -41,6 +43,9 @@ SMALL_PLAN = ["--tasks", "Relay-v0", "--episodes", "2", "--probe-episodes", "2",
               "--load-timeout", "60", "--memory-mib", "2048"]
 BATTERY_PLAN = [*SMALL_PLAN[:4], "--probe-episodes", "1", "--latency-positions", "2",
                 *SMALL_PLAN[8:]]
+REFERENCE_PLAN = SMALL_PLAN[:8]
+"""The in-process references' plan: no sandbox, so no sandbox limits."""
+ORACLE_WEIGHTS = EXAMPLE.parents[1] / "reference_weights" / "oracle_stage_tiny_relay.safetensors"
 MARKUP_NAME = "<script>alert(\"x\")</script> & 'quoted' \"name\""
 FIRST_SEED = derived_seed(EVAL_SEED_START)
 """The seed the sandbox gives a policy for the first evaluation episode."""
@@ -254,6 +259,12 @@ def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         unix.close()
         canaries_after = [c.read_text() for c in canaries]
         canaries[0].unlink()
+    references = {}
+    for which in ("expert", str(ORACLE_WEIGHTS)):
+        ref_code, ref_out, ref_err = run_cli("leaderboard", "reference", which, "--board",
+                                             str(entries), *REFERENCE_PLAN, "--json")
+        assert ref_code == 0, ref_err
+        references[which] = json.loads(ref_out)["entry"]
     build_code, _, _ = run_cli("leaderboard", "build", "--board", str(entries),
                                "--out", str(site))
     assert build_code == 0
@@ -265,7 +276,8 @@ def board(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"root": root, "entries": entries, "site": site, "submit_code": code,
             "submit_err": err, "docs": docs, "example_before": before,
             "example_dir": example_dir, "accepted": listener.accepted,
-            "unix_accepted": unix.accepted, "canaries_after": canaries_after}
+            "unix_accepted": unix.accepted, "canaries_after": canaries_after,
+            "references": references}
 
 
 def example_doc(board: dict[str, Any]) -> dict[str, Any]:
@@ -348,6 +360,74 @@ def test_an_exported_sb3_model_acts_as_its_zip_does(tmp_path: Path) -> None:
         _example_module("policy").make(task="ltbench/Circuit-v0", num_envs=1, weights=[out],
                                        observation_space=env.observation_space)
     env.close()
+
+
+def test_references_run_in_process_and_are_labelled_on_the_page(board: dict[str, Any],
+                                                                ) -> None:
+    expert = json.loads((Path(board["references"]["expert"]) / "entry.json").read_text())
+    oracle = json.loads((Path(board["references"][str(ORACLE_WEIGHTS)]) / "entry.json")
+                        .read_text())
+    assert expert["reference"] and oracle["reference"] and not example_doc(board)["reference"]
+    relay = expert["tasks"]["ltbench/Relay-v0"]
+    assert relay["successes"] == relay["episodes"] == 2  # the scripted expert reads the sim
+    assert expert["probe"]["ltbench/Relay-v0"]["accuracy"] == 1.0  # its own recorded chunks
+    assert oracle["obs_mode"] == "privileged"  # what no submission may observe
+    assert oracle["tasks"]["ltbench/Relay-v0"]["failures"] == {}
+    from safetensors import safe_open
+
+    with safe_open(str(ORACLE_WEIGHTS), "np") as f:
+        n = sum(int(np.prod(f.get_slice(k).get_shape())) for k in f.keys())
+    assert oracle["parameter_count"] == n
+    scores = (board["site"] / "leaderboard.md").read_text().split("## Memory and cost")[0]
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in scores.splitlines()
+            if line.startswith("| ")}
+    label = "reference (ltbench&#x27;s own, in-process)"
+    assert label in rows[expert["name"]] and label in rows[oracle["name"].replace("_", "\\_")]
+    assert label not in rows["single-step baseline (tiny, Relay)"]
+
+
+def test_a_reference_that_is_none_is_refused_with_a_message(tmp_path: Path) -> None:
+    code, _, err = run_cli("leaderboard", "reference", "expret", "--board", str(tmp_path),
+                           *REFERENCE_PLAN)
+    assert code != 0 and "not 'expert', 'random' or a weights file" in err
+    from safetensors.numpy import save_file
+
+    bare = tmp_path / "bare.safetensors"
+    save_file({"w": np.zeros(3, np.float32)}, str(bare))
+    code, _, err = run_cli("leaderboard", "reference", str(bare), "--board", str(tmp_path),
+                           *REFERENCE_PLAN)
+    assert code != 0 and "has no 'ltbench_spec' and 'ltbench_task' metadata" in err
+    assert not [p for p in tmp_path.iterdir() if p.is_dir()]  # no entry written
+
+
+def test_an_exported_checkpoint_acts_as_the_checkpoint_does(tmp_path: Path) -> None:
+    import ltbench
+    from leaderboard.weights import export, load, make
+    from ltbench.learned import save_checkpoint
+    from ltbench.policy import make_policy
+
+    env = ltbench.make("ltbench/Relay-v0", control_hz=5)
+    try:
+        fresh = make_policy("gdn", env, seed=3, model={"d_model": 64, "n_blocks": 1,
+                                                       "registers": 2}, context_length=8)
+        fresh.spec.control_hz = 5.0
+        ckpt = save_checkpoint(tmp_path / "ckpt", fresh.model, fresh.spec)
+        out = export(ckpt, "Relay-v0", tmp_path / "w" / "relay.safetensors")
+        direct = make_policy("gdn", None, checkpoint=ckpt, num_envs=1, seed=7)
+        exported = load(out, num_envs=1, seed=7)
+        assert exported.context_length == 8 and exported.metadata.name == "gdn"
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            a = direct.act(batch_obs(obs))
+            np.testing.assert_array_equal(exported.act(batch_obs(obs)), a)
+            obs, *_ = env.step(a[0])
+        with pytest.raises(ConfigError, match=r"no weights for ltbench/Circuit-v0; .* "
+                                              r"trained on ltbench/Relay-v0 only"):
+            make(task="ltbench/Circuit-v0", num_envs=1, seed=0, weights=[out], control_hz=5.0)
+        with pytest.raises(ConfigError, match="trained at 5 Hz, evaluated at 30 Hz"):
+            make(task="ltbench/Relay-v0", num_envs=1, seed=0, weights=[out], control_hz=30.0)
+    finally:
+        env.close()
 
 
 def test_a_task_the_policy_cannot_be_built_for_is_recorded(board: dict[str, Any]) -> None:
