@@ -1,4 +1,4 @@
-"""GearBot-v0: the ten-event, five-minute assembly of the paper (DESIGN 3.3).
+"""GearBot-v1: the ten-event, five-minute assembly of the paper (DESIGN 3.3).
 
 Read top to bottom: constants, the MJCF build, the named physics accessors,
 the task logic and rubric, the scripted expert, the perturbation hook.
@@ -19,7 +19,7 @@ from envs.mechanics import SnapFit, Tolerance, add_weld, holder
 from envs.motion import Speeds, braking_step
 from envs.parts import set_free_pose
 from envs.perturbation import Hook, PerturbationSchedule
-from envs.rubric import PrefixRubric, RubricResult
+from envs.rubric import RubricResult
 from envs.scene import (
     PALM_HALF,
     TABLE_Z,
@@ -64,6 +64,9 @@ HEAD_HALF = 0.02
 REMOTE_HALF = (0.045, 0.03, 0.012)
 STICK_LENGTH = 0.032
 """From the joystick's hinge (on the remote's top face) to its knob's centre."""
+STICK_X = 0.02
+"""The joystick stands this far along +x from the remote's centre, leaving
+the remote's -x half free for a hand to hold it by."""
 KNOB_RADIUS = 0.008
 JOYSTICK_RANGE_DEG = 35.0
 FEEDER_HALF = (0.08, 0.08, 0.06)
@@ -105,6 +108,9 @@ MOVED = 0.02
 (:meth:`GearBotEnv.wrong_branch`)."""
 JOYSTICK_ON_DEG = 20.0
 """The joystick drives the bot while pushed at least this far."""
+REMOTE_LIFTED = 0.01
+"""The remote is picked up while a hand holds it with its bottom at least
+this far (m) above the table."""
 DRIVE_DISTANCE = 0.08
 """The remote is used successfully once the bot has driven this far in one push."""
 DRIVE_SPEED = 0.05
@@ -162,6 +168,15 @@ PUSH_BACK = 0.045
 PUSH_TRAVEL = 0.04
 PUSH_SPEED = 0.01
 """The speed (m/s) of the push, so that it stops close to ``PUSH_ANGLE_DEG``."""
+REMOTE_GRASP_X = -0.015
+"""The right hand holds the remote this far along x from its centre: the
+palm (3 cm across x) clear of the stick's knob."""
+REMOTE_LIFT = 0.05
+"""How far the right hand lifts the remote before the left pushes the joystick
+(above the lowest a hand holding it may go: the framework keeps a held
+part's bounding sphere, 5.5 cm for the remote, off the table)."""
+REMOTE_GRIP = -1.0
+"""Fully open (8 cm) to come down around the remote (6 cm across)."""
 
 
 NOMINAL_QUAT = axis_quat((0, 0, 1), math.pi / 2)
@@ -206,7 +221,10 @@ class GearBotState:
 
     layout: dict[str, np.ndarray] = field(default_factory=dict)
     reached: int = 0
-    """How many events, from the first, have been reached (in order)."""
+    """How many events, from the first, have been reached (in order): the
+    stage, which the expert, the audit, the probe and takeovers follow."""
+    credited: set[str] = field(default_factory=set)
+    """The events the score credits, in any order (the Rubric)."""
     queue: list[str] = field(default_factory=list)
     """The parts still in the feeder, the next one first."""
     installed: dict[str, str] = field(default_factory=dict)
@@ -283,18 +301,27 @@ class GearBotEnv(LtbenchEnv):
     mount a gear and two wheels, add the head, drive it with the remote"``.
 
     ## Rubric
-    Ten events, +0.1 each, checked in order, at most one per control step
-    (each counts only after the one before it): ``flip_1`` (side A up within
+    Ten events, +0.1 each, added up as the paper scores them: each counts
+    once it happens, in any order, so a skipped event costs only its own
+    0.1. ``flip_1`` (side A up within
     10 degrees, the handle let go, the chassis slower than 2 cm/s and
     0.3 rad/s), ``gear_a`` (a gear snapped on side A's shaft: let go within
     5 mm and 10 degrees of it), ``wheel_a1``, ``wheel_a2`` (one, then two
     wheels snapped on side A's axles), ``flip_2`` (side B up, likewise),
     ``gear_b``, ``wheel_b1``, ``wheel_b2``, ``head`` (the head snapped on a
-    gear's top: 5 mm, 10 degrees) and ``remote`` (the joystick pushed at
-    least 20 degrees and the bot driven 8 cm in that push). The score is the
-    value of the in-order prefix, so a skipped event caps it; the parts
-    (``rubric/<event>``) are the increments and add up to it. Tolerances
-    scale with ``tolerance_scale`` (the joystick's threshold divides by it).
+    gear's top: 5 mm, 10 degrees) and ``remote`` (the remote picked up, held
+    with its bottom at least 1 cm above the table, while the joystick is
+    pushed at least 20 degrees and the bot drives 8 cm in that push). Where
+    ltbench reads the paper's "+0.1 for each chassis flip": the chassis
+    starts side B up, so ``flip_2`` (side B up again) counts only after
+    ``flip_1``. The parts (``rubric/<event>``) are 0.1 for each event
+    credited and add up to the score; a perturbation that takes a wheel off
+    takes that wheel's 0.1 back. The stage (``info["stage"]``, which
+    ``until_stage``, the audit, the probe and takeovers follow) is apart
+    from the score: the events reached in order, at most one per control
+    step, each only after the one before it. Success is all ten credited.
+    Tolerances scale with ``tolerance_scale`` (the joystick's and the lift's
+    thresholds divide by it).
 
     ## Aliasing
     The sides look alike. Right after flip 2 the scene is as right after
@@ -361,14 +388,14 @@ class GearBotEnv(LtbenchEnv):
     object_names: ClassVar[tuple[str, ...]] = ROLES
     stage_names: ClassVar[tuple[str, ...]] = (*EVENTS, "done")
     hidden_names: ClassVar[tuple[str, ...]] = (*EVENTS, "side_a_up", "feeder_remaining")
-    graspable: ClassVar[tuple[str, ...]] = (*PARTS, "head", "chassis_handle")
+    graspable: ClassVar[tuple[str, ...]] = (*PARTS, "head", "chassis_handle", "remote")
     aliased_stage_pairs: ClassVar[tuple[tuple[str, str], ...]] = (
         ("gear_a", "gear_b"), ("flip_2", "head"),
     )
     leak_object: ClassVar[tuple[str, int]] = ("chassis", 2)
     """The coordinate the stage probe's planted-leak control offsets (the chassis's z)."""
     task_state: GearBotState
-    _rubric_cache: ClassVar[dict[int, RubricResult]] = {}
+    _rubric_cache: ClassVar[dict[tuple[int, frozenset[str]], RubricResult]] = {}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
         # The framework resolves each row of ``objects`` to one fixed body.
@@ -485,6 +512,12 @@ class GearBotEnv(LtbenchEnv):
     def joystick_on(self) -> bool:
         return self.joystick_angle_deg() >= JOYSTICK_ON_DEG / self.tolerance_scale
 
+    def remote_lifted(self) -> bool:
+        """Held by a hand, its bottom at least :data:`REMOTE_LIFTED` above the table."""
+        bottom = float(self.data.xpos[self._body["remote"], 2]) - REMOTE_HALF[2] - TABLE_Z
+        return (holder(self, "remote") is not None
+                and bottom >= REMOTE_LIFTED / self.tolerance_scale)
+
     def drive_distance(self) -> float:
         """How far the bot has driven since the joystick was last pushed on (m)."""
         start = self.task_state.drive_start_x
@@ -546,6 +579,10 @@ class GearBotEnv(LtbenchEnv):
         state = self.task_state
         if state.reached < len(EVENTS) and self._event_holds(state.reached):
             state.reached += 1
+        for k, name in enumerate(EVENTS):
+            if name not in state.credited and (name != "flip_2" or "flip_1" in state.credited) \
+                    and (k < state.reached or self._event_holds(k)):
+                state.credited.add(name)
 
     def _snap_parts(self) -> None:
         """Snap each loose, let-go part onto a free socket of its kind within
@@ -611,17 +648,19 @@ class GearBotEnv(LtbenchEnv):
             return self.wheels_on(name[-2]) >= int(name[-1])
         if name == "head":
             return self.head_installed()
-        return self.joystick_on() and self.drive_distance() >= DRIVE_DISTANCE
+        return (self.remote_lifted() and self.joystick_on()
+                and self.drive_distance() >= DRIVE_DISTANCE)
 
     def _rubric(self) -> RubricResult:
-        key = self.task_state.reached
+        state = self.task_state
+        key = (state.reached, frozenset(state.credited))
         cached = self._rubric_cache.get(key)
         if cached is None:
-            rubric = PrefixRubric([(name, round(EVENT_VALUE * (k + 1), 10))
-                                   for k, name in enumerate(EVENTS)])
-            for name in EVENTS[:key]:
-                rubric.reach(name)
-            cached = self._rubric_cache[key] = rubric.result(self.stage_names)
+            parts = {name: EVENT_VALUE if name in state.credited else 0.0 for name in EVENTS}
+            stage = min(state.reached, len(self.stage_names) - 1)
+            cached = self._rubric_cache[key] = RubricResult(
+                score=round(EVENT_VALUE * len(state.credited), 10), parts=parts, stage=stage,
+                stage_name=self.stage_names[stage], success=len(state.credited) == len(EVENTS))
         return cached
 
     def _role_bodies(self) -> list[int]:
@@ -682,16 +721,19 @@ class GearBotEnv(LtbenchEnv):
         return None
 
     def undo_from(self, event: str) -> None:
-        """Forget ``event`` and every one after it (a perturbation undid it)."""
+        """A perturbation undid ``event``: the stage goes back to it (every
+        later event is to be reached again, in order) and the score loses
+        its 0.1 (the other events keep theirs)."""
         self.task_state.reached = min(self.task_state.reached, EVENT_INDEX[event])
+        self.task_state.credited.discard(event)
 
     # ----------------------------------------------------------------- expert
     def expert_action(self) -> np.ndarray:
         """The scripted expert: a function of the state (the physics, the
         events reached, the feeder and the last action applied, which carries
         the arms' velocities), so it takes over from anywhere. The right hand
-        flips the chassis and mounts the head; the left mounts the gears and
-        wheels and pushes the joystick."""
+        flips the chassis, mounts the head and picks up the remote; the left
+        mounts the gears and wheels and pushes the joystick."""
         action = np.zeros(16, dtype=np.float32)
         n = self.task_state.reached
         if n >= len(EVENTS):
@@ -806,7 +848,11 @@ class GearBotEnv(LtbenchEnv):
         held = self.holding("left")
         event = EVENTS[n]
         if event == "remote":
-            return self._let_go("left") if held is not None else self._push_joystick()
+            if held is not None:
+                return self._let_go("left")
+            if not self._remote_up():  # wait above the knob while the right hand lifts it
+                return ArmPlan(self._push_approach() + np.array([0.0, 0.0, 0.06]), grip=1.0)
+            return self._push_joystick()
         if held is not None and held not in PARTS:
             return self._let_go("left")
         side = self.side_up()
@@ -836,10 +882,13 @@ class GearBotEnv(LtbenchEnv):
             right[2] > CRUISE_Z - 0.01)
         return self.chassis_at_rest() and clear and self.holding("right") is None
 
+    def _push_approach(self) -> np.ndarray:
+        """Where the left palm lines up behind the knob, at its height."""
+        return self._knob_rest() + np.array([0.0, -PUSH_BACK, -0.008 + PALM_HALF[2] + 0.05])
+
     def _push_joystick(self) -> ArmPlan:
         """Fingers closed, line up behind the knob at its height, push it +y and hold."""
-        knob = self._knob_rest()
-        approach = knob + np.array([0.0, -PUSH_BACK, -0.008 + PALM_HALF[2] + 0.05])
+        approach = self._push_approach()
         push = approach + np.array([0.0, PUSH_TRAVEL, 0.0])
         p = self.mocap_pos("left")
         on_line = (abs(p[0] - approach[0]) < 0.004 and abs(p[2] - approach[2]) < 0.004
@@ -852,8 +901,30 @@ class GearBotEnv(LtbenchEnv):
         return ArmPlan(approach, grip=1.0)
 
     def _knob_rest(self) -> np.ndarray:
-        """The knob's centre with the stick upright."""
-        return self.body_pos("remote") + np.array([0.0, 0.0, REMOTE_HALF[2] + STICK_LENGTH])
+        """The knob's centre with the stick upright (the remote level)."""
+        return self.body_pos("remote") + np.array([STICK_X, 0.0, REMOTE_HALF[2] + STICK_LENGTH])
+
+    def _remote_lift_z(self) -> float:
+        """The right palm's height with the remote lifted :data:`REMOTE_LIFT`."""
+        return TABLE_Z + REMOTE_HALF[2] + REMOTE_LIFT + GRASP_ABOVE_CENTRE + GRASP_DEPTH
+
+    def _remote_up(self) -> bool:
+        """The right hand holds the remote within 2 mm of its lifted height
+        (a pose the cameras see, never a velocity or a wait: the left sets
+        off on what is observed, so that no moment of waiting aliases)."""
+        return (self.holding("right") == "remote"
+                and abs(self.mocap_pos("right")[2] - self._remote_lift_z()) < 0.002)
+
+    def _lift_remote(self) -> ArmPlan:
+        """Open wide, come down on the remote's -x half, close, lift it and hold it still."""
+        if self.holding("right") != "remote":
+            goal = self.body_pos("remote") + np.array(
+                [REMOTE_GRASP_X, 0.0, GRASP_ABOVE_CENTRE + GRASP_DEPTH])
+            near = float(np.linalg.norm(goal - self.mocap_pos("right"))) < 0.003
+            closing = near and self._turned("right", NOMINAL_QUAT)
+            return ArmPlan(goal, grip=1.0 if closing else REMOTE_GRIP)
+        p = self.mocap_pos("right")
+        return ArmPlan(np.array([p[0], p[1], self._remote_lift_z()]), grip=1.0, route=False)
 
     def _right_plan(self, n: int) -> ArmPlan:
         held = self.holding("right")
@@ -862,6 +933,8 @@ class GearBotEnv(LtbenchEnv):
             return self._flip("a" if event == "flip_1" else "b")
         if held == "chassis_handle":
             return self._let_go("right")
+        if event == "remote":
+            return self._let_go("right") if held not in (None, "remote") else self._lift_remote()
         if event == "head":
             if held == "head":
                 gear = self.part_on(f"{self.upper_side()}_gear")
@@ -1099,7 +1172,7 @@ def _add_remote(root: mjcf.RootElement) -> None:
     body.add("freejoint", name="remote_free")
     body.add("geom", name="remote", type="box", size=REMOTE_HALF, rgba=(0.2, 0.2, 0.25, 1),
              mass=0.3)
-    stick = body.add("body", name="joystick", pos=(0, 0, REMOTE_HALF[2]))
+    stick = body.add("body", name="joystick", pos=(STICK_X, 0, REMOTE_HALF[2]))
     stick.add("joint", name="joystick_hinge", type="hinge", axis=(1, 0, 0),
               range=(-JOYSTICK_RANGE_DEG, JOYSTICK_RANGE_DEG), limited=True, stiffness=0.02,
               damping=0.002, armature=0.0001)

@@ -46,7 +46,7 @@ CIRCUIT = TaskSpec(
 )
 
 GEAR_BOT = TaskSpec(
-    id="ltbench/GearBot-v0",
+    id="ltbench/GearBot-v1",
     entry_point="envs.gear_bot:GearBotEnv",
     modes=("language",),
     hooks=("remove_wheel",),

@@ -125,9 +125,9 @@ def test_train_then_eval_a_learned_policy_end_to_end(tmp_path: Path) -> None:
     assert record["policy"] == "single_step" and record["seed"] == 1_000_000
     assert 1 <= record["steps"] <= 160  # the time limit is 32 s at the checkpoint's 5 Hz
     for command in ("eval", "probe"):  # a Relay policy on another task: refused at once
-        wrong = ltbench(command, "--checkpoint", str(ckpt), "--task", "GearBot-v0", check=False)
+        wrong = ltbench(command, "--checkpoint", str(ckpt), "--task", "GearBot-v1", check=False)
         assert wrong.returncode == 2 and "Traceback" not in wrong.stderr
-        assert "reads 3 object rows" in wrong.stderr and "GearBot-v0 has 9" in wrong.stderr
+        assert "reads 3 object rows" in wrong.stderr and "GearBot-v1 has 9" in wrong.stderr
     # a single-step base with registers, then RoboTTT started from it (the paper's recipe)
     base, robottt = tmp_path / "base", tmp_path / "robottt"
     ltbench("train", "--policy", "single_step", "--registers", "4", "--task", "Relay-v0",

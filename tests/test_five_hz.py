@@ -19,7 +19,7 @@ HZ = 5
 
 @pytest.mark.parametrize(("task", "mode"), [
     ("Relay-v0", "language"), ("PupGoCar-v0", "language"), ("Circuit-v0", "language"),
-    ("Circuit-v0", "one_shot"), ("GearBot-v0", "language"),
+    ("Circuit-v0", "one_shot"), ("GearBot-v1", "language"),
 ])
 def test_expert_completes_a_whole_episode_at_5_hz(task: str, mode: str) -> None:
     # seed 3: a seed on which Pup Go Car's expert hovered above the roof before the fix
@@ -29,7 +29,7 @@ def test_expert_completes_a_whole_episode_at_5_hz(task: str, mode: str) -> None:
 
 @pytest.fixture(scope="module")
 def gear_bot() -> probe.ProbeSet:
-    return probe.ProbeSet.collect("GearBot-v0", [1_000_000], control_hz=HZ)
+    return probe.ProbeSet.collect("GearBot-v1", [1_000_000], control_hz=HZ)
 
 
 def test_gear_bot_side_decisions_lie_hundreds_of_steps_after_the_flip(

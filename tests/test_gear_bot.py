@@ -1,4 +1,4 @@
-"""GearBot-v0: every event from a saved state and its near-miss twin, the
+"""GearBot-v1: every event from a saved state and its near-miss twin, the
 rubric, the feeder, the aliasing of the two sides, the hidden lower face,
 the perturbation, the expert prefix and the expert's take-over.
 
@@ -268,6 +268,61 @@ def test_remote_drives_the_bot_only_past_its_threshold(
         assert pushed > 5 * HZ  # held pushed for 5 s
         assert u.task_state.reached == 9 and info["score"] == pytest.approx(0.9)
         assert abs(driven) < 0.002
+
+
+def test_the_remote_counts_only_when_picked_up(episode: dict[str, Any],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """The paper's robot picks the remote up and pushes the joystick. Pushed
+    while the remote lies on the table, the bot drives but nothing counts."""
+    monkeypatch.setattr(GearBotEnv, "_lift_remote", lambda self: self._park("right"))
+    monkeypatch.setattr(GearBotEnv, "_remote_up", lambda self: True)
+    u = _bot(episode["env"])
+    u.set_state(episode["starts"]["remote"])
+    x0 = float(u.body_pos("chassis")[0])
+    info: dict[str, Any] = {}
+    for _ in range(30 * HZ):
+        _, _, terminated, _, info = u.step(u.expert_action())
+        assert not terminated
+    assert x0 - float(u.body_pos("chassis")[0]) >= 0.08  # it drove in that push
+    assert u.holding("right") is None and not u.remote_lifted()
+    assert info["score"] == pytest.approx(0.9) and info["rubric/remote"] == 0.0
+
+
+def test_flip_2_counts_only_after_flip_1() -> None:
+    """The chassis starts side B up and at rest, which is flip 2's condition:
+    it is the second flip, so it counts only after the first."""
+    env = _make(control_hz=HZ)
+    try:
+        env.reset(seed=0)
+        u = _bot(env)
+        assert u.side_up() == "b"
+        info = _idle(u, 2 * HZ)
+        assert u.chassis_at_rest() and info["score"] == 0.0 and info["rubric/flip_2"] == 0.0
+    finally:
+        env.close()
+
+
+def test_the_score_adds_events_in_any_order_and_the_stage_stays_in_order(
+        episode: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    """Turned over with one wheel of side A mounted, the chassis earns flip
+    2's 0.1 beside the three events before it (the paper's "+0.1 for each",
+    where an in-order prefix would stop at 0.3), and the stage, which the
+    expert, the audit, the probe and takeovers follow, stays at wheel A2."""
+    flip_2 = EVENTS.index("flip_2")
+    right_plan = GearBotEnv._right_plan
+    monkeypatch.setattr(GearBotEnv, "_right_plan", lambda self, n: right_plan(self, flip_2))
+    monkeypatch.setattr(GearBotEnv, "_left_plan", lambda self, n: self._park("left"))
+    u = _bot(episode["env"])
+    u.set_state(episode["starts"]["wheel_a2"])  # flip 1, gear A and wheel A1 done
+    info = u.result.info()
+    for _ in range(60 * HZ):
+        _, _, _, _, info = u.step(u.expert_action())
+        if info["rubric/flip_2"]:
+            break
+    assert u.side_up() == "b" and u.wheels_on("a") == 1
+    assert info["score"] == pytest.approx(0.4) and info["rubric/wheel_a2"] == 0.0
+    assert info["stage_name"] == "wheel_a2" and u.task_state.reached == 3
+    assert not info["success"]
 
 
 # ------------------------------------------------------------- aliasing

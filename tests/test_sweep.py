@@ -274,12 +274,12 @@ def test_the_probe_seam_passes_the_arguments_the_entry_declares(tmp_path: Path) 
 
 # ---------------------------------------------------- takeovers, costs, dry run
 def test_small_contexts_are_capped_at_the_episode_length() -> None:
-    cells = SweepSpec(policies=("gdn",), preset="small", tasks=("Relay-v0", "GearBot-v0"),
+    cells = SweepSpec(policies=("gdn",), preset="small", tasks=("Relay-v0", "GearBot-v1"),
                       train_seeds=(0,)).cells()
     lengths = {t: sorted(c.context_length for c in cells if c.task == t)
                for t in {c.task for c in cells}}
     assert lengths["ltbench/Relay-v0"] == [16, 128, 160]  # 32 s at 5 Hz
-    assert lengths["ltbench/GearBot-v0"] == [16, 128, 1024]
+    assert lengths["ltbench/GearBot-v1"] == [16, 128, 1024]
     assert all(c.control_hz == 5 for c in cells)
 
 
