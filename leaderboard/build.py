@@ -38,6 +38,8 @@ from urllib.parse import quote
 from leaderboard.evaluate import ENTRY_FILE
 
 PLOT_STEM = "scaling"
+REFERENCE_STYLES = (("0.1", "--"), ("0.45", ":"), ("0.65", "-."))
+"""(colour, line style) of the references' lines, in board order."""
 LABEL_MAX = 40
 
 
@@ -241,12 +243,21 @@ def plot_scaling(board: Board, stem: Path) -> tuple[Path, Path]:
     import matplotlib.pyplot as plt
 
     tasks = board.tasks
-    fig, axes = plt.subplots(1, len(tasks) + 1, figsize=(4.5 * (len(tasks) + 1), 4),
+    height = 3.4 + 0.22 * -(-len(board.entries) // 3)  # room for the legend's rows
+    fig, axes = plt.subplots(1, len(tasks) + 1, figsize=(4.5 * (len(tasks) + 1), height),
                              squeeze=False)
     placed = _side_by_side([e for e in board.entries if not e.get("reference")])
-    for i, entry in enumerate(board.entries):
-        color, label = f"C{i % 10}", plot_label(entry["name"])
+    submissions = [e["id"] for e in board.entries if not e.get("reference")]
+    references = [e["id"] for e in board.entries if e.get("reference")]
+    for entry in board.entries:
+        label = plot_label(entry["name"])
         reference = bool(entry.get("reference"))
+        if reference:  # greys, one line style each
+            k = references.index(entry["id"])
+            color = REFERENCE_STYLES[k % len(REFERENCE_STYLES)][0]
+            style = REFERENCE_STYLES[k % len(REFERENCE_STYLES)][1]
+        else:
+            color, style = f"C{submissions.index(entry['id']) % 10}", ""
         x = placed.get(entry["id"], entry["context_length"])
         probes = {task: p for task, p in entry.get("probe", {}).items()
                   if p.get("accuracy") is not None}
@@ -256,8 +267,8 @@ def plot_scaling(board: Board, stem: Path) -> tuple[Path, Path]:
                     f"{label} ({task.removeprefix('ltbench/')})") for task, p in probes.items()]
         for ax, d, mid, low, high, marker, text in points:
             if reference:
-                ax.axhline(d[mid], color=color, linestyle="--", linewidth=1.2, label=text)
-                ax.axhspan(d[low], d[high], color=color, alpha=0.12, linewidth=0)
+                ax.axhline(d[mid], color=color, linestyle=style, linewidth=1.4, label=text)
+                ax.axhspan(d[low], d[high], color=color, alpha=0.10, linewidth=0)
             else:
                 ax.errorbar([x], [d[mid]], yerr=[[d[mid] - d[low]], [d[high] - d[mid]]],
                             fmt=marker, color=color, capsize=4, markersize=8, label=text)
@@ -276,9 +287,11 @@ def plot_scaling(board: Board, stem: Path) -> tuple[Path, Path]:
     axes[0][-1].axhline(0.5, color="gray", linestyle="--", label="chance")
     axes[0][-1].set_ylabel("aliased-decision accuracy [95% CI]")
     handles, labels = axes[0][0].get_legend_handles_labels()
+    columns = min(3, len(labels)) or 1
+    legend_rows = -(-len(labels) // columns)
     if handles:
-        fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)), fontsize=8)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+        fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8)
+    fig.tight_layout(rect=(0, min(0.5, (0.12 + 0.22 * legend_rows) / height), 1, 1))
     png, svg = stem.with_suffix(".png"), stem.with_suffix(".svg")
     fig.savefig(png, dpi=100)
     fig.savefig(svg)
