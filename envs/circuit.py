@@ -233,7 +233,13 @@ class CircuitEnv(LtbenchEnv):
     yet hold its part, and be of the kind the target puts there; any other
     install (a slot out of order, a slot the target leaves empty, a wrong
     component) breaks the rule: the score is 0 and the episode ends
-    (``info["broken"]`` says what happened). A configuration without a
+    (``info["broken"]`` says what happened). The paper gives "no partial
+    credit if the assembly order is wrong"; ltbench applies the same rule to
+    a wrong slot and a wrong component, which it reads as stricter cases of
+    the same fault: the paper's credit is per target component installed,
+    and a part in a slot the target leaves empty, or of another kind than
+    the target's, is none of them and makes the board a different circuit
+    from there on, as a wrong order does. A configuration without a
     control succeeds when its last piece is in; one with, when it is then
     powered (the switch turned on, the button pressed). Stage names:
     ``demonstration`` (one-shot only), then the configuration's milestones,

@@ -322,6 +322,19 @@ def test_wrong_component_scores_zero() -> None:
     assert info["score"] == 0.0 and "wrong component" in info["broken"]
 
 
+def test_a_slot_the_target_leaves_empty_scores_zero() -> None:
+    """The paper zeroes a wrong order only; ltbench also a part put in a slot
+    the target leaves empty (the envs' docstring says why). The expert of
+    the three-piece twin, replayed on the two-piece target (same seed, same
+    layout): L is right, then M, which the target leaves empty."""
+    two = _cfg(load="red_led", right="wire")
+    three = _cfg(load="red_led", middle="wire", right="wire")
+    actions = _expert_actions_until_install(4, three.id, 2)
+    info = _replay(_env(), 4, two.id, actions)
+    assert info["score"] == 0.0 and not info["success"]
+    assert info["broken"] is not None and info["broken"].startswith("wrong slot")
+
+
 # --------------------------------------------------------- power on
 def _success_state(config: CircuitConfig, seed: int = 1) -> tuple[CircuitEnv, dict[str, Any]]:
     env = _env(render_mode="rgb_array")
