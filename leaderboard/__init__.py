@@ -9,7 +9,12 @@
 - :mod:`leaderboard.evaluate`: ``ltbench submit``, the episodes, probe and
   latency of every registered task on the test split, written as an entry;
 - :mod:`leaderboard.build`: ``ltbench leaderboard build``, Markdown, a static
-  HTML page and the context-scaling plot.
+  HTML page and the context-scaling plot;
+- :mod:`leaderboard.weights`: a checkpoint of ``ltbench train`` as one
+  safetensors file, and the ready-made submission factory that loads it;
+- :mod:`leaderboard.references`: ``ltbench leaderboard reference``, the
+  expert, random and privileged learned policies evaluated in-process
+  beside the submissions.
 
 The CLI commands come in through the ``ltbench.commands`` entry-point group
 (:func:`leaderboard.cli.register`), so the core never imports this package.
