@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from leaderboard.build import md_escape
 from leaderboard.evaluate import EVAL_SEED_START, EvalPlan, evaluate, split_configs
 from leaderboard.sandbox import SANDBOX_UID_BASE, SandboxLimits, derived_seed
 from leaderboard.submission import SizeLimits, SubmissionError, validate
@@ -384,6 +385,39 @@ def test_references_run_in_process_and_are_labelled_on_the_page(board: dict[str,
     label = "reference (ltbench&#x27;s own, in-process)"
     assert label in rows[expert["name"]] and label in rows[oracle["name"].replace("_", "\\_")]
     assert label not in rows["single-step baseline (tiny, Relay)"]
+
+
+BOARD_SUBMISSIONS = ("single_step_tiny", "history_tiny", "gdn_tiny_L4", "gdn_tiny_L16",
+                     "gdn_tiny_L64", "robottt_tiny_L4", "robottt_tiny_L16", "robottt_tiny_L64")
+
+
+def test_the_committed_board_holds_every_baseline_as_committed(tmp_path: Path) -> None:
+    """``leaderboard/entries``: each baseline submission's entry was evaluated
+    from exactly the folder committed beside it (its content hash), the
+    references from the committed weights, and the board builds whole."""
+    from leaderboard.build import load_board
+    from leaderboard.references import reference
+
+    committed = EXAMPLE.parents[1] / "entries"
+    board = load_board(committed)
+    assert board.unreadable == []
+    by_name = {e["name"]: e for e in board.entries}
+    for folder in BOARD_SUBMISSIONS:
+        submission = validate(EXAMPLE.parent / folder)
+        entry = by_name[submission.name]
+        assert entry["submission_sha256"] == submission.sha256 and not entry["reference"]
+        assert entry["failures"] == 0 and entry["tasks"]["ltbench/Relay-v0"]["episodes"] == 20
+    oracle, _ = reference(str(ORACLE_WEIGHTS),
+                          name="stage oracle (tiny, Relay; observes the stage)")
+    refs = {e["name"]: e for e in board.entries if e["reference"]}
+    assert set(refs) == {"expert (reference)", "random (reference)", oracle.name}
+    assert refs[oracle.name]["submission_sha256"] == oracle.sha256
+    assert len(board.entries) == len(BOARD_SUBMISSIONS) + 3
+    code, _, err = run_cli("leaderboard", "build", "--board", str(committed),
+                           "--out", str(tmp_path / "site"))
+    assert code == 0, err
+    md = (tmp_path / "site" / "leaderboard.md").read_text()
+    assert all(md_escape(name) in md for name in by_name)
 
 
 def test_a_reference_that_is_none_is_refused_with_a_message(tmp_path: Path) -> None:
