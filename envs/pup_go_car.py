@@ -1,4 +1,4 @@
-"""PupGoCar-v1: the 14-milestone car assembly of the paper (DESIGN 3.3).
+"""PupGoCar-v0: the 14-milestone car assembly of the paper (DESIGN 3.3).
 
 Read top to bottom: constants, the MJCF build, the named physics accessors,
 the task logic and rubric, the scripted expert, the perturbation hooks.
@@ -107,10 +107,6 @@ FLIPPED_COS = float(np.cos(np.radians(10.0)))
 """The car is upside down when its up axis is within 10 degrees of straight down."""
 REST_SPEED, REST_ANG_SPEED = 0.02, 0.3
 """The flipped car is stable below these speeds (m/s, rad/s), not held."""
-TIP_PRESS = 0.0005
-"""The expert aims the drill's tip this far (m) below the screw head's top,
-so that the bit rests on the head in contact (the paper's "the drill tip
-contacts the screw"), the grasp's compliance holding it there."""
 MAX_WHEEL_ATTEMPTS = 2
 LIFTED_OFF = 0.02
 """A drill tip this far (m) from a screw head has left it (a takeover's
@@ -225,20 +221,26 @@ class PupGoCarEnv(LtbenchEnv):
     roof touches the car with its seat site within 2 cm and 20 degrees of
     the roof seat), ``insert_roof_screw`` 0.25 (the roof's snap-fit is
     active: let go within 5 mm and 10 degrees), ``pick_drill`` 0.30,
-    ``drill_on_roof_screw`` 0.35 (the paper's "the drill tip contacts the
-    screw": the held drill's bit in contact with the screw head, its tip
-    within 6 mm of the head's centre, the bit within 20 degrees of the
-    screw's axis), ``tighten_roof_screw``
+    ``drill_on_roof_screw`` 0.35 (the held drill's tip within 6 mm of the
+    screw head, the bit within 20 degrees of its axis), ``tighten_roof_screw``
     0.45 (tightness 1), ``hand_drill_right`` 0.50 (the right hand holds the
     drill, the left does not), ``flip_car`` 0.55 (the car upside down within
     10 degrees, not held, slower than 2 cm/s and 0.3 rad/s), ``pick_tire``
     0.60, ``insert_tire`` 0.75 (the tire's snap-fit on the axle seat:
     5 mm, 10 degrees), ``pick_drill_again`` 0.80, ``drill_on_wheel_screw``
-    0.85 (in contact, as at the roof screw), ``tighten_wheel_screw`` 0.90,
-    ``hand_drill_left`` 1.0. Where ltbench differs: the screw's mechanism
-    turns it while the tip is within 6 mm and the trigger is pressed, in
-    contact or not (a bit in the slot; the expert presses the trigger only
-    in contact), and ``tighten_*`` follows ``drill_on_*``. The score is
+    0.85, ``tighten_wheel_screw`` 0.90, ``hand_drill_left`` 1.0. Where
+    ltbench differs from the paper, and why: the paper's 0.35 and 0.85 are
+    "the drill tip contacts the screw"; here the tip engages within 6 mm
+    and the expert holds it 1 mm above the head, without contact. A pressed
+    tip was tried (the bit in contact, the expert pressing 0.5 mm onto the
+    head and holding still): the press tilts the hand by about 0.05 degrees
+    and the drill settles over the tightening, so one observation tells the
+    tightening from the lifting that follows. The stage probe at 30 Hz went
+    from 0.56 and 0.50 (roof, wheel screw) to 0.86 and 0.81, against the
+    hidden tightness the task is built on, while the audit still found the
+    screws aliased within its 5 mm and 3 degrees. So the contact the paper
+    names is kept out until it can be made to show nothing of the screw's
+    progress. The score is
     the value of the last milestone of the in-order prefix, so a skipped
     milestone caps it; the parts (``rubric/<milestone>``) are the
     increments and add up to it. Tolerances scale with ``tolerance_scale``.
@@ -367,8 +369,8 @@ class PupGoCarEnv(LtbenchEnv):
         self.wheel_screw = self.wheel_screw_model.mechanism()
         self.drill = Drill("drill", "drill_tip")
         model = compile_model(root)
-        self._bit_geom = model.geom("drill_bit").id
-        self._screw_geom = {name: model.geom(name).id for name in ("roof_screw", "wheel_screw")}
+        self._ids_bit = model.geom("drill_bit").id
+        self._ids_screw = {name: model.geom(name).id for name in ("roof_screw", "wheel_screw")}
         return model, grippers
 
     # ------------------------------------------------------------- accessors
@@ -412,20 +414,18 @@ class PupGoCarEnv(LtbenchEnv):
         return self._touching("roof", "car_body")
 
     def drill_on(self, head_site: str) -> bool:
-        """The held drill's tip contacts a screw head, aligned with the screw
-        (trigger not needed): the bit touches the head, the tip is within
-        the engagement tolerance of the head's centre and the bit within its
-        angle of the screw's axis."""
+        """The held drill's tip is on a screw head (trigger not needed)."""
         tol = DRILL_TOLERANCE.scaled(self.tolerance_scale)
         m = self.model
         return drill_engaged(self.data, m.site("drill_tip").id, m.site(head_site).id,
                              held=self.drill.holder(self) is not None, trigger=True,
-                             tolerance=tol.pos, max_angle_deg=tol.angle_deg) and (
-            self.bit_touches(head_site.removesuffix("_head")))
+                             tolerance=tol.pos, max_angle_deg=tol.angle_deg)
 
     def bit_touches(self, screw: str) -> bool:
-        """Whether the drill's bit is in contact with a screw's head (its geom)."""
-        pair = {self._bit_geom, self._screw_geom[screw]}
+        """Whether the drill's bit is in contact with a screw's head geom
+        (``roof_screw``, ``wheel_screw``); the milestones do not ask for it
+        (the class docstring says why)."""
+        pair = {self._ids_bit, self._ids_screw[screw]}
         return any({int(c.geom1), int(c.geom2)} == pair
                    for c in self.data.contact[: self.data.ncon])
 
@@ -659,11 +659,10 @@ class PupGoCarEnv(LtbenchEnv):
         return ArmPlan(goal, grip=1.0)
 
     def _drive(self, side: str, head_site: str) -> ArmPlan:
-        """Tip onto the screw head (pressed :data:`TIP_PRESS` into it, so
-        that the bit touches it), trigger while it touches, until tight."""
-        target = self.site_pos(head_site) - np.array([0.0, 0.0, TIP_PRESS])
+        """Tip onto the screw head, trigger until tight."""
+        target = self.site_pos(head_site) + np.array([0.0, 0.0, 0.001])
         plan = self._place(side, "drill_tip", target, release=False)
-        plan.trigger = self.bit_touches(head_site.removesuffix("_head"))
+        plan.trigger = float(np.linalg.norm(self.site_pos("drill_tip") - target)) < 0.004
         return plan
 
     def _dock_drill(self, side: str) -> ArmPlan:

@@ -21,7 +21,7 @@ RELAY = TaskSpec(
 )
 
 PUP_GO_CAR = TaskSpec(
-    id="ltbench/PupGoCar-v1",
+    id="ltbench/PupGoCar-v0",
     entry_point="envs.pup_go_car:PupGoCarEnv",
     modes=("language",),
     hooks=("remove_roof", "remove_tire"),

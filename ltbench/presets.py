@@ -49,13 +49,13 @@ PRESETS = {
     # on one thread: 3.5 hours a training, 25 core-hours for the preset.
     "small": Preset(
         "small", 5, (16, 128, 1024), 128, 64, 2, 4, 4,
-        {"Relay-v0": 20, "PupGoCar-v1": 10, "Circuit-v0": 20, "GearBot-v1": 10}, 1,
+        {"Relay-v0": 20, "PupGoCar-v0": 10, "Circuit-v0": 20, "GearBot-v1": 10}, 1,
         "a 2-core CPU: Relay in full, assembly tasks through expert-prefix takeovers "
         "at their aliased decisions and the probe",
     ),
     "paper": Preset(
         "paper", 30, tuple(128 * 2**i for i in range(7)), 1024, 1024, 16, 16, 16,
-        {"PupGoCar-v1": 20, "Circuit-v0": 20, "GearBot-v1": 10, "Circuit-v0/one_shot": 10}, 3,
+        {"PupGoCar-v0": 20, "Circuit-v0": 20, "GearBot-v1": 10, "Circuit-v0/one_shot": 10}, 3,
         "the paper's setting: full assembly episodes; needs GPUs",
     ),
 }

@@ -66,7 +66,7 @@ from ltbench.sweep import (
 
 EXPERIMENTS = ("main", "scaling", "one_shot", "perturbation", "dagger", "ablations")
 PAPER_NUMBERS = Path(__file__).with_name("paper_numbers.json")
-PAPER_TASK = "PupGoCar-v1"
+PAPER_TASK = "PupGoCar-v0"
 """The task of the paper's perturbation, DAgger and ablation experiments."""
 SEQUENCE = ("robottt", "gdn")
 BASELINES = ("single_step", "history")
@@ -157,7 +157,7 @@ class Setup:
     def default_tasks(self, *, paper_task: bool = False, mode: str | None = None,
                       hooks: bool = False) -> tuple[str, ...]:
         """The preset's tasks (``tiny``: Relay only), or ``--tasks``; for one
-        experiment of the paper's ``PupGoCar-v1`` alone, where registered."""
+        experiment of the paper's ``PupGoCar-v0`` alone, where registered."""
         from ltbench.presets import preset
         from ltbench.registry import task_specs
 

@@ -246,12 +246,12 @@ def test_probe_stage_reports_a_pair_without_test_points(
              "accuracy_with_hidden": None, "accuracy_planted_leak": None}
     scored = {"stages": ["a", "b"], "n_test": 8, "accuracy": 0.5,
               "accuracy_with_hidden": 1.0, "accuracy_planted_leak": 1.0}
-    doc = {"task": "ltbench/PupGoCar-v1", "pairs": [empty, scored], "accuracy": 0.5,
+    doc = {"task": "ltbench/PupGoCar-v0", "pairs": [empty, scored], "accuracy": 0.5,
            "accuracy_with_hidden": 1.0, "accuracy_planted_leak": 1.0}
     monkeypatch.setattr(aliasing, "probe_stage", lambda *a, **k: doc)
-    assert main(["probe-stage", "--task", "PupGoCar-v1", "--control-hz", "5"]) == 0
+    assert main(["probe-stage", "--task", "PupGoCar-v0", "--control-hz", "5"]) == 0
     human = capsys.readouterr().out
     assert "roof_screw vs wheel_screw" in human and "no aliased test points (n=0)" in human
     assert "plain 0.500" in human
-    assert main(["probe-stage", "--task", "PupGoCar-v1", "--control-hz", "5", "--json"]) == 0
+    assert main(["probe-stage", "--task", "PupGoCar-v0", "--control-hz", "5", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["pairs"][0]["n_test"] == 0

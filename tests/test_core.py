@@ -24,7 +24,7 @@ def test_task_registry_accepts_names_with_and_without_prefix() -> None:
 def test_unknown_names_list_the_valid_ones_and_suggest_the_closest() -> None:
     with pytest.raises(UnknownNameError, match=r"Did you mean 'Relay-v0'.*Valid: Circuit-v0"):
         task_id("Rlay-v0")
-    for typed, meant in [("GearBt", "GearBot-v1"), ("ltbench/PupGoCar", "PupGoCar-v1"),
+    for typed, meant in [("GearBt", "GearBot-v1"), ("ltbench/PupGoCar", "PupGoCar-v0"),
                          ("circuit-v0", "Circuit-v0")]:
         with pytest.raises(UnknownNameError, match=f"Did you mean '{meant}'"):
             task_id(typed)

@@ -18,7 +18,7 @@ HZ = 5
 
 
 @pytest.mark.parametrize(("task", "mode"), [
-    ("Relay-v0", "language"), ("PupGoCar-v1", "language"), ("Circuit-v0", "language"),
+    ("Relay-v0", "language"), ("PupGoCar-v0", "language"), ("Circuit-v0", "language"),
     ("Circuit-v0", "one_shot"), ("GearBot-v1", "language"),
 ])
 def test_expert_completes_a_whole_episode_at_5_hz(task: str, mode: str) -> None:

@@ -1,4 +1,4 @@
-"""PupGoCar-v1: milestones from saved states, tolerances, rubric rules,
+"""PupGoCar-v0: milestones from saved states, tolerances, rubric rules,
 perturbations, the expert prefix, the hidden screw tightness, the audit of
 the aliased points and the expert's gradual speed-ups.
 
@@ -30,7 +30,6 @@ from envs.pup_go_car import (
     MILESTONES,
     PLACE_TOLERANCE,
     START_SPEED,
-    TIP_PRESS,
     M,
     PupGoCarEnv,
     remove_roof,
@@ -208,7 +207,7 @@ def test_drill_turns_a_screw_only_within_its_tolerance(
     u = _car(episode["env"])
     u.set_state(episode["saved"][milestone])
     assert u.holding(side) == "drill"
-    target = u.site_pos(head) + np.array([factor * DRILL_TOLERANCE.pos, 0.0, -TIP_PRESS])
+    target = u.site_pos(head) + np.array([factor * DRILL_TOLERANCE.pos, 0.0, 0.001])
     _teleport(u, side, target - u.site_pos("drill_tip"))
     hold = (1.0, 1.0)  # grip, trigger
     _idle(u, 10, **{side: hold, ("right" if side == "left" else "left"): (-1.0, 0.0)})
@@ -219,29 +218,18 @@ def test_drill_turns_a_screw_only_within_its_tolerance(
     assert u.result.score == pytest.approx(expected)
 
 
-@pytest.mark.parametrize(("milestone", "side", "head", "previous"), [
-    ("drill_on_roof_screw", "left", "roof_screw_head", 0.30),
-    ("drill_on_wheel_screw", "right", "wheel_screw_head", 0.80),
-])
-def test_the_drill_counts_on_the_screw_only_in_contact(
-        episode: dict[str, Any], milestone: str, side: str, head: str,
-        previous: float) -> None:
-    """The paper's 0.35 and 0.85: "the drill tip contacts the screw". A tip
-    held 1 mm above the head's centre engages the screw's mechanism (it
-    turns) but earns nothing; pressed onto the head it does."""
+def test_the_drill_counts_on_the_screw_without_contact(episode: dict[str, Any]) -> None:
+    """ltbench's reading of the paper's "the drill tip contacts the screw"
+    (the class docstring says why): the expert's tip 1 mm above the head,
+    the bit touching nothing, earns the milestone."""
     u = _car(episode["env"])
-    u.set_state(episode["saved"][milestone])
-    screw = head.removesuffix("_head")
-    other = "right" if side == "left" else "left"
-    for lift, touching in ((0.001, False), (-TIP_PRESS, True)):
-        target = u.site_pos(head) + np.array([0.0, 0.0, lift])
-        _teleport(u, side, target - u.site_pos("drill_tip"))
-        _idle(u, 3, **{side: (1.0, 1.0), other: (-1.0, 0.0)})
-        assert u.bit_touches(screw) is touching
-        expected = previous + 0.05 if touching else previous
-        assert u.result.score == pytest.approx(expected)
-    mechanism = u.roof_screw if side == "left" else u.wheel_screw
-    assert mechanism.tightness(u.model, u.data) > 1e-3
+    u.set_state(episode["saved"]["drill_on_roof_screw"])
+    for _ in range(40):
+        _, _, _, _, info = u.step(u.expert_action())
+        assert not u.bit_touches("roof_screw")
+        if info["stage_name"] == "tighten_roof_screw":
+            break
+    assert info["score"] == pytest.approx(0.35) and u.drill_on("roof_screw_head")
 
 
 def test_takeover_outcomes_at_a_screw(episode: dict[str, Any]) -> None:

@@ -81,11 +81,11 @@ def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
     # a paper task we did not run: Relay stands in at tiny, and says so; else not run
     for preset_name, stands_in in (("tiny", True), ("small", False)):
         rows = [c for c in compare("main", result_summaries(out), preset_name)
-                if c.task == "PupGoCar-v1" and c.policy == "single_step"]
+                if c.task == "PupGoCar-v0" and c.policy == "single_step"]
         assert rows
         for c in rows:
             if stands_in:
-                assert c.ours != "not run" and "standing in for PupGoCar-v1" in c.where
+                assert c.ours != "not run" and "standing in for PupGoCar-v0" in c.where
             else:
                 assert (c.ours, c.where) == ("not run", "")
 
