@@ -343,7 +343,8 @@ class GearBotEnv(LtbenchEnv):
     axis and leaves a held part that is within 3 degrees of its socket
     unturned, so that the chassis's load (heavier after flip 2) and the
     sockets' micro-radian differences do not show in the hands' poses.
-    Measured by the audit at 30 Hz over seeds 0-9: 155 aliased decision
+    Measured by the audit at 30 Hz over seeds 0-9 (on v0, and again on v1
+    with the same figures): 155 aliased decision
     points without ``hidden`` (stage pairs ``flip_2|head`` 30, the moment
     after the last wheel, and ``wheel_a2|wheel_b2`` 125, the last steps of
     that wheel's placement, whose half-second chunks reach past it), and
@@ -362,8 +363,9 @@ class GearBotEnv(LtbenchEnv):
 
     ## Episode End
     Success after ``remote``. The time limit (450 s of simulated time, at
-    every control rate) truncates. The expert needs about five minutes (8841 to 9087 control
-    steps at 30 Hz over seeds 0-19, 295 to 303 s).
+    every control rate) truncates. The expert needs about five minutes (9050 to 9309
+    control steps at 30 Hz over seeds 0-19, 302 to 310 s; v0, whose remote
+    stayed on the table, 8841 to 9087).
 
     ## Perturbations
     ``remove_wheel``: a hand takes the last wheel mounted on the upper face

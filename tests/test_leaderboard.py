@@ -468,9 +468,9 @@ def test_a_task_the_policy_cannot_be_built_for_is_recorded(board: dict[str, Any]
     doc = example_doc(board)
     circuit = doc["tasks"]["ltbench/Circuit-v0"]
     assert circuit["failures"] == {"raised": 2} and circuit["score"]["mean"] == 0.0
-    assert ("could not build the policy: the policy raised ValueError: no weights for "
+    assert ("could not build the policy: the policy raised ConfigError: no weights for "
             "ltbench/Circuit-v0; this submission was trained on ltbench/Relay-v0 only "
-            "(policy.py:") in circuit["messages"][0]
+            "(weights.py:") in circuit["messages"][0]
     assert doc["probe"]["ltbench/Circuit-v0"]["error"] == "raised"
     html = (board["site"] / "index.html").read_text()
     assert "0.000 [0.000, 0.000], 0/2 (2 failed)" in html
