@@ -650,8 +650,8 @@ class GearBotEnv(LtbenchEnv):
             return self.wheels_on(name[-2]) >= int(name[-1])
         if name == "head":
             return self.head_installed()
-        return (self.remote_lifted() and self.joystick_on()
-                and self.drive_distance() >= DRIVE_DISTANCE)
+        return (self.joystick_on() and self.drive_distance() >= DRIVE_DISTANCE
+                and self.remote_lifted())  # the cheap reads first: checked every step
 
     def _rubric(self) -> RubricResult:
         state = self.task_state

@@ -32,7 +32,7 @@ from typing import Any
 
 from leaderboard.evaluate import EvalPlan, PolicyStarter, evaluate
 from leaderboard.sandbox import SandboxLimits
-from leaderboard.submission import Submission
+from leaderboard.submission import Submission, weight_elements
 from ltbench.errors import ConfigError
 from ltbench.policy import Policy, make_policy
 
@@ -76,17 +76,14 @@ def reference(which: str, *, name: str | None = None, control_hz: float = 5.0,
     path = Path(which)
     if not path.is_file():
         raise ConfigError(f"reference {which!r}: not 'expert', 'random' or a weights file")
-    from safetensors import safe_open
-
     from leaderboard.weights import load, read_record
 
     spec, task = read_record(path)
-    with safe_open(str(path), "pt") as f:
-        parameters = sum(_product(f.get_slice(k).get_shape()) for k in f.keys())
     record = _record(name or f"{spec.name} (reference, {spec.preset}, "
                      f"{task.removeprefix('ltbench/')})",
                      f"reference:{spec.name}", spec.context_length, spec.control_hz,
-                     spec.obs_mode, compute or spec.trained_on, path.read_bytes(), parameters)
+                     spec.obs_mode, compute or spec.trained_on, path.read_bytes(),
+                     weight_elements(path))
     return record, InProcess(lambda env, n, seed: load(path, num_envs=n, seed=seed))
 
 
@@ -96,13 +93,6 @@ def evaluate_reference(which: str, plan: EvalPlan, board: str | Path, *,
     """Evaluate a reference under ``plan`` and write its entry under ``board``."""
     record, starter = reference(which, name=name, control_hz=control_hz)
     return evaluate(record, plan, board, log, starter=starter)
-
-
-def _product(shape: list[int]) -> int:
-    out = 1
-    for n in shape:
-        out *= int(n)
-    return out
 
 
 def _record(name: str, entry_point: str, context_length: int, control_hz: float,

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+import math
 import os
 import re
 import shutil
@@ -281,10 +282,16 @@ def _inside(root: Path, rel: str, what: str, problems: list[str]) -> Path | None
     return path
 
 
-def _check_weights(root: Path, weights: list[str], problems: list[str]) -> int:
-    """The weights' parameter count (elements of every tensor)."""
+def weight_elements(path: Path) -> int:
+    """The elements of every tensor in a safetensors file (its parameter count)."""
     from safetensors import safe_open
 
+    with safe_open(str(path), "np") as f:
+        return sum(math.prod(f.get_slice(key).get_shape()) for key in f.keys())
+
+
+def _check_weights(root: Path, weights: list[str], problems: list[str]) -> int:
+    """The weights' parameter count (elements of every tensor)."""
     count = 0
     for i, rel in enumerate(weights):
         what = f"weights[{i}]"
@@ -299,13 +306,7 @@ def _check_weights(root: Path, weights: list[str], problems: list[str]) -> int:
             problems.append(f"{what} {rel!r} does not exist")
             continue
         try:
-            with safe_open(str(path), "np") as f:
-                for key in f.keys():
-                    shape = f.get_slice(key).get_shape()
-                    n = 1
-                    for d in shape:
-                        n *= int(d)
-                    count += n
+            count += weight_elements(path)
         except Exception as err:  # safetensors raises its own error types
             problems.append(f"{what} {rel!r} is not a valid safetensors file: {err}")
     return count
