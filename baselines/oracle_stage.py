@@ -2,7 +2,11 @@
 
 The upper bound that memory could reach: it knows what a memoryless policy
 cannot. It needs ``obs_mode="privileged"`` (it reads ``stage``, never
-``hidden``).
+``hidden``). With the model option ``hidden_dim = -1`` it also reads the
+task's hidden state (``hidden``, sized from the environment): on Circuit
+in one-shot mode, where the stage says "place the first component" but not
+which, that is the target configuration, the upper bound that needs no
+memory at all (a sweep variant: ``model = { hidden_dim = -1 }``).
 """
 
 from __future__ import annotations

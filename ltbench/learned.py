@@ -135,7 +135,7 @@ class LearnedPolicy(Policy):
         """This step's whole sampled action chunk, (num_envs, H, 16), unclipped;
         advances the policy's state exactly as :meth:`act` does."""
         gap = self.spec.model.history_gap
-        keys = [k for k in obs if k not in ("hidden",)]
+        keys = [k for k in obs if k != "hidden" or self.spec.model.hidden_dim]
         frames = []
         for i in range(self.num_envs):
             frame = {k: obs[k][i] for k in keys}
@@ -214,6 +214,7 @@ def env_shapes(env: Any) -> dict[str, Any]:
     return {
         "n_objects": spaces["objects"].shape[0] if "objects" in spaces else 0,
         "n_stages": len(base.stage_names) if base is not None else 0,
+        "hidden_dim": spaces["hidden"].shape[0] if "hidden" in spaces else 0,
         "cameras": tuple(k[4:] for k in spaces if k.startswith("rgb_")),
         "control_hz": float(getattr(base, "control_hz", 30)),
         "obs_mode": getattr(base, "obs_mode", "state"),
@@ -231,6 +232,10 @@ def check_fits(spec: PolicySpec, env: Any, where: str) -> None:
         raise ConfigError(f"checkpoint {where} reads {spec.model.n_objects} object rows "
                           f"(trained on {spec.trained_on or 'another task'}); {task} has "
                           f"{shapes['n_objects']}")
+    if spec.model.hidden_dim and spec.model.hidden_dim != shapes["hidden_dim"]:
+        raise ConfigError(f"checkpoint {where} reads a hidden state of {spec.model.hidden_dim} "
+                          f"values; {task} here gives {shapes['hidden_dim'] or 'none'} (the "
+                          "hidden state is observed in obs_mode privileged)")
     if tuple(spec.model.cameras) != tuple(shapes["cameras"]):
         raise ConfigError(f"checkpoint {where} reads cameras {list(spec.model.cameras)}; "
                           f"{task} here gives {list(shapes['cameras'])}")
@@ -257,6 +262,11 @@ def build_policy(name: str, env: Any, *, seed: int | None, checkpoint: str | Pat
     cfg_kwargs.update(config)
     if cfg_kwargs.get("n_stages") == -1:  # "the environment's stage count"
         cfg_kwargs["n_stages"] = shapes.get("n_stages", 0)
+    if cfg_kwargs.get("hidden_dim") == -1:  # "the environment's hidden-state size"
+        if not shapes.get("hidden_dim"):
+            raise ConfigError(f"{name} with hidden_dim -1 reads the privileged hidden state: "
+                              "use --obs-mode privileged")
+        cfg_kwargs["hidden_dim"] = shapes["hidden_dim"]
     cfg = ModelConfig(**cfg_kwargs)
     torch.manual_seed(init_seed)
     model = PolicyModel(cfg, temporal_factory)

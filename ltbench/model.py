@@ -85,6 +85,10 @@ class ModelConfig:
     image_size: int = 64
     n_stages: int = 0
     """> 0 feeds the privileged stage index as a VL token (the oracle)."""
+    hidden_dim: int = 0
+    """> 0 feeds the privileged ``hidden`` vector (the task's hidden state: Circuit's
+    target, Pup Go Car's tightened screws) as a VL token: an upper bound that needs
+    no memory at all."""
     history_gap: int = 0
     """> 0 adds the VL tokens of the frame this many steps back (history)."""
     denoise_steps: int = 4
@@ -99,7 +103,7 @@ class ModelConfig:
         for name in ("n_blocks", "chunk", "denoise_steps", "n_heads"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"Got {getattr(self, name)} for `{name}`; need >= 1")
-        for name in ("registers", "n_stages", "history_gap", "n_objects"):
+        for name in ("registers", "n_stages", "hidden_dim", "history_gap", "n_objects"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"Got {getattr(self, name)} for `{name}`; need >= 0")
         unknown = set(self.cameras) - set(CAMERAS)
@@ -211,6 +215,7 @@ class ObservationEncoder(nn.Module):
         self.phase = nn.Embedding(2, d)
         self.cnns = nn.ModuleDict({cam: SmallCNN(d) for cam in cfg.cameras})
         self.stage = nn.Embedding(cfg.n_stages, d) if cfg.n_stages else None
+        self.hidden = nn.Linear(cfg.hidden_dim, d) if cfg.hidden_dim else None
         self.norm_proprio = Normalizer((cfg.n_arms * cfg.proprio_dim,), NORM_CLIP)
         self.norm_objects = Normalizer((max(cfg.n_objects, 1), cfg.object_dim), NORM_CLIP)
 
@@ -226,6 +231,8 @@ class ObservationEncoder(nn.Module):
             tokens.append(cnn(obs[f"rgb_{cam}"])[:, None])
         if self.stage is not None:
             tokens.append(self.stage(obs["stage"].long())[:, None])
+        if self.hidden is not None:
+            tokens.append(self.hidden(obs["hidden"].float())[:, None])
         return torch.cat(tokens, dim=1) + phase, proprio
 
 

@@ -122,7 +122,7 @@ UNTRAINED = ("random", "expert")
 PRIVILEGED = ("oracle_stage",)
 """Policies that read the privileged observation (the stage index)."""
 BACKENDS = ("local", "ray")
-DATA_KINDS = ("expert", "expert+perturbations", "one_shot", "path")
+DATA_KINDS = ("expert", "expert+perturbations", "one_shot", "path", "dagger")
 DEFAULT_EPISODES = 20
 PREFIX_ENVS = 4
 """Environments a prefix cell's takeovers play in, batched through the policy."""
@@ -161,7 +161,13 @@ class DataSpec:
     ``one_shot``: noise-free expert episodes of the task's ``one_shot``
     mode, whose demonstration phase is context with its loss masked;
     ``path``: a dataset folder (e.g. a DAgger pool), keyed by its content
-    hash.
+    hash; ``dagger``: those expert demonstrations pooled with ``rollouts``
+    DAgger episodes (as many as the demonstrations by default) that the
+    ``driver`` variant's checkpoint of the same task and training seed
+    drives and the scripted expert corrects (:class:`ltbench.data.InterventionRule`'s
+    defaults), collected on seeds 500,000 above the demonstrations'. The
+    pool is keyed by the driver's training, so a retrained driver makes a
+    new pool.
     """
 
     kind: str = "expert"
@@ -169,6 +175,8 @@ class DataSpec:
     hooks: tuple[str, ...] = ()
     perturbed: int | None = None
     path: str | None = None
+    driver: str | None = None
+    rollouts: int | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in DATA_KINDS:
@@ -177,7 +185,13 @@ class DataSpec:
             raise ConfigError("training data of kind 'path' needs `path`")
         if self.kind == "expert+perturbations" and not self.hooks:
             raise ConfigError("training data 'expert+perturbations' needs `hooks`")
-        for name in ("episodes", "perturbed"):
+        if (self.kind == "dagger") != (self.driver is not None):
+            raise ConfigError("training data 'dagger' needs a `driver` (a variant label of the "
+                              f"sweep), and only it takes one (kind {self.kind!r}, driver "
+                              f"{self.driver!r})")
+        if self.rollouts is not None and self.kind != "dagger":
+            raise ConfigError("`rollouts` goes with training data of kind 'dagger'")
+        for name in ("episodes", "perturbed", "rollouts"):
             value = getattr(self, name)
             if value is not None and value < 2:
                 raise ConfigError(f"Got {value} for `{name}` of the training data; need >= 2 "
@@ -185,7 +199,8 @@ class DataSpec:
 
     def identity(self) -> dict[str, Any]:
         """What decides the data's content (a dataset path by its content hash)."""
-        d: dict[str, Any] = {k: v for k, v in asdict(self).items() if k != "path"}
+        d: dict[str, Any] = {k: v for k, v in asdict(self).items() if k != "path"
+                             and (v is not None or k not in ("driver", "rollouts"))}
         if self.path is not None:
             from ltbench.data import read_metadata
 
@@ -251,9 +266,13 @@ class Training:
     """The variant's training options (:data:`TRAINING_OPTIONS`), sorted."""
     init: Training | None = None
     post_training_context: int | None = None
+    driver: Training | None = None
+    """The training whose checkpoint drives the DAgger rollouts of ``data``
+    (kind ``dagger``)."""
 
     def identity(self) -> dict[str, Any]:
-        return {
+        extra = {} if self.driver is None else {"driver": self.driver.key()}
+        return {**extra,
             "policy": self.policy, "task": self.task, "preset": self.preset,
             "context_length": self.context_length, "train_seed": self.train_seed,
             "obs_mode": self.obs_mode, "steps": self.steps, "data": self.data.identity(),
@@ -386,6 +405,12 @@ class SweepSpec:
             if v.init is not None and v.init not in self.policies:
                 raise ConfigError(f"variant {label!r} starts from {v.init!r}, which is not "
                                   f"one of the sweep's policies {list(self.policies)}")
+            driver = (v.data or self.data).driver
+            if driver is not None and (driver not in self.policies
+                                       or not self.variant(driver).trained or driver == label):
+                raise ConfigError(f"variant {label!r}'s DAgger data is driven by {driver!r}, "
+                                  "which is not another trained policy of the sweep "
+                                  f"{list(self.policies)}")
             if v.training_options() and not v.trained:
                 raise ConfigError(f"variant {label!r}: {v.policy} is not trained; it takes no "
                                   f"{sorted(v.training_options())}")
@@ -462,12 +487,19 @@ class SweepSpec:
             parent = self.variant(v.init)
             init = self.training(parent, task, length if parent.sequence
                                  else FIXED_CONTEXT[parent.policy], seed)
+        data = v.data or self.data
+        driver = None
+        if data.driver is not None:
+            lead = self.variant(data.driver)
+            driver = self.training(lead, task, length if lead.sequence
+                                   else FIXED_CONTEXT[lead.policy], seed)
         options = tuple(sorted((k, _frozen(d)) for k, d in v.training_options().items()))
         base = Training(
             policy=v.policy, task=task, preset=self.preset,
             context_length=length if v.sequence else 1, train_seed=seed,
             obs_mode=v.observation_mode, steps=self.steps or PLANS[self.preset].steps,
-            data=v.data or self.data, code_version=code_version(), options=options, init=init)
+            data=data, code_version=code_version(), options=options, init=init,
+            driver=driver)
         post = self.post_training_context
         # A fine-tune of a sequence policy (DAgger arms) trains once; a
         # sequence policy started from a single-step base is pretrained at
@@ -926,6 +958,9 @@ def ensure_data(training: Training, root: Path) -> Path:
     if spec.kind == "path":
         assert spec.path is not None
         return Path(spec.path)
+    driver = None
+    if training.driver is not None:  # trained before the data lock, which its data takes
+        driver = ensure_trained(training.driver, root.parent / "checkpoints")[0]
     plan = PLANS[p.name]
     obs = DATA_OBS_MODE if training.obs_mode in ("state", "privileged") else training.obs_mode
     seed = training.train_seed
@@ -934,6 +969,15 @@ def ensure_data(training: Training, root: Path) -> Path:
         if spec.kind == "expert" and spec.episodes is None:
             return demonstrations(training.task, p, seed, training.obs_mode, root=root)
         n = spec.episodes or plan.episodes
+        if spec.kind == "dagger":
+            assert driver is not None and training.driver is not None
+            expert = (demonstrations(training.task, p, seed, training.obs_mode, root=root)
+                      if spec.episodes is None else
+                      _collect(root / f"{p.name}-seed{seed}-noise{plan.noise}-n{n}-"
+                               f"{data_version()}", training.task, n, seed, plan.noise, obs,
+                               p.control_hz))
+            return _dagger_pool(root, training, training.driver, driver, expert, n,
+                                spec.rollouts or n, obs)
         if spec.kind == "one_shot":
             return _collect(root / f"{p.name}-seed{seed}-oneshot-n{n}-{data_version()}",
                             training.task, n, seed, 0.0, obs, p.control_hz, mode="one_shot")
@@ -978,6 +1022,27 @@ def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: P
         parts.append(_collect(root / f"{name}-{hook}", training.task, count, start, noise,
                               obs_mode, p.control_hz, perturb=hook))
     return merge_datasets(parts, pool_root, name="perturbation-pool")
+
+
+def _dagger_pool(root: Path, training: Training, driver: Training, checkpoint: Path,
+                 expert: Path, demos: int, rollouts: int, obs_mode: str) -> Path:
+    """The expert demonstrations pooled with ``rollouts`` DAgger episodes of
+    ``driver``'s checkpoint (seeds 500,000 above the demonstrations')."""
+    from ltbench.data import CollectConfig, collect, merge_datasets
+    from ltbench.experiment import data_version
+    from ltbench.presets import preset
+
+    p = preset(training.preset)
+    name = f"dagger-{driver.dirname}-n{rollouts}-{data_version()}"
+    pool_root = root / f"{name}-pool-expert{demos}"
+    existing = sorted(pool_root.glob("ltbench/*/dagger-pool-*"))
+    if existing:
+        return existing[0]
+    report = collect(CollectConfig(
+        task=training.task, episodes=rollouts, out=str(root / name), kind="dagger",
+        seed=training.train_seed + 500_000, obs_mode=obs_mode, control_hz=p.control_hz,
+        policy=driver.policy, checkpoint=str(checkpoint)))
+    return merge_datasets([expert, Path(report.path)], pool_root, name="dagger-pool")
 
 
 def run_probe(cell: Cell, checkpoint: Path, training: Training, episodes: int | None = None,

@@ -114,7 +114,7 @@ def set_trainable(model: PolicyModel, which: str) -> list[torch.nn.Parameter]:
 
 def batch_tensors(batch: Any, model: PolicyModel, device: str = "cpu") -> dict[str, Any]:
     """A loader batch as the model's tensors (observations, targets, masks)."""
-    obs = {k: v for k, v in batch.obs.items() if k != "hidden"}
+    obs = {k: v for k, v in batch.obs.items() if k != "hidden" or model.cfg.hidden_dim}
     return {
         "obs": to_tensors(obs, model.cfg.instruction_buckets, device),
         "actions": torch.as_tensor(batch.actions, device=device).float(),

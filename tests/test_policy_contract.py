@@ -316,3 +316,30 @@ def test_a_batched_policy_keeps_environments_apart(case: str) -> None:
             twin.reset(term | trunc)
     finally:
         envs.close()
+
+
+def test_the_hidden_reading_oracle_acts_on_the_hidden_state_and_only_it_does() -> None:
+    """``oracle_stage`` with ``hidden_dim = -1`` (Circuit's upper bound) reads
+    the privileged target; without it, the hidden state changes nothing."""
+    from baselines.oracle_stage import make
+    from ltbench.errors import ConfigError
+
+    env = ltbench.make("Circuit-v0", mode="one_shot", obs_mode="privileged", control_hz=5)
+    obs, _ = env.reset(seed=3)
+    other = {**obs, "hidden": 1.0 - np.asarray(obs["hidden"])}
+    tiny = {"d_model": 32, "n_blocks": 1, "chunk": 2}
+    for hidden_dim, differs in ((-1, True), (0, False)):
+        actions = []
+        for o in (obs, other):
+            policy = make(env, seed=0, model={**tiny, "hidden_dim": hidden_dim})
+            actions.append(policy.act(batch_obs(o)))
+        assert policy.spec.model.hidden_dim == (13 if hidden_dim else 0)
+        assert (not np.array_equal(*actions)) == differs, hidden_dim
+    env.close()
+    from ltbench.learned import build_policy
+
+    state = ltbench.make("Circuit-v0", mode="one_shot", control_hz=5)
+    with pytest.raises(ConfigError, match="reads the privileged hidden state"):
+        build_policy("single_step", state, seed=0, checkpoint=None, num_envs=None,
+                     config={**tiny, "hidden_dim": -1})
+    state.close()

@@ -23,6 +23,7 @@ from ltbench.sweep import (
     DataSpec,
     SweepSpec,
     Variant,
+    ensure_data,
     ensure_trained,
     load_config,
     register_sweep,
@@ -138,6 +139,44 @@ def test_cache_key_changes_with_every_input_and_reuses_otherwise(cache: Path) ->
     assert (folder / "model.safetensors").stat().st_mtime_ns == stamp
     marker = json.loads((folder / "sweep_training.json").read_text())
     assert marker["key"] == base.key() and marker["steps"] == 2
+
+
+def test_dagger_data_is_driven_by_the_named_variant_and_keyed_by_its_training(
+        cache: Path) -> None:
+    from ltbench.data import iterate_raw, read_metadata
+
+    data = DataSpec(kind="dagger", driver="single_step", episodes=3, rollouts=2)
+    spec = SweepSpec(policies=("single_step", "pooled"), steps=2, data=DataSpec(episodes=3),
+                     variants={"pooled": Variant("pooled", "single_step", data=data)})
+    driver = spec.training(spec.variant("single_step"), "ltbench/Relay-v0", 1, 0)
+    pooled = spec.training(spec.variant("pooled"), "ltbench/Relay-v0", 1, 0)
+    assert pooled.driver == driver and pooled.identity()["driver"] == driver.key()
+    other = replace(spec, steps=3).training(spec.variant("pooled"), "ltbench/Relay-v0", 1, 0)
+    assert other.driver is not None and other.driver.key() != driver.key()
+    assert other.key() != pooled.key(), "a retrained driver must make another pool"
+    assert "driver" not in driver.identity(), "keys of trainings without a driver stay as they were"
+
+    folder, trained = ensure_trained(pooled, cache / "checkpoints")
+    assert trained and (cache / "checkpoints" / driver.dirname / "sweep_training.json").exists()
+    pool = ensure_data(pooled, cache / "datasets")
+    meta = read_metadata(pool)
+    assert meta["kind"] == "mixed" and "single_step" in meta["policy"]
+    kinds = Counter(str(m["kind"]) for _, m in iterate_raw(pool))
+    assert kinds == Counter({"expert": 3, "dagger": 2}), kinds
+    assert all(int(m["seed"]) >= 500_000 for _, m in iterate_raw(pool) if m["kind"] == "dagger")
+    assert ensure_trained(pooled, cache / "checkpoints") == (folder, False)
+
+
+def test_dagger_data_needs_a_trained_driver_of_the_sweep() -> None:
+    with pytest.raises(ConfigError, match="needs a `driver`"):
+        DataSpec(kind="dagger")
+    with pytest.raises(ConfigError, match="`rollouts` goes with"):
+        DataSpec(rollouts=4)
+    for driver in ("gdn", "expert", "pooled"):
+        with pytest.raises(ConfigError, match=f"driven by '{driver}'"):
+            SweepSpec(policies=("single_step", "expert", "pooled"), variants={
+                "pooled": Variant("pooled", "single_step",
+                                  data=DataSpec(kind="dagger", driver=driver))})
 
 
 # ---------------------------------------------------------- resume, orphans
