@@ -950,7 +950,8 @@ def ensure_trained(training: Training, root: Path) -> tuple[Path, bool]:
 
 
 def ensure_data(training: Training, root: Path) -> Path:
-    """The training data of ``training``, collected once and cached (under a lock)."""
+    """The training data of ``training``, collected once and cached (each
+    dataset under its own lock)."""
     from ltbench.experiment import DATA_OBS_MODE, PLANS, data_version, demonstrations
     from ltbench.presets import preset
 
@@ -959,50 +960,60 @@ def ensure_data(training: Training, root: Path) -> Path:
         assert spec.path is not None
         return Path(spec.path)
     driver = None
-    if training.driver is not None:  # trained before the data lock, which its data takes
+    if training.driver is not None:  # the DAgger pool's driving checkpoint
         driver = ensure_trained(training.driver, root.parent / "checkpoints")[0]
     plan = PLANS[p.name]
     obs = DATA_OBS_MODE if training.obs_mode in ("state", "privileged") else training.obs_mode
     seed = training.train_seed
     short = training.task.removeprefix("ltbench/")
-    with _locked(root / f".{short}-{p.name}-seed{seed}.lock"):
-        if spec.kind == "expert" and spec.episodes is None:
-            return demonstrations(training.task, p, seed, training.obs_mode, root=root)
-        n = spec.episodes or plan.episodes
-        if spec.kind == "dagger":
-            assert driver is not None and training.driver is not None
-            expert = (demonstrations(training.task, p, seed, training.obs_mode, root=root)
-                      if spec.episodes is None else
-                      _collect(root / f"{p.name}-seed{seed}-noise{plan.noise}-n{n}-"
-                               f"{data_version()}", training.task, n, seed, plan.noise, obs,
-                               p.control_hz))
-            return _dagger_pool(root, training, training.driver, driver, expert, n,
-                                spec.rollouts or n, obs)
-        if spec.kind == "one_shot":
-            return _collect(root / f"{p.name}-seed{seed}-oneshot-n{n}-{data_version()}",
-                            training.task, n, seed, 0.0, obs, p.control_hz, mode="one_shot")
+    n = spec.episodes or plan.episodes
+    if spec.kind == "one_shot":
+        return _collect(root / f"{p.name}-seed{seed}-oneshot-n{n}-{data_version()}",
+                        training.task, n, seed, 0.0, obs, p.control_hz, mode="one_shot")
+    if spec.kind in ("expert", "dagger") and spec.episodes is None:  # the preset's own
+        with _locked(root / f".{short}-{p.name}-seed{seed}-demonstrations.lock"):
+            expert = demonstrations(training.task, p, seed, training.obs_mode, root=root)
+    else:
         expert = _collect(root / f"{p.name}-seed{seed}-noise{plan.noise}-n{n}-{data_version()}",
                           training.task, n, seed, plan.noise, obs, p.control_hz)
-        if spec.kind == "expert":
-            return expert
-        return _perturbation_pool(root, training, spec, expert, n, obs)
+    if spec.kind == "expert":
+        return expert
+    if spec.kind == "dagger":
+        assert driver is not None and training.driver is not None
+        return _dagger_pool(root, training, training.driver, driver, expert, n,
+                            spec.rollouts or n, obs)
+    return _perturbation_pool(root, training, spec, expert, n, obs)
 
 
 def _collect(out: Path, task: str, episodes: int, seed: int, noise: float, obs_mode: str,
              control_hz: int, **kwargs: Any) -> Path:
+    """One collection into ``out``, under a lock of its own: two cells that
+    need the same dataset collect it once, and cells that need different
+    datasets of the same task never wait for each other."""
     from ltbench.data import CollectConfig, collect
 
-    report = collect(CollectConfig(task=task, episodes=episodes, out=str(out), seed=seed,
-                                   noise=noise, obs_mode=obs_mode, control_hz=control_hz,
-                                   **kwargs))
+    with _locked(out.parent / f".{task.removeprefix('ltbench/')}-{out.name}.lock"):
+        report = collect(CollectConfig(task=task, episodes=episodes, out=str(out), seed=seed,
+                                       noise=noise, obs_mode=obs_mode, control_hz=control_hz,
+                                       **kwargs))
     return Path(report.path)
+
+
+def _merged(pool_root: Path, task: str, parts: Callable[[], list[Path]], name: str) -> Path:
+    """The pool under ``pool_root``: found, else merged from ``parts()`` (under a lock)."""
+    from ltbench.data import merge_datasets
+
+    with _locked(pool_root.parent / f".{task.removeprefix('ltbench/')}-{pool_root.name}.lock"):
+        existing = sorted(pool_root.glob(f"ltbench/*/{name}-*"))
+        if existing:
+            return existing[0]
+        return merge_datasets(parts(), pool_root, name=name)
 
 
 def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: Path, n: int,
                        obs_mode: str) -> Path:
     """The expert episodes pooled with perturbed ones (each hook on its own
     seeds, ``spec.perturbed`` episodes in all, a quarter of ``n`` by default)."""
-    from ltbench.data import merge_datasets
     from ltbench.experiment import PLANS, data_version
     from ltbench.presets import preset
 
@@ -1011,38 +1022,34 @@ def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: P
     total = spec.perturbed or max(2, n // 4)
     name = (f"{p.name}-seed{seed}-noise{noise}-n{n}-perturbed{total}-"
             f"{'+'.join(spec.hooks)}-{data_version()}")
-    pool_root = root / name
-    existing = sorted(pool_root.glob("ltbench/*/perturbation-pool-*"))
-    if existing:
-        return existing[0]
-    parts = [expert]
-    for i, hook in enumerate(spec.hooks):
-        count = max(2, total // len(spec.hooks))
-        start = seed + 100_000 * (i + 1)  # collection seeds apart from the expert's
-        parts.append(_collect(root / f"{name}-{hook}", training.task, count, start, noise,
-                              obs_mode, p.control_hz, perturb=hook))
-    return merge_datasets(parts, pool_root, name="perturbation-pool")
+    def parts() -> list[Path]:
+        out = [expert]
+        for i, hook in enumerate(spec.hooks):
+            count = max(2, total // len(spec.hooks))
+            start = seed + 100_000 * (i + 1)  # collection seeds apart from the expert's
+            out.append(_collect(root / f"{name}-{hook}", training.task, count, start, noise,
+                                obs_mode, p.control_hz, perturb=hook))
+        return out
+
+    return _merged(root / name, training.task, parts, "perturbation-pool")
 
 
 def _dagger_pool(root: Path, training: Training, driver: Training, checkpoint: Path,
                  expert: Path, demos: int, rollouts: int, obs_mode: str) -> Path:
     """The expert demonstrations pooled with ``rollouts`` DAgger episodes of
     ``driver``'s checkpoint (seeds 500,000 above the demonstrations')."""
-    from ltbench.data import CollectConfig, collect, merge_datasets
     from ltbench.experiment import data_version
     from ltbench.presets import preset
 
     p = preset(training.preset)
     name = f"dagger-{driver.dirname}-n{rollouts}-{data_version()}"
-    pool_root = root / f"{name}-pool-expert{demos}"
-    existing = sorted(pool_root.glob("ltbench/*/dagger-pool-*"))
-    if existing:
-        return existing[0]
-    report = collect(CollectConfig(
-        task=training.task, episodes=rollouts, out=str(root / name), kind="dagger",
-        seed=training.train_seed + 500_000, obs_mode=obs_mode, control_hz=p.control_hz,
-        policy=driver.policy, checkpoint=str(checkpoint)))
-    return merge_datasets([expert, Path(report.path)], pool_root, name="dagger-pool")
+    def parts() -> list[Path]:
+        return [expert, _collect(root / name, training.task, rollouts,
+                                 training.train_seed + 500_000, 0.0, obs_mode, p.control_hz,
+                                 kind="dagger", policy=driver.policy,
+                                 checkpoint=str(checkpoint))]
+
+    return _merged(root / f"{name}-pool-expert{demos}", training.task, parts, "dagger-pool")
 
 
 def run_probe(cell: Cell, checkpoint: Path, training: Training, episodes: int | None = None,
