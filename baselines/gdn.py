@@ -78,9 +78,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ltbench.errors import ConfigError
-from ltbench.learned import LearnedPolicy, build_policy
-from ltbench.model import DEFAULT_COMMIT, ModelConfig
+from ltbench.core.errors import ConfigError
+from ltbench.learning.learned import LearnedPolicy, build_policy
+from ltbench.learning.model import DEFAULT_COMMIT, ModelConfig
 
 CONV_SIZE = 4
 CHUNK_TOKENS = 32
@@ -145,11 +145,6 @@ def match_head_k_dim(d_model: int, n_heads: int, target: int, expand_v: float = 
 
 def _v_dim(head_k_dim: int, expand_v: float) -> int:
     return max(1, round(head_k_dim * expand_v))
-
-
-def tokens_per_timestep(cfg: ModelConfig) -> int:
-    """L: the DiT tokens of one timestep (registers, proprio, action chunk)."""
-    return cfg.registers + 1 + cfg.chunk
 
 
 # ------------------------------------------------------- the gated delta rule
@@ -281,7 +276,8 @@ def l2_normalise(x: Tensor, scale: float = 1.0, eps: float = 1e-12) -> Tensor:
 
 # ------------------------------------------------------------------ the layer
 class GatedDeltaNet(nn.Module):
-    """The temporal layer (``ltbench.model.TemporalLayer``): (B, T, L, D) -> (B, T, L, D)."""
+    """The temporal layer (``ltbench.learning.model.TemporalLayer``):
+    (B, T, L, D) -> (B, T, L, D)."""
 
     def __init__(self, d_model: int, n_heads: int, tokens: int, head_k_dim: int | None = None,
                  expand_v: float = EXPAND_V, conv_size: int = CONV_SIZE,
@@ -324,7 +320,7 @@ class GatedDeltaNet(nn.Module):
             kwargs["head_k_dim"] = match_head_k_dim(
                 cfg.d_model, cfg.n_heads, match_params_to,
                 kwargs.get("expand_v", EXPAND_V), kwargs.get("conv_size", CONV_SIZE))
-        return cls(cfg.d_model, cfg.n_heads, tokens_per_timestep(cfg), **kwargs)
+        return cls(cfg.d_model, cfg.n_heads, cfg.tokens_per_timestep, **kwargs)
 
     def initial_state(self, batch: int, device: torch.device | str,
                       start_step: Tensor | None = None) -> State:
@@ -378,54 +374,46 @@ def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | N
          num_envs: int | None = None, model: dict[str, Any] | None = None,
          context_length: int = 64, commit: str = DEFAULT_COMMIT, **_: Any) -> LearnedPolicy:
     """The GDN policy: 16 registers unless ``model`` says otherwise (the tiny preset: 4).
-    ``commit`` is the state-commit option of :meth:`ltbench.model.PolicyModel.sample`."""
+    ``commit`` is the state-commit option of :meth:`ltbench.learning.model.PolicyModel.sample`."""
     config = {"registers": DEFAULT_REGISTERS, **(model or {}), "temporal": "gdn"}
     return build_policy("gdn", env, seed=seed, checkpoint=checkpoint, num_envs=num_envs,
                         config=config, temporal_factory=gdn_layer, context_length=context_length,
                         commit=commit)
 
 
-# ------------------------------------------------------------------- latency
-def step_latency(positions: tuple[int, ...] = (16, 1024, 8192), d_model: int = 64,
-                 n_heads: int = 4, tokens: int = DEFAULT_REGISTERS + 5, repeats: int = 30,
-                 rounds: int = 5, fill_segment: int = 256, seed: int = 0) -> dict[str, Any]:
-    """Per-step inference latency of the layer alone at context positions.
+# ------------------------------------------------------------ benchmarks
+def bench_fast_paths(repeats: int) -> dict[str, Any]:
+    """``ltbench bench train``'s figure for GDN (:func:`ltbench.core.registry.policy_hook`):
+    the chunked form against the recurrent reference."""
+    return {"chunked_vs_recurrent": chunked_vs_recurrent(repeats)}
 
-    The state is filled to each position by running the layer over that many
-    random timesteps (chunked, in segments); then one timestep (T = 1, batch 1)
-    is timed against it, as a denoising pass reads the state. Positions are
-    timed in interleaved rounds; each figure is the median in milliseconds.
-    """
+
+def chunked_vs_recurrent(repeats: int, batch: int = 2, timesteps: int = 16, seed: int = 0,
+                         ) -> dict[str, Any]:
+    """One GDN layer (``tiny`` widths), forward and backward, in its chunked
+    form against the recurrent reference (same weights, interleaved). The
+    recurrent form steps token by token under autograd, so the batch is small."""
+    from ltbench.core.presets import preset
+    from ltbench.learning.pipeline import model_overrides
+
     torch.manual_seed(seed)
-    cfg = ModelConfig(d_model=d_model, n_heads=n_heads, registers=tokens - 5, chunk=4)
-    layer = gdn_layer(cfg).eval()
-    device = torch.device("cpu")
-    x1 = torch.randn(1, 1, tokens, d_model)
-    no_start = torch.zeros(1, 1, dtype=torch.bool)
-    states: dict[int, State] = {}
-    with torch.inference_mode():
-        state, filled = layer.initial_state(1, device), 0
-        for p in sorted(positions):
-            while filled < p:
-                n = min(fill_segment, p - filled)
-                start = torch.zeros(1, n, dtype=torch.bool)
-                start[0, 0] = filled == 0
-                _, state = layer(torch.randn(1, n, tokens, d_model), state, start)
-                filled += n
-            states[p] = state
-        times: dict[int, list[float]] = {p: [] for p in positions}
-        for _ in range(rounds):
-            for p in positions:
-                layer(x1, states[p], no_start)  # warm-up
-                for _ in range(repeats):
-                    t0 = time.perf_counter()
-                    layer(x1, states[p], no_start)
-                    times[p].append(time.perf_counter() - t0)
-    ms = {p: 1e3 * statistics.median(v) for p, v in times.items()}
-    lo, hi = min(positions), max(positions)
-    return {
-        "layer": "gdn", "d_model": d_model, "tokens": tokens,
-        "latency_ms": {str(p): ms[p] for p in positions},
-        "state_numel": {str(p): sum(v.numel() for v in states[p].values()) for p in positions},
-        f"ratio_{hi}_{lo}": ms[hi] / ms[lo],
-    }
+    cfg = ModelConfig(**model_overrides(preset("tiny"), "gdn"), temporal="gdn")
+    layer = gdn_layer(cfg)
+    tokens = cfg.tokens_per_timestep
+    x = torch.randn(batch, timesteps, tokens, cfg.d_model, requires_grad=True)
+    start = torch.zeros(batch, timesteps, dtype=torch.bool)
+    start[:, 0] = True
+    times: dict[str, list[float]] = {"chunk": [], "recurrent": []}
+    for r in range(repeats + 1):
+        for form in times:
+            layer.form = form
+            state = layer.initial_state(batch, "cpu")
+            t0 = time.perf_counter()
+            out, _ = layer(x, state, start)
+            out.square().mean().backward()
+            if r:
+                times[form].append(time.perf_counter() - t0)
+    ms = {f: 1e3 * statistics.median(v) for f, v in times.items()}
+    return {"chunk_ms": ms["chunk"], "recurrent_ms": ms["recurrent"],
+            "speedup": ms["recurrent"] / ms["chunk"], "batch": batch, "timesteps": timesteps,
+            "tokens": tokens, "repeats": repeats, "threads": torch.get_num_threads()}

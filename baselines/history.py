@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ltbench.learned import LearnedPolicy, build_policy
+from ltbench.learning.learned import LearnedPolicy, build_policy
 
 DEFAULT_GAP = 4
 

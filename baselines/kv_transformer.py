@@ -25,7 +25,7 @@ it to show that the latency measurement can see growth.
   attends over its own valid slots only, so its output does not depend on
   how long its neighbours' episodes are.
 - ``max_context`` caps the timesteps one episode may hold; reaching past it
-  raises :class:`~ltbench.errors.ConfigError` naming the limit.
+  raises :class:`~ltbench.core.errors.ConfigError` naming the limit.
 - Cost: a step copies the cache to append its own keys and values (the state
   is never changed in place, since denoising passes reread the same one) and
   attends over every cached token, so its time and memory grow linearly with
@@ -38,34 +38,21 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import statistics
-import time
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from ltbench.errors import ConfigError
-from ltbench.learned import LearnedPolicy, build_policy
-from ltbench.model import DEFAULT_COMMIT, ModelConfig
+from ltbench.core.errors import ConfigError
+from ltbench.learning.learned import LearnedPolicy, build_policy
+from ltbench.learning.model import DEFAULT_COMMIT, ModelConfig, rope
 
 DEFAULT_MAX_CONTEXT = 8192
 DEFAULT_REGISTERS = 16
-ROPE_THETA = 10_000.0
 
 Cache = dict[str, Tensor]
 """``{"k": (B, P, L, D), "v": (B, P, L, D), "valid": (B, P) bool}``."""
-
-
-def rope(x: Tensor, pos: Tensor, theta: float = ROPE_THETA) -> Tensor:
-    """Rotary embedding of the timestep index: x (B, T, L, H, hd), pos (B, T)."""
-    half = x.shape[-1] // 2
-    freqs = theta ** (-torch.arange(half, device=x.device, dtype=x.dtype) / half)
-    angles = pos.to(x.dtype)[:, :, None, None, None] * freqs  # (B, T, 1, 1, hd/2)
-    cos, sin = angles.cos(), angles.sin()
-    x1, x2 = x[..., :half], x[..., half:]
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], -1)
 
 
 def episode_positions(n_cached: Tensor, episode_start: Tensor) -> Tensor:
@@ -81,7 +68,8 @@ def episode_positions(n_cached: Tensor, episode_start: Tensor) -> Tensor:
 
 
 class KVAttention(nn.Module):
-    """The temporal layer (``ltbench.model.TemporalLayer``): (B, T, L, D) -> (B, T, L, D)."""
+    """The temporal layer (``ltbench.learning.model.TemporalLayer``):
+    (B, T, L, D) -> (B, T, L, D)."""
 
     def __init__(self, d_model: int, n_heads: int, tokens: int,
                  max_context: int = DEFAULT_MAX_CONTEXT) -> None:
@@ -106,6 +94,15 @@ class KVAttention(nn.Module):
         empty = torch.zeros(batch, 1, self.tokens, d, dtype=dtype, device=device)
         return {"k": empty, "v": empty.clone(),
                 "valid": torch.zeros(batch, 1, dtype=torch.bool, device=device)}
+
+    def filled_state(self, batch: int, steps: int) -> Cache:
+        """A cache holding ``steps`` timesteps of random keys and values, for
+        timing (:func:`ltbench.bench.policy.step_latency`): a step's cost
+        depends on how many there are, not on what they hold."""
+        d = self.q_proj.weight.shape[0]
+        return {"k": torch.randn(batch, steps, self.tokens, d),
+                "v": torch.randn(batch, steps, self.tokens, d),
+                "valid": torch.ones(batch, steps, dtype=torch.bool)}
 
     def forward(self, x: Tensor, state: Cache, episode_start: Tensor) -> tuple[Tensor, Cache]:
         b, t, tok, d = x.shape  # (B, T, L, D)
@@ -156,7 +153,7 @@ class KVAttention(nn.Module):
 
 def kv_layer(cfg: ModelConfig, max_context: int = DEFAULT_MAX_CONTEXT) -> KVAttention:
     """The kv_transformer policy's temporal factory: one layer per DiT block."""
-    return KVAttention(cfg.d_model, cfg.n_heads, cfg.registers + 1 + cfg.chunk, max_context)
+    return KVAttention(cfg.d_model, cfg.n_heads, cfg.tokens_per_timestep, max_context)
 
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,
@@ -179,39 +176,3 @@ def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | N
                           context_length=context_length, commit=commit)
     policy.metadata = dataclasses.replace(policy.metadata, constant_memory=False)
     return policy
-
-
-def step_latency(positions: tuple[int, ...] = (16, 1024, 8192), d_model: int = 64,
-                 n_heads: int = 4, tokens: int = DEFAULT_REGISTERS + 5, repeats: int = 10,
-                 rounds: int = 3, seed: int = 0) -> dict[str, Any]:
-    """Per-step inference latency of the layer alone at context positions.
-
-    The cache is filled to each position with random keys and values (a
-    step's cost depends on how many there are, not on what they hold); then
-    one timestep (T = 1, batch 1) is timed against it, as a denoising pass
-    reads the cache. Positions are timed in interleaved rounds; each figure
-    is the median in milliseconds.
-    """
-    torch.manual_seed(seed)
-    layer = KVAttention(d_model, n_heads, tokens, max_context=max(positions) + 1).eval()
-    x1 = torch.randn(1, 1, tokens, d_model)
-    no_start = torch.zeros(1, 1, dtype=torch.bool)
-    caches = {p: {"k": torch.randn(1, p, tokens, d_model), "v": torch.randn(1, p, tokens, d_model),
-                  "valid": torch.ones(1, p, dtype=torch.bool)} for p in positions}
-    times: dict[int, list[float]] = {p: [] for p in positions}
-    with torch.inference_mode():
-        for _ in range(rounds):
-            for p in positions:
-                layer(x1, caches[p], no_start)  # warm-up
-                for _ in range(repeats):
-                    t0 = time.perf_counter()
-                    layer(x1, caches[p], no_start)
-                    times[p].append(time.perf_counter() - t0)
-    ms = {p: 1e3 * statistics.median(v) for p, v in times.items()}
-    lo, hi = min(positions), max(positions)
-    return {
-        "layer": "kv_transformer", "d_model": d_model, "tokens": tokens,
-        "latency_ms": {str(p): ms[p] for p in positions},
-        "state_numel": {str(p): sum(v.numel() for v in caches[p].values()) for p in positions},
-        f"ratio_{hi}_{lo}": ms[hi] / ms[lo],
-    }

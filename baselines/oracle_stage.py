@@ -14,8 +14,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ltbench.errors import ConfigError
-from ltbench.learned import LearnedPolicy, build_policy
+from ltbench.core.errors import ConfigError
+from ltbench.learning.learned import LearnedPolicy, build_policy
 
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,

@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ltbench.learned import LearnedPolicy, build_policy
+from ltbench.learning.learned import LearnedPolicy, build_policy
 
 
 def make(env: Any = None, *, seed: int | None = None, checkpoint: str | Path | None = None,

@@ -64,8 +64,8 @@ from envs.scene import (
     quat_mul,
 )
 from envs.visibility import Visibility
-from ltbench.errors import ActionError, ConfigError, UnknownNameError
-from ltbench.types import ACTION_DIM, ARM_NAMES, CAMERAS, OBS_MODES, TaskSpec
+from ltbench.core.errors import ActionError, ConfigError, UnknownNameError
+from ltbench.core.types import ACTION_DIM, ARM_NAMES, CAMERAS, OBS_MODES, TaskSpec
 
 MAX_SPEED = 0.15
 """Largest mocap speed in m/s (an action of 1 on one axis)."""
@@ -103,8 +103,8 @@ class ArmCommand:
 
 SB3_RAW_ENV_HINT = (
     "an ltbench observation holds the instruction as text, which stable-baselines3 cannot "
-    "take: wrap the env in envs.wrappers.FlattenForSB3 (one Box, or a Dict of the state and "
-    "the images), or keep array keys only with gymnasium.wrappers.FilterObservation(env, "
+    "take: wrap the env in ltbench.core.wrappers.FlattenForSB3 (one Box, or a Dict of the state "
+    "and the images), or keep array keys only with gymnasium.wrappers.FilterObservation(env, "
     "['objects', 'phase', 'proprio'])")
 
 
@@ -395,7 +395,7 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return None
 
     def takeover_outcome(self, stage: str, completed: bool) -> str:
-        """The takeover's outcome (:data:`envs.rubric.TAKEOVER_OUTCOMES`), at
+        """The takeover's outcome (:data:`ltbench.core.types.TAKEOVER_OUTCOMES`), at
         the episode's end, for a takeover at ``stage``."""
         if completed:
             return "completed"

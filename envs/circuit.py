@@ -44,8 +44,8 @@ from envs.scene import (
     quat_mul,
 )
 from envs.specs import CIRCUIT
-from ltbench.errors import ConfigError
-from ltbench.types import ARM_NAMES, TaskSpec
+from ltbench.core.errors import ConfigError
+from ltbench.core.types import ARM_NAMES, TaskSpec
 
 # ------------------------------------------------------------------ constants
 PARTS = ("red_led", "green_led", "colorful_led", "lamp", "motor", "wire_a", "wire_b",

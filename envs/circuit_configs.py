@@ -47,7 +47,7 @@ import re
 from dataclasses import dataclass
 from functools import cache
 
-from ltbench.errors import ConfigError, UnknownNameError
+from ltbench.core.errors import ConfigError, UnknownNameError
 
 LOADS = ("red_led", "green_led", "colorful_led", "lamp", "motor")
 CONDUCTORS = ("wire", "switch", "button")

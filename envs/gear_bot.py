@@ -14,9 +14,9 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from envs.base import CAMERA_NAMES, MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv, grasp_weld
+from envs.base import CAMERA_NAMES, grasp_weld
 from envs.mechanics import SnapFit, Tolerance, add_weld, holder
-from envs.motion import Speeds, braking_step
+from envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
 from envs.parts import set_free_pose
 from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import RubricResult
@@ -33,7 +33,7 @@ from envs.scene import (
 )
 from envs.specs import GEAR_BOT
 from envs.visibility import Visibility
-from ltbench.types import ARM_NAMES, CAMERAS, TaskSpec
+from ltbench.core.types import ARM_NAMES, CAMERAS, TaskSpec
 
 # ------------------------------------------------------------------ geometry
 CHASSIS_HALF = (0.09, 0.05, 0.065)
@@ -157,7 +157,6 @@ HANDLE_PRE = 0.05
 """The right hand lines up this far beyond the handle's end before sliding on."""
 FLIP_RATE = 0.6
 """The turn rate (units of ``MAX_ANG_SPEED``) while turning the chassis over."""
-ANGLE_READY = math.radians(2.0)
 ALIGN_DEADBAND = math.radians(3.0)
 """A held part within this of its socket's orientation, in a hand in its
 usual orientation, is not turned (the snap-fit allows 10 degrees), so that
@@ -238,21 +237,7 @@ class GearBotState:
     velocities from it, so it speeds up and slows down smoothly."""
 
 
-@dataclass
-class ArmPlan:
-    """What the expert wants of one arm this step."""
-
-    goal: np.ndarray
-    grip: float = PICK_GRIP
-    quat: np.ndarray | None = None
-    """Target orientation (``NOMINAL_QUAT`` when ``None``)."""
-    turn: np.ndarray | None = None
-    """An explicit angular action (roll, pitch, yaw), overriding ``quat``."""
-    route: bool = True
-    """Up to cruise height, across, then straight down (else straight to the goal)."""
-
-
-class GearBotEnv(LtbenchEnv):
+class GearBotEnv(ScriptedArmsEnv):
     """Assemble the toy "Gear Bot" and drive it with its remote.
 
     ## Description
@@ -386,6 +371,11 @@ class GearBotEnv(LtbenchEnv):
     """
 
     task: ClassVar[TaskSpec] = GEAR_BOT
+    speeds: ClassVar[Speeds] = SPEEDS
+    routing: ClassVar[Routing] = Routing(CRUISE_Z, XY_READY, XY_CORRECT, CORNER_SPEED)
+    nominal_quat: ClassVar[np.ndarray] = NOMINAL_QUAT
+    turn_limit: ClassVar[str] = "scale"
+    """The hand turns about its axis while a part is held askew: one axis, scaled."""
     task_id: ClassVar[str] = GEAR_BOT.id
     object_names: ClassVar[tuple[str, ...]] = ROLES
     stage_names: ClassVar[tuple[str, ...]] = (*EVENTS, "done")
@@ -745,58 +735,9 @@ class GearBotEnv(LtbenchEnv):
             action[8 * k: 8 * k + 8] = self._plan_action(side, plan)
         return action
 
-    def _plan_action(self, side: str, plan: ArmPlan) -> np.ndarray:
-        out = np.zeros(8)
-        p = self.mocap_pos(side)
-        target = NOMINAL_QUAT if plan.quat is None else plan.quat
-        if plan.route:
-            waypoint, end_speed = self._travel(side, plan.goal, target)
-        else:
-            waypoint, end_speed = plan.goal, 0.0
-        out[0:3] = np.clip(self._velocity(side, waypoint - p, end_speed)
-                           / (MAX_SPEED / self.control_hz), -1.0, 1.0)
-        out[3:6] = plan.turn if plan.turn is not None else self._turn_towards(side, target)
-        out[6] = plan.grip
-        return out
-
-    def _velocity(self, side: str, delta: np.ndarray, end_speed: float) -> np.ndarray:
-        """This step's mocap displacement towards a waypoint ``delta`` away
-        (:func:`envs.motion.braking_step` from the last step's)."""
-        hz = self.control_hz
-        k = ARM_NAMES.index(side)
-        v = self.task_state.last_action[8 * k: 8 * k + 3] * (MAX_SPEED / hz)  # m a step
-        return braking_step(v, delta, end_speed, hz, SPEEDS)
-
-    def _travel(self, side: str, goal: np.ndarray,
-                quat: np.ndarray) -> tuple[np.ndarray, float]:
-        """The next waypoint on the way to ``goal`` and the speed to pass it
-        at: up to cruise height, across, then straight down once the hand is
-        turned to ``quat`` (a goal close by is approached directly)."""
-        p = self.mocap_pos(side)
-        xy = float(np.linalg.norm(goal[:2] - p[:2]))
-        ready = self._turned(side, quat)
-        if (xy <= XY_READY or (p[2] < CRUISE_Z - 0.001 and xy <= XY_CORRECT)) and ready:
-            return goal, 0.0
-        if p[2] < CRUISE_Z - 0.005 and xy > XY_CORRECT:
-            return np.array([p[0], p[1], CRUISE_Z]), CORNER_SPEED
-        above = np.array([goal[0], goal[1], max(CRUISE_Z, goal[2])])
-        down = ready and goal[2] < above[2] - 0.005
-        return above, CORNER_SPEED if down else 0.0
-
     def _turned(self, side: str, quat: np.ndarray) -> bool:
         return quat_angle(self.mocap_quat(side), quat) < ANGLE_READY
 
-    def _turn_towards(self, side: str, target: np.ndarray) -> np.ndarray:
-        q = self.mocap_quat(side)
-        err = quat_mul(target, np.array([q[0], -q[1], -q[2], -q[3]]))
-        if err[0] < 0:
-            err = -err
-        vel = np.empty(3)
-        mujoco.mju_quat2Vel(vel, err, 1.0)
-        vel /= MAX_ANG_SPEED / self.control_hz
-        return vel / max(1.0, float(np.abs(vel).max()))  # scaled, not clipped: one axis
-
-    # --------------------------------------------------------- expert motions
     def _park(self, side: str) -> ArmPlan:
         grip = 1.0 if self.holding(side) is not None else PICK_GRIP
         return ArmPlan(np.array([*PARK[side], CRUISE_Z]), grip=grip)

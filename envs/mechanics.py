@@ -43,8 +43,8 @@ import numpy.typing as npt
 from dm_control import mjcf
 
 from envs.scene import quat_angle
-from ltbench.errors import UnknownNameError
-from ltbench.types import ARM_NAMES
+from ltbench.core.errors import UnknownNameError
+from ltbench.core.types import ARM_NAMES
 
 _REL_POS = slice(3, 6)
 _REL_QUAT = slice(6, 10)

@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from ltbench.errors import ConfigError, UnknownNameError
+from ltbench.core.errors import ConfigError, UnknownNameError
 
 
 @dataclass(frozen=True)

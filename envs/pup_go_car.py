@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from envs.base import MAX_ANG_SPEED, MAX_SPEED, WORKSPACE_LOW, LtbenchEnv, grasp_weld
+from envs.base import WORKSPACE_LOW, grasp_weld
 from envs.mechanics import (
     DRILL_TOLERANCE,
     Drill,
@@ -25,7 +25,7 @@ from envs.mechanics import (
     holder,
     pose_error,
 )
-from envs.motion import Speeds, braking_step
+from envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
 from envs.parts import add_screw, set_free_pose
 from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import PrefixRubric, RubricResult
@@ -41,7 +41,7 @@ from envs.scene import (
     quat_mul,
 )
 from envs.specs import PUP_GO_CAR
-from ltbench.types import ARM_NAMES, TaskSpec
+from ltbench.core.types import ARM_NAMES, TaskSpec
 
 # ------------------------------------------------------------------ geometry
 CAR_HALF = (0.07, 0.035, 0.04)
@@ -144,7 +144,6 @@ XY_CORRECT = 0.015
 """Below cruise height, a goal this close is approached directly."""
 FLIP_RATE = 0.6
 """The expert's turn rate (in units of ``MAX_ANG_SPEED``) while flipping."""
-ANGLE_READY = np.radians(2.0)
 
 
 @dataclass
@@ -163,23 +162,7 @@ class PupGoCarState:
     arms' velocities from it, so it speeds up and slows down smoothly."""
 
 
-@dataclass
-class ArmPlan:
-    """What the expert wants of one arm this step."""
-
-    goal: np.ndarray
-    grip: float = -1.0
-    trigger: bool = False
-    quat: np.ndarray | None = None
-    """Target orientation (``NOMINAL_QUAT`` when ``None``)."""
-    turn: np.ndarray | None = None
-    """An explicit angular action (roll, pitch, yaw), overriding ``quat``."""
-    route: bool = True
-    """Go up to ``cruise``, across, then straight down (else straight to the goal)."""
-    cruise: float = CRUISE_Z
-
-
-class PupGoCarEnv(LtbenchEnv):
+class PupGoCarEnv(ScriptedArmsEnv):
     """Assemble the roof and the first wheel of the toy car "Pup Go Car".
 
     ## Description
@@ -320,6 +303,10 @@ class PupGoCarEnv(LtbenchEnv):
     """
 
     task: ClassVar[TaskSpec] = PUP_GO_CAR
+    speeds: ClassVar[Speeds] = SPEEDS
+    routing: ClassVar[Routing] = Routing(CRUISE_Z, XY_READY, XY_CORRECT, CORNER_SPEED)
+    nominal_quat: ClassVar[np.ndarray] = NOMINAL_QUAT
+    turn_limit: ClassVar[str] = "clip"
     task_id: ClassVar[str] = PUP_GO_CAR.id
     object_names: ClassVar[tuple[str, ...]] = ("car_body", "roof", "tire", "drill")
     stage_names: ClassVar[tuple[str, ...]] = (*(name for name, _ in MILESTONES), "done")
@@ -574,62 +561,12 @@ class PupGoCarEnv(LtbenchEnv):
             action[8 * k: 8 * k + 8] = self._plan_action(side, plan)
         return action
 
-    def _plan_action(self, side: str, plan: ArmPlan) -> np.ndarray:
-        out = np.zeros(8)
-        p = self.mocap_pos(side)
-        if plan.route:
-            waypoint, end_speed = self._travel(side, plan.goal, plan.cruise)
-        else:
-            waypoint, end_speed = plan.goal, 0.0
-        out[0:3] = np.clip(self._velocity(side, waypoint - p, end_speed)
-                           / (MAX_SPEED / self.control_hz), -1.0, 1.0)
-        if plan.turn is not None:
-            out[3:6] = plan.turn
-        else:
-            out[3:6] = self._turn_towards(side, NOMINAL_QUAT if plan.quat is None else plan.quat)
-        out[6] = plan.grip
-        out[7] = 1.0 if plan.trigger else 0.0
-        return out
-
-    def _velocity(self, side: str, delta: np.ndarray, end_speed: float) -> np.ndarray:
-        """This step's mocap displacement towards a waypoint ``delta`` away
-        (:func:`envs.motion.braking_step` from the last step's)."""
-        hz = self.control_hz
-        k = ARM_NAMES.index(side)
-        v = self.task_state.last_action[8 * k: 8 * k + 3] * (MAX_SPEED / hz)  # m a step
-        return braking_step(v, delta, end_speed, hz, SPEEDS)
-
-    def _turn_towards(self, side: str, target: np.ndarray) -> np.ndarray:
-        q = self.mocap_quat(side)
-        err = quat_mul(target, np.array([q[0], -q[1], -q[2], -q[3]]))
-        if err[0] < 0:
-            err = -err
-        vel = np.empty(3)
-        mujoco.mju_quat2Vel(vel, err, 1.0)
-        return np.clip(vel / (MAX_ANG_SPEED / self.control_hz), -1.0, 1.0)
-
     def _upright(self, side: str) -> bool:
         return quat_angle(self.mocap_quat(side), NOMINAL_QUAT) < ANGLE_READY
 
     # --------------------------------------------------------- expert motions
-    def _travel(self, side: str, goal: np.ndarray,
-                cruise: float = CRUISE_Z) -> tuple[np.ndarray, float]:
-        """The next waypoint on the way to ``goal`` and the speed to pass it
-        at: up to cruise height, across, then straight down (a goal close by
-        is approached directly); corners are taken at ``CORNER_SPEED``."""
-        p = self.mocap_pos(side)
-        xy = float(np.linalg.norm(goal[:2] - p[:2]))
-        low = p[2] < cruise - 0.005
-        ready = self._upright_or_turning(side)
-        if (xy <= XY_READY or (p[2] < cruise - 0.001 and xy <= XY_CORRECT)) and ready:
-            return goal, 0.0
-        if low and xy > XY_CORRECT:
-            return np.array([p[0], p[1], cruise]), CORNER_SPEED
-        above = np.array([goal[0], goal[1], max(cruise, goal[2])])
-        down = ready and goal[2] < above[2] - 0.005
-        return above, CORNER_SPEED if down else 0.0
-
-    def _upright_or_turning(self, side: str) -> bool:
+    def route_ready(self, side: str, target: np.ndarray) -> bool:
+        """A hand descends upright, or while it turns the car over by its handle."""
         return self._upright(side) or self.holding(side) == "car_handle"
 
     def _park(self, side: str) -> ArmPlan:

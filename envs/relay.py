@@ -18,7 +18,7 @@ from envs.perturbation import Hook, PerturbationSchedule
 from envs.rubric import PrefixRubric, RubricResult
 from envs.scene import TABLE_Z, TIP_BELOW_PALM, add_grippers, build_arena, compile_model
 from envs.specs import RELAY
-from ltbench.types import TaskSpec
+from ltbench.core.types import TaskSpec
 
 PAD_HALF = (0.035, 0.035, 0.008)
 BUTTON_SIZE = (0.028, 0.008)

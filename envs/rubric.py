@@ -10,12 +10,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
-TAKEOVER_OUTCOMES = ("completed", "wrong_branch", "broken_rule", "motor_failure")
-"""How an expert-prefix takeover ended (:meth:`envs.base.LtbenchEnv.takeover_outcome`),
-checked in this order: the stage completed; the aliased decision taken the
-other way (the task's :meth:`~envs.base.LtbenchEnv.wrong_branch`); another
-rule broken; else the right branch, not executed (a motor failure)."""
-
 
 @dataclass(frozen=True)
 class RubricResult:

@@ -5,7 +5,7 @@ Kept apart from the task modules so that listing tasks imports no simulator.
 
 from __future__ import annotations
 
-from ltbench.types import TaskSpec
+from ltbench.core.types import TaskSpec
 
 RELAY = TaskSpec(
     id="ltbench/Relay-v0",

@@ -5,7 +5,7 @@
 - :mod:`leaderboard.sandbox` (with :mod:`leaderboard.protocol` and the
   sandboxed side, :mod:`leaderboard.child`): the policy in a subprocess with
   no network, a read-only filesystem, no privileges and resource limits,
-  behind the ordinary :class:`ltbench.policy.Policy` interface;
+  behind the ordinary :class:`ltbench.core.policy.Policy` interface;
 - :mod:`leaderboard.evaluate`: ``ltbench submit``, the episodes, probe and
   latency of every registered task on the test split, written as an entry;
 - :mod:`leaderboard.build`: ``ltbench leaderboard build``, Markdown, a static

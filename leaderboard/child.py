@@ -48,7 +48,7 @@ def _describe(err: BaseException, folder: Path) -> str:
 def _build(folder: Path, entry_point: str, request: dict[str, Any]) -> Any:
     import importlib
 
-    from ltbench.policy import Policy
+    from ltbench.core.policy import Policy
 
     module_name, _, attr = entry_point.partition(":")
     factory = getattr(importlib.import_module(module_name), attr)
@@ -60,7 +60,7 @@ def _build(folder: Path, entry_point: str, request: dict[str, Any]) -> Any:
     )
     if not isinstance(policy, Policy):
         raise TypeError(f"the factory {entry_point} returned {type(policy).__name__}, "
-                        "not an ltbench.policy.Policy")
+                        "not an ltbench.core.policy.Policy")
     if policy.num_envs != int(request["num_envs"]):
         raise ValueError(f"the policy was asked for num_envs={request['num_envs']} "
                          f"and has {policy.num_envs}")

@@ -32,7 +32,7 @@ def _positions(text: str) -> tuple[int, ...]:
 
 
 def register(subparsers: Any) -> None:
-    from ltbench.cli import ArgumentParser
+    from ltbench.cli.arguments import ArgumentParser
 
     p = subparsers.add_parser(
         "submit", help="validate submissions, evaluate each in a sandbox, write board entries")
@@ -99,7 +99,7 @@ def _plan(args: argparse.Namespace) -> Any:
     """The :class:`leaderboard.evaluate.EvalPlan` of ``submit``'s or ``reference``'s options."""
     from leaderboard.evaluate import EvalPlan
     from leaderboard.sandbox import SandboxLimits
-    from ltbench.errors import ConfigError
+    from ltbench.core.errors import ConfigError
 
     base = SandboxLimits()
     secret: bytes | None = None

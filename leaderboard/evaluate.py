@@ -4,7 +4,7 @@ An evaluation (:class:`EvalPlan`) runs, for every registered task (so a
 task added to the registry joins by itself): ``episodes`` closed-loop
 episodes on evaluation seeds ``seed, seed + 1, ...`` (which collection never
 uses), each on a configuration of the ``test`` split (Circuit's held-out
-configurations, spread evenly); the memory probe (:mod:`ltbench.probe`) on
+configurations, spread evenly); the memory probe (:mod:`ltbench.evaluation.probe`) on
 ``probe_episodes`` held-out expert episodes; and the per-step latency at
 the context positions ``latency_positions``, on the first task the policy
 can be built for. The policy runs in the sandbox
@@ -16,7 +16,7 @@ for the next episode; a policy that cannot be built is recorded as that for
 every episode of the task. Nothing a policy does stops the evaluation.
 
 An entry is a folder ``BOARD/<id>/`` holding ``entry.json`` (the record),
-``episodes.csv`` (one row per episode: :data:`ltbench.results.COLUMNS` plus
+``episodes.csv`` (one row per episode: :data:`ltbench.core.results.COLUMNS` plus
 ``outcome`` and ``message``) and ``probe.csv`` (one row per probe decision).
 It is written into a temporary folder and renamed into place, so an entry is
 either whole or absent, and each entry has its own folder: evaluating one
@@ -51,13 +51,13 @@ import numpy as np
 
 from leaderboard.sandbox import PolicyFailure, SandboxedPolicy, SandboxLimits
 from leaderboard.submission import Submission, stage
-from ltbench.data import EVAL_SEED_START
-from ltbench.errors import ConfigError
-from ltbench.policy import batch_obs
-from ltbench.results import COLUMNS, append_rows, provenance
-from ltbench.runner import Rollout, episode_row
-from ltbench.stats import bootstrap_interval, proportion_interval
-from ltbench.types import EpisodeResult
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import batch_obs
+from ltbench.core.results import COLUMNS, append_rows, provenance
+from ltbench.core.stats import bootstrap_interval, proportion_interval
+from ltbench.core.types import EpisodeResult
+from ltbench.data.collect import EVAL_SEED_START
+from ltbench.evaluation.rollout import Rollout, episode_row
 
 OFFICIAL_LATENCY_POSITIONS = (16, 1024, 8192)
 MIN_SECRET_BYTES = 16
@@ -123,7 +123,7 @@ class EvalPlan:
             "little") % SECRET_SEED_RANGE for i in range(count)]
 
     def task_ids(self) -> list[str]:
-        from ltbench.registry import task_id, task_specs
+        from ltbench.core.registry import task_id, task_specs
 
         return sorted(task_specs()) if self.tasks is None else [task_id(t) for t in self.tasks]
 
@@ -150,7 +150,7 @@ class EvalPlan:
 def split_configs(task: str, split: str, episodes: int) -> list[int | None]:
     """One configuration per episode, spread evenly over ``split``'s (``None``
     for a task with a single configuration)."""
-    from ltbench.registry import load_attr, task_spec
+    from ltbench.core.registry import load_attr, task_spec
 
     env_cls = load_attr(task_spec(task).entry_point)
     if not hasattr(env_cls, "config_ids"):
@@ -291,7 +291,7 @@ def task_summary(results: Sequence[EpisodeResult]) -> dict[str, Any]:
 def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
               starter: Starter = sandbox_starter) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The memory probe's summary and its rows; a failure is the summary's ``error``."""
-    from ltbench.probe import RunInfo, probe_policy
+    from ltbench.evaluation.probe import RunInfo, probe_policy
 
     seeds = tuple(plan.seeds(task, plan.probe_episodes, "probe"))
     probe_set = _probe_set(task, seeds, staged.control_hz, "rgb" in staged.obs_mode)
@@ -320,7 +320,7 @@ def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
 def _probe_set(task: str, seeds: tuple[int, ...], control_hz: float, images: bool) -> Any:
     """The probe's held-out expert episodes, recorded once for every submission
     evaluated in this process at the same settings (a ``ProbeSet`` is immutable)."""
-    from ltbench.probe import ProbeSet
+    from ltbench.evaluation.probe import ProbeSet
 
     return ProbeSet.collect(task, seeds, control_hz=control_hz, images=images)
 
@@ -394,7 +394,7 @@ def evaluate(submission: Submission, plan: EvalPlan, board: str | Path,
 def _evaluate_staged(staged: Submission, plan: EvalPlan, ident: str, work: Path,
                      say: Callable[[str], None], starter: Starter = sandbox_starter,
                      ) -> dict[str, Any]:
-    from ltbench.probe import append_probe_rows
+    from ltbench.evaluation.probe import append_probe_rows
 
     tasks = plan.task_ids()
     per_task: dict[str, Any] = {}

@@ -33,8 +33,8 @@ from typing import Any
 from leaderboard.evaluate import EvalPlan, PolicyStarter, evaluate
 from leaderboard.sandbox import SandboxLimits
 from leaderboard.submission import Submission, weight_elements
-from ltbench.errors import ConfigError
-from ltbench.policy import Policy, make_policy
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import Policy, make_policy
 
 SCRIPTED = {
     "expert": "scripted expert (reads the simulator)",

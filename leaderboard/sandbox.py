@@ -75,9 +75,9 @@ from leaderboard.protocol import (
     space_to_json,
     write_all,
 )
-from ltbench.errors import ConfigError, LtbenchError
-from ltbench.policy import Policy
-from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+from ltbench.core.errors import ConfigError, LtbenchError
+from ltbench.core.policy import Policy
+from ltbench.core.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
 STDERR_TAIL_BYTES = 16 * 1024
 """How much of a policy's standard error is kept for failure messages."""
@@ -400,7 +400,7 @@ class PolicyProcess:
 class SandboxedPolicy(Policy):
     """The evaluator's handle on a policy that runs in a sandbox.
 
-    It is a :class:`~ltbench.policy.Policy` like any other (the runner and
+    It is a :class:`~ltbench.core.policy.Policy` like any other (the runner and
     the probe drive it unchanged), but every call crosses the pipe, every
     action is checked (shape ``(num_envs, 16)``, finite) and every failure
     raises :class:`PolicyFailure`. ``episode_limit`` (default the limits'

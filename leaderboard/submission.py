@@ -16,7 +16,7 @@
 The factory is called in the sandbox as ``factory(task=..., num_envs=...,
 seed=..., weights=[Path, ...], observation_space=..., control_hz=...,
 obs_mode=...)`` (keyword arguments; accept ``**kwargs`` for ones added
-later) once per task, and returns an :class:`ltbench.policy.Policy`.
+later) once per task, and returns an :class:`ltbench.core.policy.Policy`.
 
 :func:`validate` refuses a folder, with every problem named, when: the
 manifest is missing, is not TOML, lacks a field, has an unknown field or a
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from ltbench.errors import ConfigError
+from ltbench.core.errors import ConfigError
 
 MANIFEST = "submission.toml"
 REQUIRED_FIELDS: dict[str, type | tuple[type, ...]] = {

@@ -29,11 +29,11 @@ from typing import Any
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from ltbench.errors import ConfigError
-from ltbench.learned import PolicySpec
-from ltbench.learned import read_spec as read_checkpoint_spec
-from ltbench.policy import Policy, make_policy
-from ltbench.registry import task_id
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import Policy, make_policy
+from ltbench.core.registry import task_id
+from ltbench.learning.learned import PolicySpec
+from ltbench.learning.learned import read_spec as read_checkpoint_spec
 
 SPEC_KEY = "ltbench_spec"
 TASK_KEY = "ltbench_task"

@@ -14,7 +14,7 @@ import gymnasium as gym
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from ltbench.registry import register_gymnasium
+from ltbench.core.registry import register_gymnasium
 
 __version__ = "0.1.0"
 
@@ -27,6 +27,6 @@ def make(task: str, **kwargs: Any) -> gym.Env[Any, Any]:
     The episode ends at the task's time limit in simulated seconds at every
     ``control_hz``: the env truncates itself (``env.unwrapped.max_episode_steps``),
     the same through plain ``gymnasium.make``."""
-    from ltbench.registry import task_spec
+    from ltbench.core.registry import task_spec
 
     return gym.make(task_spec(task).id, **kwargs)

@@ -2,6 +2,6 @@
 
 import sys
 
-from ltbench.cli import main
+from ltbench.cli.main import main
 
 sys.exit(main())

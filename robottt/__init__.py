@@ -3,13 +3,13 @@
 - :mod:`robottt.ttt`: :class:`~robottt.ttt.TTTLayer`, a TTT layer across
   timesteps (two-layer GeLU MLP or linear fast model, analytic inner
   gradient, learned ``W0`` and inner learning rate, RoPE on the timestep
-  index), its ``temporal_factory`` and a per-step latency measurement;
+  index), and its ``temporal_factory``;
 - :mod:`robottt.policy`: ``make``, the ``robottt`` entry point of the
   ``ltbench.policies`` group, and ``init_from_single_step``.
 """
 
 from robottt.policy import init_from_single_step, make
-from robottt.ttt import TTTLayer, step_latency, temporal_name, ttt_factory
+from robottt.ttt import TTTLayer, temporal_name, ttt_factory
 
-__all__ = ["TTTLayer", "init_from_single_step", "make", "step_latency", "temporal_name",
+__all__ = ["TTTLayer", "init_from_single_step", "make", "temporal_name",
            "ttt_factory"]

@@ -1,11 +1,11 @@
 """RoboTTT as an ltbench policy: the shared DiT head with a TTT layer in every block.
 
 ``make`` is the ``ltbench.policies`` entry point (``robottt``). It builds a
-:class:`ltbench.learned.LearnedPolicy` whose blocks each carry a
+:class:`ltbench.learning.learned.LearnedPolicy` whose blocks each carry a
 :class:`robottt.ttt.TTTLayer`, 16 register tokens by default (a ``model``
 override sets another count: the ``tiny`` preset passes 4), context length
-64 unless told, and the commit rule of :meth:`ltbench.model.PolicyModel.sample`
-(:data:`ltbench.model.COMMITS`: ``"noise"``, the default, commits from one
+64 unless told, and the commit rule of :meth:`ltbench.learning.model.PolicyModel.sample`
+(:data:`ltbench.core.types.COMMITS`: ``"noise"``, the default, commits from one
 more pass over fresh noise at tau = 0; ``"clean"``, from one more pass over
 the final chunk at tau = 0.999; ``"last"``, from the last denoising pass).
 
@@ -14,9 +14,7 @@ Decisions fixed here:
 - The layer's options travel in ``ModelConfig.temporal`` (``"ttt-mlp-all"``,
   ``"ttt-linear-state+action"``, ...), which the checkpoint's
   ``config.json`` records, so the module-level :func:`robottt.ttt.ttt_factory`
-  rebuilds the same layer from ``load_checkpoint`` alone;
-  ``PolicySpec.temporal_kwargs`` stays unused, since ``build_policy`` does not
-  thread it to the factory.
+  rebuilds the same layer from ``load_checkpoint`` alone.
 - ``fast_model`` and ``tokens`` default to ``None``: ``"mlp"`` and ``"all"``
   for a fresh policy, the checkpoint's own when loading one (naming a
   different value than the checkpoint holds is a :class:`ConfigError`).
@@ -26,28 +24,22 @@ Decisions fixed here:
   included). With the gates at zero the policy then acts as the
   single-step model did; at their init (``tanh(0.001)``) nearly so.
 
-Measurement helpers (not tests): :func:`training_memory` and
-:func:`peak_training_memory` (peak resident memory of one training batch,
-each case in a fresh process) sit beside :func:`robottt.ttt.step_latency`.
+Its latency and training memory are measured by ltbench's own harnesses,
+which serve every temporal layer alike (:mod:`ltbench.bench.policy`,
+:mod:`ltbench.bench.memory`).
 """
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-from collections.abc import Sequence
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors.torch import load_file
 
-from ltbench.errors import ConfigError
-from ltbench.learned import LearnedPolicy, PolicySpec, build_policy
-from ltbench.model import DEFAULT_COMMIT, ModelConfig, PolicyModel
+from ltbench.core.errors import ConfigError
+from ltbench.learning.learned import LearnedPolicy, PolicySpec, build_policy
+from ltbench.learning.model import DEFAULT_COMMIT, ModelConfig, PolicyModel
 from robottt.ttt import parse_temporal, temporal_name, ttt_factory
 
 NAME = "robottt"
@@ -142,95 +134,10 @@ def init_from_single_step(model: PolicyModel, checkpoint_dir: str | Path) -> lis
     return list(result.missing_keys)
 
 
-# -------------------------------------------------------------- measuring
-WARMUP_STEPS = 40
-MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_TRIM_THRESHOLD_": "0"}
-"""glibc settings for the measuring process: large blocks are mapped and
-freed memory is returned at once, so that resident memory follows the live
-allocations instead of the allocator's cache."""
-TINY = {"d_model": 64, "n_blocks": 2, "chunk": 4, "registers": 4}
+# ------------------------------------------------------------ benchmarks
+def bench_fast_paths(repeats: int) -> dict[str, Any]:
+    """``ltbench bench train``'s figure for RoboTTT (:func:`ltbench.core.registry.policy_hook`):
+    the analytic inner gradient against autograd."""
+    from robottt.ttt import inner_update_speed
 
-
-def fake_batch(cfg: ModelConfig, b: int, t: int, seed: int) -> dict[str, Any]:
-    """Random training tensors of ``b`` sequences of ``t`` timesteps, shaped as
-    :func:`ltbench.train.batch_tensors` makes them for ``cfg``."""
-    g = torch.Generator().manual_seed(seed)
-    start = torch.zeros(b, t, dtype=torch.bool)
-    start[:, 0] = True
-    obs = {
-        "proprio": torch.randn(b, t, cfg.n_arms, cfg.proprio_dim, generator=g),
-        "objects": torch.randn(b, t, cfg.n_objects, cfg.object_dim, generator=g),
-        "phase": torch.zeros(b, t, dtype=torch.long),
-        "instruction": torch.zeros(b, t, cfg.instruction_buckets),
-    }
-    if cfg.n_stages:
-        obs["stage"] = torch.zeros(b, t, dtype=torch.long)
-    return {"obs": obs, "actions": torch.randn(b, t, cfg.chunk, 16, generator=g),
-            "action_mask": torch.ones(b, t, cfg.chunk, dtype=torch.bool),
-            "loss_mask": torch.ones(b, t, dtype=torch.bool), "episode_start": start}
-
-
-def _rss_kib(field_name: str) -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field_name + ":"):
-            return int(line.split()[1])
-    raise RuntimeError(f"/proc/self/status has no {field_name} (needs Linux)")
-
-
-def training_memory(context: int, segment: int, batch: int = 2,
-                    model: dict[str, Any] | None = None, seed: int = 0,
-                    policy: str = NAME) -> dict[str, Any]:
-    """Peak resident memory of one training batch of ``context`` timesteps.
-
-    MiB above the level before the step (after a short warm-up step): the
-    loss and its backward with truncated BPTT over ``segment`` timesteps
-    (0: full BPTT), on random tensors shaped as the loader's. Linux only (it
-    resets and reads the process's peak RSS); run it in a fresh process, as
-    :func:`peak_training_memory` does. ``policy`` names another registered
-    sequence policy to measure the same way (its ``make`` at the same sizes;
-    a KV cache is sized to hold ``context``)."""
-    from ltbench.train import TrainConfig, sequence_loss
-
-    torch.set_num_threads(1)
-    torch.manual_seed(seed)
-    if policy == NAME:
-        cfg = ModelConfig(**{**TINY, **(model or {}), "temporal": temporal_name()})
-        net = PolicyModel(cfg, ttt_factory).train()
-    else:
-        from ltbench.policy import make_policy
-
-        learned = make_policy(policy, None, model={**TINY, **(model or {})}, max_context=context)
-        assert isinstance(learned, LearnedPolicy)
-        net, cfg = learned.model.train(), learned.model.cfg
-    data = fake_batch(cfg, batch, context, seed)
-    train_cfg = TrainConfig(segment=segment)
-    # a warm-up step (checkpointed groups included), so that first-call
-    # allocations are not counted as the step's
-    warm = fake_batch(cfg, batch, WARMUP_STEPS, seed + 1)
-    sequence_loss(net, warm, train_cfg, torch.Generator().manual_seed(seed))
-    net.zero_grad(set_to_none=True)
-    del warm
-    Path("/proc/self/clear_refs").write_text("5")  # reset the peak (VmHWM) to now
-    base = _rss_kib("VmRSS")
-    sequence_loss(net, data, train_cfg, torch.Generator().manual_seed(seed))
-    peak = _rss_kib("VmHWM")
-    return {"context": context, "segment": segment, "batch": batch, "policy": policy,
-            "peak_mib": (peak - base) / 1024.0, "model": {**TINY, **(model or {})}}
-
-
-def peak_training_memory(cases: Sequence[tuple[int, int]] = ((1024, 64), (8192, 64),
-                                                             (1024, 0), (2048, 0)),
-                         batch: int = 2, model: dict[str, Any] | None = None,
-                         policy: str = NAME) -> list[dict[str, Any]]:
-    """:func:`training_memory` for each ``(context, segment)``, each in a
-    fresh Python process (with :data:`MALLOC_ENV`) so that no allocator
-    cache carries over."""
-    out = []
-    for context, segment in cases:
-        code = ("import json, sys; from robottt.policy import training_memory; "
-                "print(json.dumps(training_memory(*json.loads(sys.argv[1]))))")
-        args = json.dumps([context, segment, batch, model, 0, policy])
-        res = subprocess.run([sys.executable, "-c", code, args], capture_output=True, text=True,
-                             check=True, env={**os.environ, **MALLOC_ENV})
-        out.append(json.loads(res.stdout.strip().splitlines()[-1]))
-    return out
+    return {"inner_gradient": inner_update_speed(repeats=max(10, 10 * repeats))}

@@ -1,6 +1,6 @@
 """The RoboTTT temporal layer: test-time training across timesteps (DESIGN 6).
 
-It sits after the attention of each DiT block (:class:`ltbench.model.DiTBlock`
+It sits after the attention of each DiT block (:class:`ltbench.learning.model.DiTBlock`
 gates its output by ``tanh(alpha)``) and carries *fast weights* from one
 timestep to the next. Per timestep t, on the tokens of the chosen token set:
 
@@ -50,7 +50,7 @@ Decisions fixed here (DESIGN 6 fixes the rest):
   to ``W0`` and its position to 0 before timestep t.
 - Token sets (the paper's ablation), over one timestep's DiT sequence
   ``[registers (R), proprio (1), actions (H)]`` as
-  :meth:`ltbench.model.PolicyModel.velocity` lays it out: ``"state"`` is the
+  :meth:`ltbench.learning.model.PolicyModel.velocity` lays it out: ``"state"`` is the
   proprio token alone; ``"state+action"`` adds the H action tokens;
   ``"all"`` adds the R registers (the full model). Only the tokens of the
   set are projected, update the fast weights and are queried; the others
@@ -80,8 +80,8 @@ etc. (:func:`temporal_name`), read back by :func:`ttt_factory`.
 
 Measured on the 2-core development machine, one torch thread, d 64, 4 heads:
 one inference step of the layer (9 tokens) 0.47 / 0.47 / 0.49 ms at context
-positions 16 / 1024 / 8192 (ratio 1.04; :func:`step_latency`; 0.60 / 0.62 /
-0.60 before the scan's passes were shared); one inner gradient (33 tokens)
+positions 16 / 1024 / 8192 (ratio 1.04; the layer's own latency helper of
+the time; 0.60 / 0.62 / 0.60 before the scan's passes were shared); one inner gradient (33 tokens)
 0.22 ms analytic against 0.44 ms autograd (:func:`inner_update_speed`).
 One training step of the tiny preset (2 blocks, B 4 x T 64 timesteps of 9
 tokens: loss, backward and AdamW) took 650 ms with autograd through the
@@ -107,13 +107,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-from ltbench.errors import ConfigError
-from ltbench.model import ModelConfig
+from ltbench.core.errors import ConfigError
+from ltbench.learning.model import ROPE_THETA, ModelConfig, rope
 
 FAST_MODELS = ("mlp", "linear")
 TOKEN_SETS = ("state", "state+action", "all")
 BASE_LR = 0.1
-ROPE_THETA = 10_000.0
 INNER_LN_EPS = 1e-6
 CHECKPOINT_GROUP = 64
 INIT_STD = 0.02
@@ -129,13 +128,6 @@ STATE_NAMES = ("w1", "b1", "w2", "b2")
 def gelu(z: Tensor) -> Tensor:
     """Exact GELU, ``z * Phi(z)`` (``F.gelu(z, approximate="none")``)."""
     return F.gelu(z)
-
-
-def gelu_grad(z: Tensor) -> Tensor:
-    """``d GELU / dz = Phi(z) + z * phi(z)``."""
-    cdf = 0.5 * (1.0 + torch.erf(z * (1.0 / math.sqrt(2.0))))
-    pdf = torch.exp(-0.5 * z * z) * (1.0 / math.sqrt(2.0 * math.pi))
-    return cdf + z * pdf
 
 
 def _layers(w: FastWeights) -> list[tuple[Tensor, Tensor]]:
@@ -594,17 +586,6 @@ def positions(pos0: Tensor, episode_start: Tensor) -> Tensor:
     return torch.where(last >= 0, steps - last, pos0[:, None] + steps)
 
 
-def rope(x: Tensor, pos: Tensor, theta: float = ROPE_THETA) -> Tensor:
-    """Rotate x (B, T, N, nh, hd) by the position pos (B, T) of its timestep
-    (rotate-half pairing; angles computed in float64)."""
-    hd = x.shape[-1]
-    inv_freq = theta ** (-torch.arange(0, hd, 2, device=x.device, dtype=torch.float64) / hd)
-    angles = pos.to(torch.float64)[:, :, None, None, None] * inv_freq  # (B, T, 1, 1, hd/2)
-    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
-    x1, x2 = x[..., : hd // 2], x[..., hd // 2:]
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
-
-
 # -------------------------------------------------------------------- layer
 class TTTLayer(nn.Module):
     """TTT across timesteps over ``n_tokens`` DiT tokens per timestep, of
@@ -687,7 +668,7 @@ class TTTLayer(nn.Module):
         qk, v, lr = F.linear(xs, torch.cat([self.q_proj.weight, self.k_proj.weight,
                                             self.v_proj.weight, self.lr_proj.weight])
                              ).split([2 * d, d, nh], -1)
-        qk = rope(qk.reshape(b, t, n, 2 * nh, hd), pos, self.rope_theta)
+        qk = rope(qk.reshape(b, t, n, 2 * nh, hd), pos, self.rope_theta, torch.float64)
         v = v.reshape(b, t, n, nh, hd)
         eta = self.base_lr * torch.sigmoid(lr + self.lr_proj.bias)  # (B, T, N, nh)
         coef = (eta / (n * hd)).permute(1, 0, 3, 2).reshape(t, rows, n, 1)
@@ -766,7 +747,7 @@ def token_indices(tokens: str, registers: int, chunk: int) -> list[int]:
 def ttt_factory(cfg: ModelConfig) -> TTTLayer:
     """The ``temporal_factory`` of RoboTTT: one layer, as ``cfg.temporal`` names it."""
     fast_model, tokens = parse_temporal(cfg.temporal)
-    return TTTLayer(cfg.d_model, cfg.n_heads, cfg.registers + 1 + cfg.chunk,
+    return TTTLayer(cfg.d_model, cfg.n_heads, cfg.tokens_per_timestep,
                     token_indices(tokens, cfg.registers, cfg.chunk), fast_model=fast_model)
 
 
@@ -782,52 +763,6 @@ def state_numel(state: Any) -> int:
 
 
 # -------------------------------------------------------------- measuring
-def step_latency(positions: Sequence[int] = (16, 1024, 8192), d_model: int = 64,
-                 n_heads: int = 4, tokens_per_step: int = 9, batch: int = 1,
-                 fast_model: str = "mlp", repeats: int = 200, fill_chunk: int = 512,
-                 seed: int = 0) -> dict[str, Any]:
-    """Per-step inference latency of the layer alone at several context positions.
-
-    For each position p the state after p timesteps is built (fed in chunks
-    of ``fill_chunk``, under ``torch.inference_mode``); then one more
-    timestep (T = 1) is timed from each of those states, the positions
-    interleaved round-robin ``repeats`` times so that a drifting machine load
-    hits them alike. Returns ``{"ms": {p: median ms}, "ratio": ms[last] /
-    ms[first], "state_numel": {p: n}, ...}``.
-    """
-    torch.manual_seed(seed)
-    layer = TTTLayer(d_model, n_heads, tokens_per_step, range(tokens_per_step),
-                     fast_model=fast_model).eval()
-    states: dict[int, dict[str, Tensor]] = {}
-    times: dict[int, list[float]] = {p: [] for p in positions}
-    with torch.inference_mode():
-        for p in positions:
-            state = layer.initial_state(batch)
-            done = 0
-            while done < p:
-                t = min(fill_chunk, p - done)
-                x = torch.randn(batch, t, tokens_per_step, d_model)
-                start = torch.zeros(batch, t, dtype=torch.bool)
-                start[:, 0] = done == 0
-                _, state = layer(x, state, start)
-                done += t
-            states[p] = state
-        x = torch.randn(batch, 1, tokens_per_step, d_model)
-        start = torch.zeros(batch, 1, dtype=torch.bool)
-        for r in range(repeats + 10):
-            for p in positions:
-                t0 = time.perf_counter()
-                layer(x, states[p], start)
-                if r >= 10:  # the first rounds warm up
-                    times[p].append(time.perf_counter() - t0)
-    ms = {p: 1e3 * statistics.median(ts) for p, ts in times.items()}
-    numel = {p: state_numel(s) for p, s in states.items()}
-    first, last = positions[0], positions[-1]
-    return {"ms": ms, "ratio": ms[last] / ms[first], "state_numel": numel,
-            "d_model": d_model, "n_heads": n_heads, "tokens_per_step": tokens_per_step,
-            "batch": batch, "fast_model": fast_model, "threads": torch.get_num_threads()}
-
-
 def inner_update_speed(d_model: int = 64, n_heads: int = 4, tokens: int = 33, batch: int = 1,
                        fast_model: str = "mlp", repeats: int = 300, seed: int = 0,
                        ) -> dict[str, Any]:

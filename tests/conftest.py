@@ -10,7 +10,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import pytest
 
 import ltbench  # noqa: F401  (registers the tasks)
-from ltbench.registry import task_specs
+from ltbench.core.registry import task_specs
 
 TASK_IDS = sorted(task_specs())
 

@@ -25,7 +25,7 @@ from envs.parts import (
 )
 from envs.rubric import PrefixRubric, RubricResult
 from envs.scene import TABLE_Z, GripperModel, add_grippers, build_arena, compile_model
-from ltbench.types import ARM_NAMES
+from ltbench.core.types import ARM_NAMES
 
 PEG_HALF = (0.012, 0.012, 0.03)
 PEG_XY = (-0.15, 0.0)

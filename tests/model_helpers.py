@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from ltbench.model import ModelConfig, PolicyModel
+from ltbench.learning.model import ModelConfig, PolicyModel
 
 
 def fake_obs(b: int, t: int, cfg: ModelConfig, seed: int = 0) -> dict[str, torch.Tensor]:

@@ -33,7 +33,7 @@ def sb3_flat_checkpoint() -> str:
     """PPO trained a few hundred steps on ``FlattenForSB3`` (Relay, state, 5 Hz)."""
     from stable_baselines3 import PPO
 
-    from envs.wrappers import FlattenForSB3
+    from ltbench.core.wrappers import FlattenForSB3
 
     env = FlattenForSB3(ltbench.make("ltbench/Relay-v0", control_hz=5))
     folder = tempfile.mkdtemp(prefix="ltbench-sb3-")

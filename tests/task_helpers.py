@@ -8,7 +8,7 @@ from typing import Any, TypeVar
 import gymnasium as gym
 import mujoco
 
-from ltbench.types import TaskSpec
+from ltbench.core.types import TaskSpec
 
 T = TypeVar("T")
 

@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ltbench.aliasing import (
+from ltbench.core.errors import UnknownNameError
+from ltbench.evaluation.aliasing import (
     ACTION_THRESHOLD,
     ANGLE_TOLERANCE_DEG,
     POSITION_TOLERANCE_M,
@@ -23,7 +24,6 @@ from ltbench.aliasing import (
     probe_stage,
     quaternion_angle_deg,
 )
-from ltbench.errors import UnknownNameError
 
 RELAY = "ltbench/Relay-v0"
 LAYOUT = FeatureLayout(n_arms=2, n_objects=3, n_hidden=0)
@@ -239,8 +239,8 @@ def test_relay_stage_probe_at_5_hz_finds_chance_and_the_hidden_state() -> None:
 
 def test_probe_stage_reports_a_pair_without_test_points(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    from ltbench import aliasing
-    from ltbench.cli import main
+    from ltbench.cli.main import main
+    from ltbench.evaluation import aliasing
 
     empty = {"stages": ["roof_screw", "wheel_screw"], "n_test": 0, "accuracy": None,
              "accuracy_with_hidden": None, "accuracy_planted_leak": None}

@@ -13,10 +13,10 @@ from typing import Any
 import pytest
 
 from ltbench.bench import Sizes
-from ltbench.errors import ConfigError
-from ltbench.model import COMMITS, DEFAULT_COMMIT
-from ltbench.registry import task_specs
-from ltbench.types import OBS_MODES
+from ltbench.core.errors import ConfigError
+from ltbench.core.registry import task_specs
+from ltbench.core.types import OBS_MODES
+from ltbench.learning.model import COMMITS, DEFAULT_COMMIT
 
 SEQUENCE_POLICIES = ("robottt", "gdn", "kv_transformer")
 LEARNED = ("single_step", "history", "oracle_stage", "gdn", "kv_transformer", "robottt")
@@ -30,7 +30,7 @@ SHRUNK = ["--steps", "4", "--image-steps", "1", "--repeats", "1", "--render-fram
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], str, Path]:
     out = tmp_path_factory.mktemp("bench")
-    proc = subprocess.run([sys.executable, "-m", "ltbench.cli", "bench", "all", "--json",
+    proc = subprocess.run([sys.executable, "-m", "ltbench.cli.main", "bench", "all", "--json",
                            "--out", str(out), *SHRUNK],
                           capture_output=True, text=True, check=True, timeout=600)
     return json.loads(proc.stdout), proc.stderr, out

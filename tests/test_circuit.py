@@ -43,9 +43,9 @@ from envs.circuit_configs import (
     split_ids,
 )
 from envs.specs import CIRCUIT
-from envs.wrappers import FlattenForSB3
-from ltbench.aliasing import LogisticProbe, Trajectory, audit, flatten_observation
-from ltbench.errors import ConfigError
+from ltbench.core.errors import ConfigError
+from ltbench.core.wrappers import FlattenForSB3
+from ltbench.evaluation.aliasing import LogisticProbe, Trajectory, audit, flatten_observation
 
 HZ = 10
 """Most tests run at 10 Hz: every property below holds at any control rate."""

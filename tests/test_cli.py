@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from ltbench.cli import main
+from ltbench.cli.main import main
 
 
 def ltbench(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "ltbench.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "ltbench.cli.main", *args], capture_output=True,
                           text=True, check=check, timeout=300)
 
 
@@ -84,8 +84,8 @@ def test_a_wrong_argument_prints_one_line_and_exits_2(
 def test_demo_runs_a_context_sweep_and_writes_results_report_and_plots(tmp_path: Path) -> None:
     """``make demo``'s command, shrunk to one training step and one episode a
     cell, 8 demonstrations and 2 probe episodes."""
-    from ltbench.demo import DEMO_CONTEXTS, DEMO_POLICIES
-    from ltbench.results import read_rows
+    from ltbench.core.results import read_rows
+    from ltbench.experiments.demo import DEMO_CONTEXTS, DEMO_POLICIES
 
     out = tmp_path / "demo"
     printed = ltbench("demo", "--out", str(out), "--steps", "1", "--episodes", "1",
@@ -110,7 +110,7 @@ def test_soak_cli_reports_finite_state_without_warnings() -> None:
 
 def test_train_then_eval_a_learned_policy_end_to_end(tmp_path: Path) -> None:
     """Collect, train a few steps and evaluate, as a user would (tiny sizes)."""
-    from ltbench.data import CollectConfig, collect
+    from ltbench.data.collect import CollectConfig, collect
 
     data = collect(CollectConfig(task="Relay-v0", episodes=2, out=str(tmp_path / "data"),
                                  control_hz=5, obs_mode="privileged"))
@@ -144,7 +144,7 @@ def test_train_on_data_of_another_rate_adopts_it_and_refuses_missing_keys(
         tmp_path: Path) -> None:
     """A 10 Hz dataset under the 5 Hz tiny preset trains a 10 Hz checkpoint, and
     says so; a state-only dataset cannot train the stage oracle."""
-    from ltbench.data import CollectConfig, collect
+    from ltbench.data.collect import CollectConfig, collect
 
     fast = collect(CollectConfig(task="Relay-v0", episodes=2, out=str(tmp_path / "fast"),
                                  control_hz=10, obs_mode="state"))

@@ -10,10 +10,10 @@ from typing import Any
 
 import pytest
 
-from ltbench.errors import UnknownNameError
-from ltbench.presets import preset
-from ltbench.registry import policy_entry_points, task_id, task_specs
-from ltbench.results import COLUMNS, append_rows, read_rows, row_key
+from ltbench.core.errors import UnknownNameError
+from ltbench.core.presets import preset
+from ltbench.core.registry import policy_entry_points, task_id, task_specs
+from ltbench.core.results import COLUMNS, append_rows, read_rows, row_key
 
 
 def test_task_registry_accepts_names_with_and_without_prefix() -> None:
@@ -110,7 +110,7 @@ def _setting_writer(path: str, start: int) -> None:
 
 
 def test_concurrent_writers_migrating_an_old_file_lose_no_row(tmp_path: Path) -> None:
-    from ltbench.results import ADDED_COLUMNS
+    from ltbench.core.results import ADDED_COLUMNS
 
     path = tmp_path / "r.csv"
     old = tuple(c for c in COLUMNS if c not in ADDED_COLUMNS)

@@ -18,8 +18,13 @@ import pytest
 
 import ltbench
 from envs.relay import RelayEnv
-from ltbench import data
-from ltbench.data import (
+from ltbench.cli.main import main as cli_main
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import ExpertPolicy, batch_obs
+from ltbench.core.registry import task_specs
+from ltbench.core.types import TaskSpec
+from ltbench.data import collect as data
+from ltbench.data.collect import (
     EVAL_SEED_START,
     CollectConfig,
     DatasetError,
@@ -30,11 +35,7 @@ from ltbench.data import (
     merge_datasets,
     read_metadata,
 )
-from ltbench.errors import ConfigError
-from ltbench.loader import SequenceLoader, read_episodes
-from ltbench.policy import ExpertPolicy, batch_obs
-from ltbench.registry import task_specs
-from ltbench.types import TaskSpec
+from ltbench.learning.loader import SequenceLoader, read_episodes
 
 HZ = 10
 RELAY_ID = "ltbench/Relay-v0"
@@ -170,8 +171,8 @@ def test_a_wrong_collect_argument_prints_one_line_and_exits_2(
     args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     try:
-        code = data.main(["collect", "--task", "Relay-v0", "--episodes", "1", "--out",
-                          str(tmp_path), *args])
+        code = cli_main(["collect", "--task", "Relay-v0", "--episodes", "1", "--out",
+                         str(tmp_path), *args])
     except SystemExit as exit_:
         code = int(exit_.code or 0)
     err = capsys.readouterr().err
@@ -305,7 +306,7 @@ def test_two_dagger_pools_merge_into_one(dagger_pools: tuple[Any, Any], tmp_path
 # ------------------------------------------------------------- SIGKILL
 def _run_collect(out: Path, *extra: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "ltbench.data", "collect", "--task", "Relay-v0", "--episodes",
+        [sys.executable, "-m", "ltbench.cli", "collect", "--task", "Relay-v0", "--episodes",
          "16", "--control-hz", str(HZ), "--out", str(out), "--seed", "40", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
@@ -384,7 +385,7 @@ def test_robottt_trains_on_plain_paired_video_and_distillation_data(
     """``ltbench train --policy robottt`` at tiny on demonstrations, on demonstration
     videos paired with robot episodes, and on DAgger rollouts in distillation
     mode; ``ltbench eval`` scores each checkpoint."""
-    from ltbench.cli import main
+    from ltbench.cli.main import main
 
     hz = {"control_hz": 5}
     video = collect(CollectConfig(task=one_shot_task, episodes=2, out=str(tmp_path / "v"),

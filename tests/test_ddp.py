@@ -15,17 +15,23 @@ from typing import Any
 import torch
 from safetensors.torch import load_file
 
-from ltbench.model import PolicyModel
-from ltbench.train import RANK_STREAM, batch_tensors, learning_rate, sequence_loss, set_trainable
+from ltbench.learning.model import PolicyModel
+from ltbench.learning.train import (
+    RANK_STREAM,
+    batch_tensors,
+    learning_rate,
+    sequence_loss,
+    set_trainable,
+)
 
 COMMON = textwrap.dedent('''
     """What the ranks and the test's single-process reference share."""
     import numpy as np
     import torch
 
-    from ltbench.loader import SequenceBatch
-    from ltbench.model import ModelConfig
-    from ltbench.train import TrainConfig
+    from ltbench.learning.loader import SequenceBatch
+    from ltbench.learning.model import ModelConfig
+    from ltbench.learning.train import TrainConfig
 
     CFG = ModelConfig(d_model=16, n_blocks=1, n_heads=2, chunk=4, n_objects=0)
     TRAIN = TrainConfig(steps=2, lr=1e-2, warmup=0, segment=4, seed=3)
@@ -67,7 +73,7 @@ COMMON = textwrap.dedent('''
 ''')
 
 SCRIPT = textwrap.dedent('''
-    """One rank: the tiny sequence model, two steps through ltbench.train.train."""
+    """One rank: the tiny sequence model, two steps through ltbench.learning.train.train."""
     import json
     import sys
     from pathlib import Path
@@ -76,10 +82,10 @@ SCRIPT = textwrap.dedent('''
     from ddp_common import CFG, TRAIN, Carry, batches
     from safetensors.torch import save_file
 
-    from ltbench import distributed
-    from ltbench.learned import PolicySpec
-    from ltbench.model import PolicyModel
-    from ltbench.train import train
+    from ltbench.experiments import distributed
+    from ltbench.learning.learned import PolicySpec
+    from ltbench.learning.model import PolicyModel
+    from ltbench.learning.train import train
 
     out = Path(sys.argv[1])
     assert distributed.init_from_env(), "expected a torchrun process group"

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import ltbench
-from ltbench.policy import batch_obs, make_policy
-from ltbench.runner import StreamHash, run_episodes
-from ltbench.types import ACTION_DIM
+from ltbench.core.policy import batch_obs, make_policy
+from ltbench.core.types import ACTION_DIM
+from ltbench.evaluation.rollout import StreamHash, run_episodes
 
 SHORT = {"privileged": 400, "state+rgb": 25}
 """Steps of the hashed random-action rollouts, per obs_mode (images are slow)."""

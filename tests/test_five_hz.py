@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ltbench import probe
-from ltbench.runner import run_episodes
+from ltbench.evaluation import probe
+from ltbench.evaluation.rollout import run_episodes
 
 HZ = 5
 

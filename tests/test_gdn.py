@@ -12,10 +12,10 @@ from model_helpers import fake_obs, loss_reaches_every_temporal_parameter
 import ltbench
 from baselines import gdn
 from baselines.gdn import GatedDeltaNet, gdn_layer, gdn_parameter_count, ttt_layer_parameter_count
-from ltbench.errors import ConfigError
-from ltbench.learned import save_checkpoint
-from ltbench.model import ModelConfig, PolicyModel, count_parameters
-from ltbench.policy import batch_obs
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import batch_obs
+from ltbench.learning.learned import save_checkpoint
+from ltbench.learning.model import ModelConfig, PolicyModel, count_parameters
 
 torch.set_num_threads(1)
 
@@ -165,7 +165,7 @@ def test_a_sequence_cut_from_mid_episode_trains_as_one_that_starts_it() -> None:
     """GDN counts no timesteps, so a training sequence's true start step
     (which moves the TTT layer's RoPE index) changes nothing: the same loss,
     its state fresh at the first step either way."""
-    from ltbench.train import TrainConfig, sequence_loss
+    from ltbench.learning.train import TrainConfig, sequence_loss
 
     cfg = ModelConfig(registers=4, temporal="gdn")
     torch.manual_seed(0)

@@ -40,7 +40,8 @@ from envs.parts import set_free_pose, set_site_pose
 from envs.scene import quat_mul
 from envs.specs import GEAR_BOT
 from envs.visibility import Visibility
-from ltbench.aliasing import (
+from ltbench.core.types import CAMERAS
+from ltbench.evaluation.aliasing import (
     ACTION_THRESHOLD,
     FeatureLayout,
     Trajectory,
@@ -50,7 +51,6 @@ from ltbench.aliasing import (
     flatten_observation,
     match_features,
 )
-from ltbench.types import CAMERAS
 
 HZ = 10
 LEAD_STEPS = HZ

@@ -12,10 +12,10 @@ from model_helpers import loss_reaches_every_temporal_parameter
 import ltbench
 from baselines import kv_transformer
 from baselines.kv_transformer import KVAttention, episode_positions, kv_layer
-from ltbench.errors import ConfigError
-from ltbench.learned import _select_state, save_checkpoint
-from ltbench.model import ModelConfig
-from ltbench.policy import batch_obs
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import batch_obs
+from ltbench.learning.learned import _select_state, save_checkpoint
+from ltbench.learning.model import ModelConfig
 
 torch.set_num_threads(1)
 

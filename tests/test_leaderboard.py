@@ -32,9 +32,9 @@ from leaderboard.build import md_escape
 from leaderboard.evaluate import EVAL_SEED_START, EvalPlan, evaluate, split_configs
 from leaderboard.sandbox import SANDBOX_UID_BASE, SandboxLimits, derived_seed
 from leaderboard.submission import SizeLimits, SubmissionError, validate
-from ltbench.cli import main
-from ltbench.errors import ConfigError
-from ltbench.policy import batch_obs
+from ltbench.cli.main import main
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import batch_obs
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "leaderboard" / "examples" / "single_step_tiny"
 SB3_EXAMPLE = EXAMPLE.parent / "sb3_ppo_relay"
@@ -66,8 +66,8 @@ control_hz = 5
 POLICY = """\
 import numpy as np
 
-from ltbench.policy import Policy
-from ltbench.types import PolicyMetadata
+from ltbench.core.policy import Policy
+from ltbench.core.types import PolicyMetadata
 
 FIRST_SEED = {first_seed}
 
@@ -341,8 +341,8 @@ def test_an_exported_sb3_model_acts_as_its_zip_does(tmp_path: Path) -> None:
     from stable_baselines3 import PPO
 
     import ltbench
-    from envs.wrappers import FlattenForSB3
-    from ltbench.policy import batch_obs
+    from ltbench.core.policy import batch_obs
+    from ltbench.core.wrappers import FlattenForSB3
 
     out = tmp_path / "weights" / "ppo.safetensors"
     _example_module("export_weights").export(Path(sb3_flat_checkpoint()), "Relay-v0", out)
@@ -437,8 +437,8 @@ def test_a_reference_that_is_none_is_refused_with_a_message(tmp_path: Path) -> N
 def test_an_exported_checkpoint_acts_as_the_checkpoint_does(tmp_path: Path) -> None:
     import ltbench
     from leaderboard.weights import export, load, make
-    from ltbench.learned import save_checkpoint
-    from ltbench.policy import make_policy
+    from ltbench.core.policy import make_policy
+    from ltbench.learning.learned import save_checkpoint
 
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
     try:
@@ -531,7 +531,7 @@ def test_the_evaluators_environment_does_not_reach_the_policy(tmp_path: Path) ->
                               behaviour=ENVIRON_BEHAVIOUR)
     entries = tmp_path / "entries"
     env = {**os.environ, "LTBENCH_TEST_CANARY": "canary-1234"}
-    done = subprocess.run([sys.executable, "-m", "ltbench.cli", "submit", str(folder),
+    done = subprocess.run([sys.executable, "-m", "ltbench.cli.main", "submit", str(folder),
                            "--board", str(entries), *BATTERY_PLAN],
                           env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
@@ -546,8 +546,8 @@ import numpy as np
 
 import ltbench
 from leaderboard.evaluate import EvalPlan
-from ltbench.policy import Policy
-from ltbench.types import PolicyMetadata
+from ltbench.core.policy import Policy
+from ltbench.core.types import PolicyMetadata
 
 SECRET_PATH = {secret!r}
 
@@ -791,7 +791,7 @@ def test_a_sandbox_that_cannot_start_is_an_evaluator_error(good: Path) -> None:
     (none of its code ran), so the evaluation stops with the reason."""
     import ltbench
     from leaderboard.sandbox import SandboxedPolicy
-    from ltbench.errors import ConfigError
+    from ltbench.core.errors import ConfigError
 
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
     with pytest.raises(ConfigError, match=r"the sandbox did not start .*--memory-mib too low"):
@@ -805,7 +805,7 @@ def test_the_per_episode_time_limit_ends_a_slow_episode(tmp_path: Path) -> None:
     """Each step (0.3 s) is within the 2 s step limit; the episode's 1 s is not."""
     import ltbench
     from leaderboard.sandbox import PolicyFailure, SandboxedPolicy
-    from ltbench.policy import batch_obs
+    from ltbench.core.policy import batch_obs
 
     folder = write_submission(tmp_path, "slow", name="slow",
                               behaviour="        import time\n        time.sleep(0.3)")
@@ -831,7 +831,7 @@ def test_the_per_episode_time_limit_ends_a_slow_episode(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ split
 def test_official_evaluations_use_only_the_test_split(tmp_path: Path) -> None:
     from envs.circuit_configs import TEST_IDS, TRAIN_IDS
-    from ltbench.registry import load_attr, task_spec, task_specs
+    from ltbench.core.registry import load_attr, task_spec, task_specs
 
     official = EvalPlan(seed_secret=b"the board operator's secret")
     assert official.official and official.split == "test"

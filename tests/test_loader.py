@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ltbench.errors import ConfigError, UnknownNameError
-from ltbench.loader import Episode, SequenceBatch, SequenceLoader
+from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.learning.loader import Episode, SequenceBatch, SequenceLoader
 
 
 def _episode(n: int, *, kind: str = "expert", config: int = 0, correction: str = "",

@@ -29,7 +29,7 @@ from envs.mechanics import (
 )
 from envs.parts import set_free_pose, set_site_pose
 from envs.scene import PALM_HALF, quat_angle
-from ltbench.errors import UnknownNameError
+from ltbench.core.errors import UnknownNameError
 
 SIDE = "right"
 ARM = 8

@@ -7,8 +7,8 @@ import pytest
 import torch
 from model_helpers import fake_obs
 
-from ltbench.errors import ConfigError
-from ltbench.model import (
+from ltbench.core.errors import ConfigError
+from ltbench.learning.model import (
     GATE_INIT,
     ModelConfig,
     PolicyModel,

@@ -18,10 +18,10 @@ import pytest
 from sb3_model import sb3_checkpoint
 
 import ltbench
-from ltbench.learned import LearnedPolicy
-from ltbench.policy import Policy, PredictPolicy, batch_obs, make_policy
-from ltbench.registry import policy_entry_points
-from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+from ltbench.core.policy import Policy, PredictPolicy, batch_obs, make_policy
+from ltbench.core.registry import policy_entry_points
+from ltbench.core.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+from ltbench.learning.learned import LearnedPolicy
 
 TASK = "ltbench/Relay-v0"
 N_ENVS = 3
@@ -322,7 +322,7 @@ def test_the_hidden_reading_oracle_acts_on_the_hidden_state_and_only_it_does() -
     """``oracle_stage`` with ``hidden_dim = -1`` (Circuit's upper bound) reads
     the privileged target; without it, the hidden state changes nothing."""
     from baselines.oracle_stage import make
-    from ltbench.errors import ConfigError
+    from ltbench.core.errors import ConfigError
 
     env = ltbench.make("Circuit-v0", mode="one_shot", obs_mode="privileged", control_hz=5)
     obs, _ = env.reset(seed=3)
@@ -336,7 +336,7 @@ def test_the_hidden_reading_oracle_acts_on_the_hidden_state_and_only_it_does() -
         assert policy.spec.model.hidden_dim == (13 if hidden_dim else 0)
         assert (not np.array_equal(*actions)) == differs, hidden_dim
     env.close()
-    from ltbench.learned import build_policy
+    from ltbench.learning.learned import build_policy
 
     state = ltbench.make("Circuit-v0", mode="one_shot", control_hz=5)
     with pytest.raises(ConfigError, match="reads the privileged hidden state"):

@@ -10,10 +10,10 @@ import pytest
 from sb3_model import sb3_checkpoint, sb3_flat_checkpoint
 
 import ltbench
-from ltbench.errors import ConfigError
-from ltbench.policy import PredictPolicy, batch_obs, make_policy
-from ltbench.runner import run_episodes
-from ltbench.types import ACTION_DIM
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import PredictPolicy, batch_obs, make_policy
+from ltbench.core.types import ACTION_DIM
+from ltbench.evaluation.rollout import run_episodes
 
 TASK = "ltbench/Relay-v0"
 
@@ -45,7 +45,7 @@ def test_the_sb3_policy_runs_episodes_through_the_runner() -> None:
 def test_a_ppo_trained_on_flatten_for_sb3_acts_as_on_the_wrapper() -> None:
     from stable_baselines3 import PPO
 
-    from envs.wrappers import FlattenForSB3
+    from ltbench.core.wrappers import FlattenForSB3
 
     env = ltbench.make(TASK, control_hz=5)
     flat = FlattenForSB3(env)
@@ -62,7 +62,7 @@ def test_a_ppo_trained_on_flatten_for_sb3_acts_as_on_the_wrapper() -> None:
 
 def test_rollout_runs_an_sb3_model_file_and_refuses_a_bad_one(
         tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:
-    from ltbench import cli
+    from ltbench.cli import main as cli
 
     base = ["rollout", "--task", "Relay-v0", "--policy", "sb3", "--control-hz", "5"]
     assert cli.main([*base, "--checkpoint", sb3_flat_checkpoint(), "--episodes", "2",
@@ -134,6 +134,6 @@ def test_ppo_on_the_raw_env_says_to_use_the_wrapper() -> None:
 
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
     assert env.observation_space["instruction"].shape is None  # to gymnasium, still Text's
-    with pytest.raises(TypeError, match=r"wrap the env in envs\.wrappers\.FlattenForSB3"):
+    with pytest.raises(TypeError, match=r"wrap the env in ltbench\.core\.wrappers\.FlattenForSB3"):
         PPO("MultiInputPolicy", env, n_steps=64, batch_size=32, device="cpu")
     env.close()

@@ -23,13 +23,14 @@ import pytest
 
 import ltbench
 from envs.relay import EVENTS
-from ltbench import cli, probe
-from ltbench.errors import ConfigError, UnknownNameError
-from ltbench.policy import Policy
-from ltbench.results import COLUMNS, append_rows, read_rows
-from ltbench.runner import episode_row
-from ltbench.types import BoolMask, ObsBatch, PolicyMetadata
-from ltbench.vector_eval import run_prefix_episodes
+from ltbench.cli import main as cli
+from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.core.policy import Policy
+from ltbench.core.results import COLUMNS, append_rows, read_rows
+from ltbench.core.types import BoolMask, ObsBatch, PolicyMetadata
+from ltbench.evaluation import probe
+from ltbench.evaluation.rollout import episode_row
+from ltbench.evaluation.vector import run_prefix_episodes
 
 TASK = "ltbench/Relay-v0"
 HZ = 5
@@ -224,8 +225,8 @@ def test_rules_choose_the_takeovers(probe_set: probe.ProbeSet) -> None:
 
 def test_eval_cli_marks_prefix_episodes_in_the_csv(tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
-    from ltbench.learned import save_checkpoint
-    from ltbench.policy import make_policy
+    from ltbench.core.policy import make_policy
+    from ltbench.learning.learned import save_checkpoint
 
     env = ltbench.make(TASK, obs_mode="state", **ENV)
     untrained = make_policy("single_step", env, model={"d_model": 32, "n_blocks": 1})
@@ -251,9 +252,9 @@ def test_eval_cli_marks_prefix_episodes_in_the_csv(tmp_path: Path,
 
 def test_results_written_before_the_added_columns_still_read_and_migrate(
         tmp_path: Path) -> None:
-    from ltbench.report import load_episodes
-    from ltbench.results import ADDED_COLUMNS
-    from ltbench.types import EpisodeResult
+    from ltbench.core.results import ADDED_COLUMNS
+    from ltbench.core.types import EpisodeResult
+    from ltbench.reporting.report import load_episodes
 
     old = [c for c in COLUMNS if c not in ADDED_COLUMNS]  # the first schema
     full = EpisodeResult(task=TASK, config=0, seed=1, score=0.5, success=False, stages=["tap_b"],

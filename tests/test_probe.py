@@ -1,4 +1,4 @@
-"""The memory probe (ltbench.probe) on Relay's real decision points.
+"""The memory probe (ltbench.evaluation.probe) on Relay's real decision points.
 
 The policies are synthetic: :class:`LookupPolicy` remembers its last
 ``window`` observations and returns the expert chunk of a recorded timestep
@@ -21,11 +21,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ltbench import aliasing, probe
-from ltbench.errors import ConfigError, UnknownNameError
-from ltbench.policy import Policy
-from ltbench.stats import proportion_interval
-from ltbench.types import BoolMask, ObsBatch, PolicyMetadata
+from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.core.policy import Policy
+from ltbench.core.stats import proportion_interval
+from ltbench.core.types import BoolMask, ObsBatch, PolicyMetadata
+from ltbench.evaluation import aliasing, probe
 
 TASK = "ltbench/Relay-v0"
 HZ = 5
@@ -272,7 +272,7 @@ def test_one_shot_decisions_pair_targets_on_one_layout() -> None:
 
 # ------------------------------------------------------------------- the CLI
 def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
-    from ltbench.cli import ArgumentParser
+    from ltbench.cli.main import ArgumentParser
 
     parser = ArgumentParser(prog="ltbench")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
@@ -321,10 +321,10 @@ def test_plot_draws_context_scaling_with_reference_lines(relay: probe.ProbeSet,
 
 def test_a_checkpoint_sets_policy_obs_mode_rate_and_context(tmp_path: Path) -> None:
     import ltbench
-    from ltbench.experiment import model_overrides
-    from ltbench.learned import LearnedPolicy, PolicySpec, save_checkpoint
-    from ltbench.policy import make_policy
-    from ltbench.presets import preset
+    from ltbench.core.policy import make_policy
+    from ltbench.core.presets import preset
+    from ltbench.learning.learned import LearnedPolicy, PolicySpec, save_checkpoint
+    from ltbench.learning.pipeline import model_overrides
 
     env = ltbench.make(TASK, obs_mode="state", control_hz=HZ)
     learned = make_policy("single_step", env, seed=0,

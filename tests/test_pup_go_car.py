@@ -36,7 +36,7 @@ from envs.pup_go_car import (
     remove_tire,
 )
 from envs.specs import PUP_GO_CAR
-from ltbench.aliasing import Trajectory, audit, chunk_steps_for, flatten_observation
+from ltbench.evaluation.aliasing import Trajectory, audit, chunk_steps_for, flatten_observation
 
 NAMES = [name for name, _ in MILESTONES]
 VALUES = dict(MILESTONES)

@@ -12,7 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ltbench.report import (
+from ltbench.core.results import COLUMNS, append_rows
+from ltbench.core.stats import bootstrap_interval, proportion_interval
+from ltbench.reporting.report import (
     Episode,
     GroupKey,
     ResultsError,
@@ -21,8 +23,6 @@ from ltbench.report import (
     make_report,
     register_report,
 )
-from ltbench.results import COLUMNS, append_rows
-from ltbench.stats import bootstrap_interval, proportion_interval
 
 TASK = "ltbench/Relay-v0"
 
@@ -244,7 +244,7 @@ def test_no_results_files_raise() -> None:
 
 def test_rollouts_at_other_rates_and_observation_modes_are_grouped_apart(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from ltbench import cli
+    from ltbench.cli import main as cli
 
     csv_path = tmp_path / "mixed.csv"
     base = ["rollout", "--task", "Relay-v0", "--policy", "random", "--json", "--csv",

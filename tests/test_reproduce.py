@@ -12,8 +12,9 @@ from typing import Any
 
 import pytest
 
-from ltbench.errors import ConfigError
-from ltbench.reproduce import (
+from ltbench.core.errors import ConfigError
+from ltbench.core.results import read_rows
+from ltbench.experiments.reproduce import (
     EXPERIMENTS,
     PAPER_NUMBERS,
     Overrides,
@@ -22,7 +23,6 @@ from ltbench.reproduce import (
     paper_numbers,
     reproduce,
 )
-from ltbench.results import read_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 TEX = ROOT.parent / "shared" / "paper" / "robottt.tex"
@@ -91,8 +91,8 @@ def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
 
 
 def test_robottt_starts_from_a_single_step_base_and_is_still_post_trained() -> None:
-    from ltbench.presets import preset
-    from ltbench.sweep import SweepSpec
+    from ltbench.core.presets import preset
+    from ltbench.experiments.sweep import SweepSpec
 
     for name in ("tiny", "small"):
         p = preset(name)
@@ -113,8 +113,8 @@ def test_robottt_starts_from_a_single_step_base_and_is_still_post_trained() -> N
 
 def test_tiny_experiments_train_the_reproduce_plan_unless_steps_are_given(
         tmp_path: Path) -> None:
-    from ltbench.experiment import PLANS
-    from ltbench.reproduce import REPRODUCE_STEPS, Setup
+    from ltbench.experiments.reproduce import REPRODUCE_STEPS, Setup
+    from ltbench.learning.pipeline import PLANS
 
     def setup(preset_name: str, overrides: Overrides) -> Setup:
         return Setup("scaling", preset_name, None, overrides, run=lambda spec: None,
@@ -133,8 +133,8 @@ def test_tiny_experiments_train_the_reproduce_plan_unless_steps_are_given(
 
 
 def test_the_shipped_tiny_scaling_sweep_is_the_reproduce_experiment(tmp_path: Path) -> None:
-    from ltbench.reproduce import BUILDERS, Setup
-    from ltbench.sweep import load_config, spec_from_mapping
+    from ltbench.experiments.reproduce import BUILDERS, Setup
+    from ltbench.experiments.sweep import load_config, spec_from_mapping
 
     shipped, _ = spec_from_mapping(load_config(ROOT / "sweeps" / "tiny_scaling.toml"))
     specs: list[Any] = []
@@ -169,7 +169,7 @@ def test_policies_narrow_an_experiment_and_unknown_ones_are_said(tmp_path: Path,
 
 
 def result_summaries(out: Path) -> list[Any]:
-    from ltbench.report import load_episodes, summarise
+    from ltbench.reporting.report import load_episodes, summarise
 
     episodes, _ = load_episodes([out / "results.csv"])
     return summarise(episodes, n_resamples=200)
@@ -203,7 +203,7 @@ def test_every_other_experiment_runs_at_a_shrunk_tiny(experiment: str, tmp_path:
 
 
 def test_dry_run_lists_the_experiments_cells_and_runs_nothing(tmp_path: Path) -> None:
-    from ltbench.reproduce import reproduce_dry_run
+    from ltbench.experiments.reproduce import reproduce_dry_run
 
     doc = reproduce_dry_run("scaling", "tiny", tmp_path / "out", cache=str(tmp_path / "c"))
     labels = {c["cell"].split("|")[0] for c in doc["cells"]}

@@ -15,10 +15,10 @@ import torch
 from model_helpers import fake_obs
 
 import ltbench
-from ltbench.errors import ConfigError
-from ltbench.learned import LearnedPolicy, PolicySpec, save_checkpoint
-from ltbench.model import COMMITS, GATE_INIT, ModelConfig, PolicyModel
-from ltbench.policy import batch_obs
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import batch_obs
+from ltbench.learning.learned import LearnedPolicy, PolicySpec, save_checkpoint
+from ltbench.learning.model import COMMITS, GATE_INIT, ModelConfig, PolicyModel
 from robottt.policy import init_from_single_step, make
 from robottt.ttt import (
     TTTLayer,
@@ -238,7 +238,7 @@ def test_a_sequence_cut_from_mid_episode_trains_at_the_positions_inference_uses(
     counts from the episode's start), across truncated-BPTT segments too,
     while the fast weights still start from ``W0``."""
     import robottt.ttt as ttt_module
-    from ltbench.train import TrainConfig, sequence_loss, starting_state
+    from ltbench.learning.train import TrainConfig, sequence_loss, starting_state
 
     cfg = ModelConfig(**SMALL, temporal=temporal_name())
     torch.manual_seed(0)

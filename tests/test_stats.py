@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats as scipy_stats
 
-from ltbench.stats import (
+from ltbench.core.stats import (
     Interval,
     bootstrap_interval,
     difference_interval,

@@ -17,9 +17,9 @@ from typing import Any
 
 import pytest
 
-from ltbench.errors import ConfigError, UnknownNameError
-from ltbench.results import read_rows
-from ltbench.sweep import (
+from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.core.results import read_rows
+from ltbench.experiments.sweep import (
     DataSpec,
     SweepSpec,
     Variant,
@@ -143,7 +143,7 @@ def test_cache_key_changes_with_every_input_and_reuses_otherwise(cache: Path) ->
 
 def test_dagger_data_is_driven_by_the_named_variant_and_keyed_by_its_training(
         cache: Path) -> None:
-    from ltbench.data import iterate_raw, read_metadata
+    from ltbench.data.collect import iterate_raw, read_metadata
 
     data = DataSpec(kind="dagger", driver="single_step", episodes=3, rollouts=2)
     spec = SweepSpec(policies=("single_step", "pooled"), steps=2, data=DataSpec(episodes=3),
@@ -212,7 +212,7 @@ def test_sigkilled_sweep_leaves_no_orphan_and_resumes_exactly_once(tmp_path: Pat
     argv = ["--policies", "random,expert", "--episodes", "16", "--out", str(out),
             "--workers", "2", "--cache", str(cache), "--no-progress"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "ltbench.sweep", *argv], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "ltbench.experiments.sweep", *argv], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     while _rows_on_disk(results) < 6 and time.monotonic() < deadline and proc.poll() is None:
@@ -324,7 +324,7 @@ def test_small_contexts_are_capped_at_the_episode_length() -> None:
 
 def test_prefix_cells_play_every_takeover_once_and_share_one_cached_plan(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from ltbench import probe
+    from ltbench.evaluation import probe
 
     recorded: list[str] = []
     real = probe.prefix_plan
@@ -361,7 +361,7 @@ def test_prefix_cells_play_every_takeover_once_and_share_one_cached_plan(
 
 
 def test_dry_run_predicts_from_measured_costs_and_plays_nothing(tmp_path: Path) -> None:
-    from ltbench.sweep import dry_run, render_dry_run
+    from ltbench.experiments.sweep import dry_run, render_dry_run
 
     spec = SweepSpec(policies=("single_step", "expert"), episodes=4)
     cells = {c.label: c for c in spec.cells()}
@@ -398,12 +398,18 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
     import importlib.metadata
     import shutil
 
-    from ltbench import sweep
+    from ltbench.experiments import sweep
 
     roots = {name: tmp_path / name for name in ("ltbench", "envs")}
     for name, root in roots.items():
         shutil.copytree(ROOT / name, root, ignore=shutil.ignore_patterns("__pycache__"))
-    monkeypatch.setattr(sweep, "package_roots", lambda: roots)
+    real_folder = sweep.package_folder
+
+    def folder(package: str) -> Path:  # the copies, found by the packages' names
+        top, _, sub = package.partition(".")
+        return roots[top].joinpath(*sub.split(".")) if top in roots else real_folder(package)
+
+    monkeypatch.setattr(sweep, "package_folder", folder)
 
     def version() -> str:
         sweep.code_version.cache_clear()
@@ -412,10 +418,10 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
     first = version()
     with (roots["ltbench"] / "bench" / "train.py").open("a") as f:
         f.write("\n# a benchmark edit\n")
-    with (roots["ltbench"] / "report.py").open("a") as f:
+    with (roots["ltbench"] / "reporting" / "report.py").open("a") as f:
         f.write("\n# a report edit\n")
     assert version() == first  # neither can change a checkpoint
-    with (roots["ltbench"] / "model.py").open("a") as f:
+    with (roots["ltbench"] / "learning" / "model.py").open("a") as f:
         f.write("\n# a model edit\n")
     edited = version()
     assert edited != first
@@ -435,7 +441,7 @@ def test_cached_demonstrations_follow_the_env_and_expert_code(
     import importlib.util
     import shutil
 
-    from ltbench import experiment
+    from ltbench.learning import pipeline as experiment
 
     envs = tmp_path / "envs"
     shutil.copytree(ROOT / "envs", envs, ignore=shutil.ignore_patterns("__pycache__"))
@@ -458,7 +464,7 @@ def test_cached_demonstrations_follow_the_env_and_expert_code(
 
 def test_a_rerun_with_another_spec_is_refused_unless_it_only_adds_cells(tmp_path: Path) -> None:
     out, cache = tmp_path / "out", tmp_path / "cache"
-    base = ["-m", "ltbench.cli", "sweep", "--episodes", "1", "--out", str(out), "--cache",
+    base = ["-m", "ltbench.cli.main", "sweep", "--episodes", "1", "--out", str(out), "--cache",
             str(cache), "--no-progress"]
 
     def sweep(*args: str) -> subprocess.CompletedProcess[str]:
@@ -481,7 +487,7 @@ def test_ray_rows_reach_the_folder_as_episodes_end_even_if_the_worker_dies(
         tmp_path: Path, local_ray: Any) -> None:
     from ray.util.queue import Queue
 
-    from ltbench.sweep import Sink, _drain
+    from ltbench.experiments.sweep import Sink, _drain
 
     rows = Queue(actor_options={"num_cpus": 0})
     played = [{"task": "ltbench/Relay-v0", "policy": "random", "eval_seed": s, "score": 0.0,

@@ -7,8 +7,8 @@ import json
 import shutil
 from pathlib import Path
 
-from ltbench.results import append_rows
-from ltbench.tables import MARKER, render
+from ltbench.core.results import append_rows
+from ltbench.reporting.tables import MARKER, render
 
 ROOT = Path(__file__).resolve().parents[1]
 

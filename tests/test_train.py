@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from ltbench.errors import ConfigError
-from ltbench.learned import PolicySpec, load_checkpoint
-from ltbench.model import ModelConfig, PolicyModel
-from ltbench.train import TrainConfig, learning_rate, sequence_loss, set_trainable, train
+from ltbench.core.errors import ConfigError
+from ltbench.learning.learned import PolicySpec, load_checkpoint
+from ltbench.learning.model import ModelConfig, PolicyModel
+from ltbench.learning.train import TrainConfig, learning_rate, sequence_loss, set_trainable, train
 
 
 class CarryTemporal(torch.nn.Module):
@@ -67,7 +67,7 @@ def spec_for(cfg: ModelConfig) -> PolicySpec:
 
 
 def test_tbptt_cuts_gradients_at_segment_boundaries_but_carries_the_state() -> None:
-    from ltbench.train import batch_tensors
+    from ltbench.learning.train import batch_tensors
 
     torch.manual_seed(0)
     cfg = ModelConfig(n_blocks=1)
@@ -103,7 +103,7 @@ def test_segments_are_weighted_by_their_loss_bearing_timesteps() -> None:
     """With the second segment's loss masked out, the truncated-BPTT loss is
     exactly the first segment's own loss (weight 1), and a masked segment
     adds nothing."""
-    from ltbench.train import batch_tensors
+    from ltbench.learning.train import batch_tensors
 
     model = PolicyModel(ModelConfig(n_blocks=1))
     t = batch_tensors(fake_batch(t=8), model)

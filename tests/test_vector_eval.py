@@ -6,10 +6,10 @@ from typing import Any
 
 import pytest
 
-from ltbench.errors import ConfigError
-from ltbench.runner import run_episodes
-from ltbench.types import EpisodeResult
-from ltbench.vector_eval import run_episodes_vector
+from ltbench.core.errors import ConfigError
+from ltbench.core.types import EpisodeResult
+from ltbench.evaluation.rollout import run_episodes
+from ltbench.evaluation.vector import run_episodes_vector
 
 SEED = 1_000_000
 HZ = {"control_hz": 5}

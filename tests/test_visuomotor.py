@@ -10,12 +10,12 @@ import torch
 from safetensors.torch import load_file
 
 import ltbench
-from ltbench.cli import main
-from ltbench.data import EVAL_SEED_START, CollectConfig, collect
-from ltbench.experiment import model_overrides, train_policy
-from ltbench.learned import LearnedPolicy, read_spec
-from ltbench.policy import make_policy
-from ltbench.presets import preset
+from ltbench.cli.main import main
+from ltbench.core.policy import make_policy
+from ltbench.core.presets import preset
+from ltbench.data.collect import EVAL_SEED_START, CollectConfig, collect
+from ltbench.learning.learned import LearnedPolicy, read_spec
+from ltbench.learning.pipeline import model_overrides, train_policy
 
 CAMERAS = ("bottom", "left_wrist", "right_wrist", "top")
 

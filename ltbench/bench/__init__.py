@@ -37,7 +37,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from ltbench.errors import ConfigError
+from ltbench.core.errors import ConfigError
 
 SECTIONS = ("env", "policy", "train", "sweep")
 MEMORY_POLICIES = ("robottt", "gdn", "kv_transformer")

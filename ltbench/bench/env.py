@@ -22,8 +22,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from ltbench.runner import make_env
-from ltbench.types import CAMERAS
+from ltbench.core.types import CAMERAS
+from ltbench.evaluation.rollout import make_env
 
 STATE_TARGET = 1.3
 """Overhead ratio target with state observations (DESIGN 9)."""

@@ -1,11 +1,11 @@
 """``ltbench bench sweep``: sweep throughput and batched evaluation.
 
-- The local pool (:func:`ltbench.sweep.run_sweep`, backend ``local``) playing
+- The local pool (:func:`ltbench.experiments.sweep.run_sweep`, backend ``local``) playing
   the same sweep (the scripted expert on Relay under several labels, one
   job per label) with 1 worker and then 2: episodes per hour of wall time,
   start-up of the worker processes included, and their ratio.
-- :func:`ltbench.vector_eval.run_episodes_vector` against
-  :func:`ltbench.runner.run_episodes` (one environment at a time): the same
+- :func:`ltbench.evaluation.vector.run_episodes_vector` against
+  :func:`ltbench.evaluation.rollout.run_episodes` (one environment at a time): the same
   episodes of an untrained ``single_step`` policy at ``tiny``, wall time
   of each and their ratio.
 """
@@ -23,7 +23,7 @@ POOL_LABELS = 4
 
 def pool_throughput(workers: int, episodes: int, task: str = "Relay-v0") -> dict[str, Any]:
     """Episodes per hour of a fresh local-pool sweep with ``workers``."""
-    from ltbench.sweep import run_sweep, spec_from_mapping
+    from ltbench.experiments.sweep import run_sweep, spec_from_mapping
 
     labels = min(POOL_LABELS, episodes)
     spec, _ = spec_from_mapping({
@@ -44,10 +44,10 @@ def pool_throughput(workers: int, episodes: int, task: str = "Relay-v0") -> dict
 def vector_eval(episodes: int, num_envs: int, policy: str = "single_step",
                 task: str = "Relay-v0", seed: int = 0) -> dict[str, Any]:
     """Wall time of the same episodes one at a time and in a vector env."""
-    from ltbench.experiment import model_overrides
-    from ltbench.presets import preset
-    from ltbench.runner import run_episodes
-    from ltbench.vector_eval import run_episodes_vector
+    from ltbench.core.presets import preset
+    from ltbench.evaluation.rollout import run_episodes
+    from ltbench.evaluation.vector import run_episodes_vector
+    from ltbench.learning.pipeline import model_overrides
 
     p = preset("tiny")
     kwargs: dict[str, Any] = {

@@ -1,16 +1,18 @@
 """``ltbench bench train``: memory against context, throughput, and the two fast paths.
 
 - Memory: peak resident memory of one training batch of the ``tiny`` model
-  (:func:`robottt.policy.peak_training_memory`, each case in a fresh
+  (:func:`ltbench.bench.memory.peak_training_memory`, each case in a fresh
   process) at 1024 and 8192 timesteps with a fixed truncated-BPTT segment
   (constant-memory layers: at most 1.15), and with full BPTT at 1024 and
   2048 (the graph of the whole sequence: it must grow).
 - Throughput: timesteps per second of one training step (loss, backward,
   AdamW), per learned policy at ``tiny``, on random batches shaped as the
   loader's (one thread).
-- RoboTTT's analytic inner gradient against autograd
-  (:func:`robottt.ttt.inner_update_speed`) and GDN's chunked rule against
-  the recurrent reference, forward and backward through one layer.
+- Fast paths: every registered policy whose plugin offers
+  ``bench_fast_paths(repeats) -> {name: figures}`` beside its factory
+  (:func:`ltbench.core.registry.policy_hook`) reports them under its name:
+  RoboTTT's analytic inner gradient against autograd, and GDN's chunked rule
+  against the recurrent reference, forward and backward through one layer.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ def memory(policies: Sequence[str], tbptt: Sequence[int], full: Sequence[int], s
     memory is per process, so running side by side changes no figure)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from robottt.policy import peak_training_memory
+    from ltbench.bench.memory import peak_training_memory
 
     cases = [(p, c, segment) for p in policies for c in tbptt]
     cases += [(p, c, 0) for p in policies for c in full]
@@ -73,12 +75,12 @@ def throughput(policy: str, steps: int, batch: int = 4, timesteps: int = 64,
     import torch
 
     import ltbench
-    from ltbench.experiment import model_overrides
-    from ltbench.learned import LearnedPolicy
-    from ltbench.policy import make_policy
-    from ltbench.presets import preset
-    from ltbench.train import TrainConfig, sequence_loss
-    from robottt.policy import fake_batch
+    from ltbench.bench.memory import fake_batch
+    from ltbench.core.policy import make_policy
+    from ltbench.core.presets import preset
+    from ltbench.learning.learned import LearnedPolicy
+    from ltbench.learning.pipeline import model_overrides
+    from ltbench.learning.train import TrainConfig, sequence_loss
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -109,46 +111,11 @@ def throughput(policy: str, steps: int, batch: int = 4, timesteps: int = 64,
             "batch": batch, "timesteps": timesteps, "steps": steps, "threads": 1}
 
 
-def gdn_forms(repeats: int, batch: int = 2, timesteps: int = 16, seed: int = 0,
-              ) -> dict[str, Any]:
-    """One GDN layer (``tiny`` widths), forward and backward, in its chunked
-    form against the recurrent reference (same weights, interleaved). The
-    recurrent form steps token by token under autograd, so the batch is small."""
-    import torch
-
-    from baselines.gdn import gdn_layer
-    from ltbench.experiment import model_overrides
-    from ltbench.model import ModelConfig
-    from ltbench.presets import preset
-
-    torch.manual_seed(seed)
-    cfg = ModelConfig(**model_overrides(preset("tiny"), "gdn"), temporal="gdn")
-    layer = gdn_layer(cfg)
-    tokens = cfg.registers + 1 + cfg.chunk
-    x = torch.randn(batch, timesteps, tokens, cfg.d_model, requires_grad=True)
-    start = torch.zeros(batch, timesteps, dtype=torch.bool)
-    start[:, 0] = True
-    times: dict[str, list[float]] = {"chunk": [], "recurrent": []}
-    for r in range(repeats + 1):
-        for form in times:
-            layer.form = form
-            state = layer.initial_state(batch, "cpu")
-            t0 = time.perf_counter()
-            out, _ = layer(x, state, start)
-            out.square().mean().backward()
-            if r:
-                times[form].append(time.perf_counter() - t0)
-    ms = {f: 1e3 * statistics.median(v) for f, v in times.items()}
-    return {"chunk_ms": ms["chunk"], "recurrent_ms": ms["recurrent"],
-            "speedup": ms["recurrent"] / ms["chunk"], "batch": batch, "timesteps": timesteps,
-            "tokens": tokens, "repeats": repeats, "threads": torch.get_num_threads()}
-
-
 def bench_train(tbptt: Sequence[int], full: Sequence[int], segment: int, steps: int,
                 repeats: int, memory_policies: Sequence[str] = CONSTANT_MEMORY,
                 log: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
     """The ``train`` section, per policy (the fast paths under their policy)."""
-    from robottt.ttt import inner_update_speed
+    from ltbench.core.registry import policy_entry_points, policy_hook
 
     out: dict[str, Any] = {name: {} for name in (*THROUGHPUT_POLICIES, *memory_policies)}
     log(f"train: peak memory of {', '.join(memory_policies)}")
@@ -157,7 +124,9 @@ def bench_train(tbptt: Sequence[int], full: Sequence[int], segment: int, steps: 
     for name in THROUGHPUT_POLICIES:
         log(f"train: {name} throughput")
         out[name]["throughput"] = throughput(name, steps)
-    log("train: TTT inner gradient, GDN forms")
-    out["robottt"]["inner_gradient"] = inner_update_speed(repeats=max(10, 10 * repeats))
-    out["gdn"]["chunked_vs_recurrent"] = gdn_forms(repeats)
+    for name in policy_entry_points():
+        fast_paths = policy_hook(name, "bench_fast_paths")
+        if fast_paths is not None:
+            log(f"train: {name} fast paths")
+            out.setdefault(name, {}).update(fast_paths(repeats))
     return out

@@ -8,7 +8,7 @@ This script runs on the submitter's machine: it loads the zip there
 what ``policy.py`` needs to rebuild the network in the file's metadata: the
 task, the network's layout (``net_arch``, activation) and the flattened
 observation's size. The model must have been trained on
-``envs.wrappers.FlattenForSB3`` (``state`` or ``privileged`` observations:
+``ltbench.core.wrappers.FlattenForSB3`` (``state`` or ``privileged`` observations:
 one ``Box``), with PPO's Gaussian policy (no gSDE).
 """
 

@@ -5,8 +5,8 @@ which the leaderboard refuses) into ``weights/relay_ppo.safetensors``: the
 policy network's tensors, with its layout in the file's metadata. Here the
 network is rebuilt from that layout (stable-baselines3's
 ``ActorCriticPolicy``), its tensors loaded, and each observation flattened
-as ``envs.wrappers.FlattenForSB3`` flattened it in training
-(``envs.wrappers.StateFlattener``); ``ltbench.policy.PredictPolicy`` then
+as ``ltbench.core.wrappers.FlattenForSB3`` flattened it in training
+(``ltbench.core.wrappers.StateFlattener``); ``ltbench.core.policy.PredictPolicy`` then
 serves it as any ``sb3`` model.
 
 The committed weights are PPO after 2,048 environment steps on Relay at
@@ -25,10 +25,10 @@ from gymnasium import spaces
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-from envs.wrappers import StateFlattener
-from ltbench.policy import PredictPolicy
-from ltbench.registry import task_id
-from ltbench.types import ACTION_DIM
+from ltbench.core.policy import PredictPolicy
+from ltbench.core.registry import task_id
+from ltbench.core.types import ACTION_DIM
+from ltbench.core.wrappers import StateFlattener
 
 META_KEY = "ltbench_sb3"
 

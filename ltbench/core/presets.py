@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ltbench.errors import UnknownNameError
+from ltbench.core.errors import UnknownNameError
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ is fed the expert's own history (teacher forcing) and its action chunk is
 scored against the expert's choice and the aliased alternative.
 
 Episodes. Noise-free expert episodes on evaluation seeds (``--seed``, from
-:data:`ltbench.data.EVAL_SEED_START`, which collection never uses), recorded
+:data:`ltbench.data.collect.EVAL_SEED_START`, which collection never uses), recorded
 in ``obs_mode="privileged"`` (the images a camera policy reads are rendered
 beside them). Tasks with several configurations use those of the ``test``
 split, which training never draws: in ``one_shot`` mode every seed is run
@@ -14,16 +14,16 @@ under ``--configs`` evenly spaced test configurations, the same layout under
 different targets (as ``ltbench audit`` does), so the audit's
 cross-configuration pairs appear; in ``language`` mode each seed takes the
 next test configuration in turn. Each episode is also an
-:class:`ltbench.aliasing.Trajectory`, built exactly as
-:func:`ltbench.aliasing.collect_expert_trajectories` builds it (a test checks
+:class:`ltbench.evaluation.aliasing.Trajectory`, built exactly as
+:func:`ltbench.evaluation.aliasing.collect_expert_trajectories` builds it (a test checks
 that both agree).
 
-Decisions. The audit's pair finder (:func:`ltbench.aliasing.matched_pairs`,
-its tolerances and its :data:`~ltbench.aliasing.ACTION_THRESHOLD` on
-:func:`~ltbench.aliasing.chunk_difference`) gives every pair of timesteps
+Decisions. The audit's pair finder (:func:`ltbench.evaluation.aliasing.matched_pairs`,
+its tolerances and its :data:`~ltbench.evaluation.aliasing.ACTION_THRESHOLD` on
+:func:`~ltbench.evaluation.aliasing.chunk_difference`) gives every pair of timesteps
 whose observations match while the expert's next chunks differ. A pair is
 kept when the privileged ``hidden`` state differs between its two sides
-(more than :data:`~ltbench.aliasing.HIDDEN_TOLERANCE`: that difference is
+(more than :data:`~ltbench.evaluation.aliasing.HIDDEN_TOLERANCE`: that difference is
 what memory must supply) and when the two sides' expert futures still
 differ by more than the threshold over :data:`BRANCH_SECONDS` (2 s): a
 change of plan, not a turn taken one step earlier. At 5 Hz the audit's
@@ -45,7 +45,7 @@ the same path as a rollout), or ``act`` for a policy without one (its chunk
 is that one action). The chunk is clipped to [-1, 1] and fitted to the
 audit's chunk length (``chunk_steps``: 0.5 s, at least 2 steps): cut when
 longer, the last action repeated when shorter. The decision is *correct*
-when :func:`~ltbench.aliasing.chunk_difference` (the mean over the chunk's
+when :func:`~ltbench.evaluation.aliasing.chunk_difference` (the mean over the chunk's
 steps of the L2 distance of the translation parts, both arms: the audit's
 own measure) to the expert's chunk is strictly smaller than to the
 alternative's; an exact tie counts as wrong. The two references are more
@@ -62,7 +62,7 @@ start, one branch per target), the matching pairs them up two by two. The
 *expert* reference is 1.0 by construction (its chunk is the expert's chunk,
 at distance 0): ``--policy expert`` scores the recorded expert chunks (with
 ``--closed-loop`` the scripted expert drives). Accuracy carries a 95% Wilson
-interval (:func:`ltbench.stats.proportion_interval`), which treats the
+interval (:func:`ltbench.core.stats.proportion_interval`), which treats the
 decisions as independent; the two sides of a pair and the neighbouring
 decisions of one episode are not quite, so read its width as a lower bound.
 
@@ -99,7 +99,7 @@ is reached without a broken rule, *wrong* when a rule breaks (Relay: the
 wrong pad or the button out of turn), and a *timeout* after twice the
 expert's steps in that stage (at least 5 s) or at the episode's end.
 ``ltbench eval --expert-prefix`` plays the same takeovers as scored
-episodes (:func:`takeover_plan`, :func:`ltbench.vector_eval.run_prefix_episodes`).
+episodes (:func:`takeover_plan`, :func:`ltbench.evaluation.vector.run_prefix_episodes`).
 
 Results CSV (``--csv``): one row per decision (``probe = teacher_forced``)
 and one per closed-loop trial (``probe = closed_loop``), columns
@@ -108,7 +108,7 @@ configuration, policy, context length and training seed (plus checkpoint,
 control rate, probe kind, evaluation seed and timestep,
 :data:`PROBE_KEY_COLUMNS`); rows already there are skipped, and the rows of
 one run are appended in one atomic write (``O_APPEND`` under ``flock``, as
-:mod:`ltbench.results`). One row per decision keeps everything needed to
+:mod:`ltbench.core.results`). One row per decision keeps everything needed to
 regroup (by distance, stage, training seed) without rerunning.
 :func:`plot_probe` draws accuracy against context length per policy, with
 chance and the expert as reference lines, and the distance-binned view;
@@ -130,16 +130,17 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from ltbench.errors import ConfigError, UnknownNameError
-from ltbench.policy import Policy, batch_obs
-from ltbench.results import append_rows, read_rows
-from ltbench.stats import Interval, proportion_interval
-from ltbench.types import CAMERAS, OBS_MODES
+from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.core.policy import Policy, batch_obs
+from ltbench.core.results import append_rows, read_rows
+from ltbench.core.stats import Interval, proportion_interval
+from ltbench.core.types import CAMERAS, OBS_MODES
+from ltbench.reporting.report import REFERENCE_LINES
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from ltbench import aliasing  # imported where used: it pulls in scipy
+    from ltbench.evaluation import aliasing  # imported where used: it pulls in scipy
 
 CHANCE = 0.5
 """Chance accuracy of a two-way decision (module docstring)."""
@@ -207,15 +208,15 @@ def collect_episodes(task: str, runs: Sequence[tuple[int, int | None]], *,
     """Record the noise-free expert once per ``(seed, config)``.
 
     The trajectories are those of
-    :func:`~ltbench.aliasing.collect_expert_trajectories`; ``images`` adds
+    :func:`~ltbench.evaluation.aliasing.collect_expert_trajectories`; ``images`` adds
     the four cameras' frames (``rgb_<camera>``, at the env's ``image_size``).
     With ``workers > 1`` the episodes are recorded in a ``spawn`` process
     pool (each worker builds one env), in the same order and with the same
     content: a long task's held-out episodes (Gear Bot's are about 300 s of
     simulated time each) dominate a probe's wall time.
     """
-    from ltbench import aliasing
-    from ltbench.registry import task_id
+    from ltbench.core.registry import task_id
+    from ltbench.evaluation import aliasing
 
     full_id = task_id(task)
     if chunk_seconds <= 0:
@@ -250,11 +251,11 @@ def _probe_env(job: tuple[Any, ...]) -> Any:
 
 
 def _init_recorder(job: tuple[Any, ...], parent: int) -> None:
-    from ltbench.data import exit_with_parent
+    from ltbench.core.processes import die_with_parent
 
     global _RECORDER
     _RECORDER = (_probe_env(job), job)
-    exit_with_parent(parent)
+    die_with_parent(parent)
 
 
 def _record_in_worker(run: tuple[int, int | None]) -> ProbeEpisode:
@@ -265,7 +266,7 @@ def _record_in_worker(run: tuple[int, int | None]) -> ProbeEpisode:
 
 def _record(env: Any, task: str, seed: int, config: int | None, chunk_steps: int,
             images: bool) -> ProbeEpisode:
-    from ltbench import aliasing
+    from ltbench.evaluation import aliasing
 
     base = env.unwrapped
     obs, info = env.reset(seed=seed, options=None if config is None else {"config": config})
@@ -299,7 +300,7 @@ def probe_runs(task: str, mode: str, seeds: Sequence[int], configs: int = DEFAUL
                split: str = "test") -> list[tuple[int, int | None]]:
     """The ``(seed, config)`` of each held-out episode (module docstring);
     ``split`` names another split to draw the configurations from."""
-    from ltbench.registry import load_attr, task_spec
+    from ltbench.core.registry import load_attr, task_spec
 
     if configs < 1:
         raise ConfigError(f"configs must be >= 1, got {configs}")
@@ -358,7 +359,7 @@ class ProbeSet:
                 workers: int = 1) -> ProbeSet:
         """Record the episodes (:func:`probe_runs`, ``workers`` processes) and
         find their decisions."""
-        from ltbench.registry import task_id
+        from ltbench.core.registry import task_id
 
         full_id = task_id(task)
         episodes = collect_episodes(full_id, probe_runs(full_id, mode, seeds, configs),
@@ -386,7 +387,7 @@ def find_decisions(trajectories: Sequence[aliasing.Trajectory], *, branch_steps:
     time order, and how many aliased pairs were left out and why
     (``same_hidden``, ``transient``). ``action_threshold`` defaults to the
     audit's."""
-    from ltbench import aliasing
+    from ltbench.evaluation import aliasing
 
     if action_threshold is None:
         action_threshold = aliasing.ACTION_THRESHOLD
@@ -433,9 +434,9 @@ def find_decisions(trajectories: Sequence[aliasing.Trajectory], *, branch_steps:
 
 def _future_difference(a: aliasing.Trajectory, ta: int, b: aliasing.Trajectory, tb: int,
                        steps: int) -> float:
-    """:func:`~ltbench.aliasing.chunk_difference` of the next ``steps`` expert
+    """:func:`~ltbench.evaluation.aliasing.chunk_difference` of the next ``steps`` expert
     actions of the two sides (each padded with its episode's last action)."""
-    from ltbench import aliasing
+    from ltbench.evaluation import aliasing
 
     ia = np.minimum(ta + np.arange(steps), len(a) - 1)
     ib = np.minimum(tb + np.arange(steps), len(b) - 1)
@@ -462,7 +463,7 @@ def disambiguation_distance(a: aliasing.Trajectory, ta: int, b: aliasing.Traject
     (``ta + 1``) unless it aligns with ``b``'s first step too, where the two
     histories never differ (``None``).
     """
-    from ltbench import aliasing
+    from ltbench.evaluation import aliasing
 
     layout = layout or a.layout(with_hidden=False)
     same_text = _instruction_match(a.instructions, b.instructions)
@@ -558,54 +559,17 @@ def policy_keys(obs_keys: Iterable[str], obs_mode: str) -> list[str]:
     return sorted(keys)
 
 
-def policy_chunk(policy: Policy, obs: Mapping[str, Any]) -> np.ndarray:
-    """``act_chunk(obs)`` (``(num_envs, H, 16)``), or ``act(obs)`` as a chunk of one."""
-    act_chunk = getattr(policy, "act_chunk", None)
-    out = act_chunk(obs) if act_chunk is not None else np.asarray(policy.act(dict(obs)))[:, None]
-    chunk = np.asarray(out, dtype=np.float64)
-    if chunk.ndim != 3 or chunk.shape[0] != policy.num_envs or chunk.shape[2] != 16:
-        raise ConfigError(f"a policy chunk must have shape ({policy.num_envs}, H, 16), "
-                          f"got {chunk.shape}")
-    return chunk
-
-
 def teacher_forced_chunks(policy: Policy, episodes: Sequence[ProbeEpisode], obs_mode: str,
                           steps: Sequence[int] | None = None) -> list[np.ndarray]:
-    """The policy's chunk at every timestep of each episode, ``(T, H, 16)`` each.
+    """:func:`ltbench.core.policy.teacher_forced_chunks` along probe episodes: the
+    keys :func:`policy_keys` gives for ``obs_mode``, each env reset with its
+    episode's seed."""
+    from ltbench.core.policy import teacher_forced_chunks as forced
 
-    The episodes run ``policy.num_envs`` at a time, each env reset with its
-    episode's seed; shorter ones are padded with their last observation (the
-    padding is dropped). The policy sees the keys :func:`policy_keys` gives.
-    ``steps`` (one per episode) stops each pass early: the chunks of its first
-    ``steps[i]`` timesteps only (none, and no pass, for 0), as a causal
-    policy's chunk never depends on what comes after it.
-    """
-    lengths = [len(e) if steps is None else min(len(e), int(n))
-               for e, n in zip(episodes, steps or [0] * len(episodes), strict=True)]
-    out: list[np.ndarray] = [np.zeros((0, 0, 16)) for _ in episodes]
-    todo = [i for i, n in enumerate(lengths) if n > 0]
-    if not todo:
-        return out
-    keys = policy_keys(episodes[todo[0]].obs, obs_mode)
-    n = policy.num_envs
-    for k in range(0, len(todo), n):
-        group = todo[k:k + n]
-        eps = [episodes[i] for i in group] + [episodes[group[0]]] * (n - len(group))
-        ends = [lengths[i] for i in group] + [1] * (n - len(group))
-        policy.reset(seeds=[e.seed for e in eps])
-        chunks = []
-        for t in range(max(ends)):
-            rows = [min(t, end - 1) for end in ends]
-            obs: dict[str, Any] = {key: np.stack([e.obs[key][r] for e, r in zip(eps, rows,
-                                                                                strict=True)])
-                                   for key in keys}
-            obs["instruction"] = tuple(e.trajectory.instructions[r]
-                                       for e, r in zip(eps, rows, strict=True))
-            chunks.append(policy_chunk(policy, obs))
-        stacked = np.stack(chunks, axis=1)  # (n, T, H, 16)
-        for j, i in enumerate(group):
-            out[i] = stacked[j, :lengths[i]]
-    return out
+    keys = policy_keys(episodes[0].obs, obs_mode) if episodes else []
+    return forced(policy, [{k: e.obs[k] for k in keys} for e in episodes],
+                  [e.trajectory.instructions for e in episodes],
+                  seeds=[e.seed for e in episodes], steps=steps)
 
 
 def expert_chunks(probe_set: ProbeSet) -> list[np.ndarray]:
@@ -633,7 +597,7 @@ class DecisionScore:
 
 def score_decisions(probe_set: ProbeSet, chunks: Sequence[np.ndarray]) -> list[DecisionScore]:
     """Score each decision from the chunks of :func:`teacher_forced_chunks`."""
-    from ltbench import aliasing
+    from ltbench.evaluation import aliasing
 
     if len(chunks) != len(probe_set.episodes):
         raise ConfigError(f"{len(chunks)} chunk arrays for {len(probe_set.episodes)} episodes")
@@ -756,7 +720,7 @@ def prefix_plan(task: str, seeds: Sequence[int], *, control_hz: float, mode: str
     ``seeds`` (recorded in ``workers`` processes, :func:`collect_episodes`):
     under ``configs`` (one per seed) when given, else under the
     configurations the probe draws from ``split`` (:func:`probe_runs`)."""
-    from ltbench.registry import task_id
+    from ltbench.core.registry import task_id
 
     full_id = task_id(task)
     if configs is not None:
@@ -977,7 +941,7 @@ def probe_policy(probe_set: ProbeSet, build: PolicyBuilder, info: RunInfo, *,
 def registered_builder(name: str, checkpoint: str | None = None,
                        seed: int | None = None) -> PolicyBuilder:
     """``build(env, num_envs)`` for a registered policy (``make_policy``)."""
-    from ltbench.policy import make_policy
+    from ltbench.core.policy import make_policy
 
     def build(env: Any, num_envs: int) -> Policy:
         kwargs: dict[str, Any] = {"seed": seed}
@@ -1000,11 +964,11 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
     Exactly one of ``policy`` (a registered name) and ``checkpoint`` (a
     directory; its record gives the policy, obs mode, control rate and
     context length). ``seed`` (default
-    :data:`~ltbench.data.EVAL_SEED_START`) is the first evaluation seed.
+    :data:`~ltbench.data.collect.EVAL_SEED_START`) is the first evaluation seed.
     """
-    from ltbench.data import EVAL_SEED_START, check_eval_seeds
-    from ltbench.learned import read_spec
-    from ltbench.registry import policy_entry_points, task_id, task_spec
+    from ltbench.core.registry import policy_entry_points, task_id, task_spec
+    from ltbench.data.collect import EVAL_SEED_START, check_eval_seeds
+    from ltbench.learning.learned import read_spec
 
     start = time.perf_counter()
     full_id = task_id(task)
@@ -1036,7 +1000,7 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
         raise ConfigError(f"control_hz must be > 0, got {hz}")
     if checkpoint is not None:  # fail before recording long expert episodes
         import ltbench
-        from ltbench.learned import check_fits
+        from ltbench.learning.learned import check_fits
 
         env = ltbench.make(full_id, obs_mode=obs_mode, control_hz=hz, mode=mode)
         try:
@@ -1069,8 +1033,8 @@ def read_probe_rows(path: str | os.PathLike[str]) -> list[dict[str, str]]:
         with p.open() as f:
             header = f.readline().rstrip("\n")
         if header != ",".join(PROBE_COLUMNS):
-            raise ConfigError(f"{p} is not a probe CSV (its header is not ltbench.probe's "
-                              f"PROBE_COLUMNS)")
+            raise ConfigError(f"{p} is not a probe CSV (its header is not "
+                              "ltbench.evaluation.probe's PROBE_COLUMNS)")
     return read_rows(p, PROBE_COLUMNS)
 
 
@@ -1132,18 +1096,8 @@ EXACT_DISTANCES = 12
 distinct ones, else power-of-two bins."""
 
 
-REFERENCES = {
-    "random": ("random", "tab:gray", "--"),
-    "single_step": ("memoryless (single_step)", "tab:red", "--"),
-    "expert": ("expert", "dimgray", "-"),
-    "oracle_stage": ("oracle (oracle_stage)", "tab:green", "-."),
-    "history": ("history", "tab:purple", "--"),
-}
-"""Policies drawn as reference lines (when run at one context length): label, colour, style."""
-
-
 def _is_reference(policy: str, groups: Sequence[ProbeGroup]) -> bool:
-    return policy in REFERENCES and len({g.context_length for g in groups}) == 1
+    return policy in REFERENCE_LINES and len({g.context_length for g in groups}) == 1
 
 
 def _scaling_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
@@ -1155,7 +1109,7 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
     for policy, groups in sorted(policies.items()):
         groups = sorted(groups, key=lambda g: g.context_length)
         if _is_reference(policy, groups):
-            label, color, style = REFERENCES[policy]
+            label, color, style = REFERENCE_LINES[policy]
             acc = groups[0].accuracy
             ax.axhline(acc.mean, color=color, linestyle=style, linewidth=1.2,
                        label=f"{label} ({acc.mean:.2f})")
@@ -1232,7 +1186,7 @@ def probe_figure(rows: Iterable[Mapping[str, Any]]) -> Figure:
 def plot_probe(rows: Iterable[Mapping[str, Any]], out: str | os.PathLike[str]
                ) -> tuple[Path, Path]:
     """Write ``out.png`` and ``out.svg`` (:func:`probe_figure`); returns both paths."""
-    from ltbench.report import save_figure
+    from ltbench.reporting.report import save_figure
 
     stem = Path(out)
     if stem.suffix.lower() in (".png", ".svg"):
@@ -1245,8 +1199,8 @@ def plot_probe(rows: Iterable[Mapping[str, Any]], out: str | os.PathLike[str]
 def register_probe(subparsers: Any) -> None:
     """Add ``ltbench probe`` and ``ltbench probe-plot`` (the ``ltbench.commands``
     entry-point signature)."""
-    from ltbench.cli import positive_int
-    from ltbench.data import EVAL_SEED_START
+    from ltbench.cli.arguments import positive_int
+    from ltbench.data.collect import EVAL_SEED_START
 
     p = subparsers.add_parser("probe", help="aliased-decision accuracy: teacher-forced "
                                             "memory probe at the audit's decision points")

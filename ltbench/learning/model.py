@@ -31,30 +31,11 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor, nn
 
-from ltbench.errors import ConfigError
-from ltbench.types import ACTION_DIM, CAMERAS
+from ltbench.core.errors import ConfigError
+from ltbench.core.types import ACTION_DIM, CAMERAS, COMMITS
 
 TAU_SCALE = 0.999
 GATE_INIT = 0.001
-COMMITS = ("noise", "clean", "last")
-"""How :meth:`PolicyModel.sample` commits the temporal state of a timestep.
-
-``"noise"`` (the default): one more pass at tau = 0 over a fresh noise
-chunk, drawn apart from the noise the chunk was sampled from (tau = 0 is
-the flow time training sees most often), so the state carried forward
-holds what the timestep observed and nothing of the chunk the policy
-chose. ``"clean"``: one more pass over the final chunk at tau = 0.999.
-``"last"``: the last denoising pass's own update.
-
-Why the default is ``"noise"``: a temporal layer that remembers the chunks
-it chose can learn to copy its own last actions (the copycat problem), and
-closed-loop errors then persist instead of being corrected. Measured at
-``tiny`` on Relay (context 64, 20 evaluation episodes): a Gated DeltaNet
-trained 1,600 steps completed 1 committing the clean chunk and 9
-committing noise; one trained 600 steps more completed 6 (clean), 11
-(last), 15 (noise), and 8 when the noise committed was the chunk's own
-starting noise (which the chosen chunk depends on) rather than a fresh
-draw."""
 DEFAULT_COMMIT = "noise"
 STD_FLOOR = 0.01
 """Normalisation divides by at least this: a feature that never varies in
@@ -109,6 +90,12 @@ class ModelConfig:
         unknown = set(self.cameras) - set(CAMERAS)
         if unknown:
             raise ConfigError(f"unknown cameras {sorted(unknown)}; valid: {list(CAMERAS)}")
+
+    @property
+    def tokens_per_timestep(self) -> int:
+        """L: the DiT tokens of one timestep (registers, proprio, action chunk),
+        what a temporal layer sees per timestep."""
+        return self.registers + 1 + self.chunk
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -257,6 +244,24 @@ class TemporalLayer(Protocol):
                       start_step: Tensor | None = None) -> Any: ...
 
     def __call__(self, x: Tensor, state: Any, episode_start: Tensor) -> tuple[Tensor, Any]: ...
+
+
+ROPE_THETA = 10_000.0
+
+
+def rope(x: Tensor, pos: Tensor, theta: float = ROPE_THETA,
+         angle_dtype: torch.dtype | None = None) -> Tensor:
+    """Rotary embedding of the timestep index for a temporal layer: ``x``
+    (B, T, L, heads, head_dim) rotated by ``pos`` (B, T), the position of its
+    timestep (rotate-half pairing), the angles computed in ``angle_dtype``
+    (default ``x``'s: the KV cache; RoboTTT's layer asks for float64)."""
+    hd = x.shape[-1]
+    dtype = angle_dtype or x.dtype
+    inv_freq = theta ** (-torch.arange(0, hd, 2, device=x.device, dtype=dtype) / hd)
+    angles = pos.to(dtype)[:, :, None, None, None] * inv_freq  # (B, T, 1, 1, hd/2)
+    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
+    x1, x2 = x[..., : hd // 2], x[..., hd // 2:]
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
 
 
 def timestep_embedding(tau: Tensor, d: int) -> Tensor:

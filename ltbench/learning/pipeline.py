@@ -6,8 +6,8 @@ first and caches them (under ``$LTBENCH_CACHE``, default
 second run reuses them. Evaluation runs on evaluation seeds, which never
 overlap collection seeds.
 
-Under ``torchrun`` (``torchrun --nproc_per_node 2 -m ltbench.cli train ...``)
-training is data parallel (:mod:`ltbench.train`): rank 0 collects the
+Under ``torchrun`` (``torchrun --nproc_per_node 2 -m ltbench.cli.main train ...``)
+training is data parallel (:mod:`ltbench.learning.train`): rank 0 collects the
 demonstrations while the others wait and then read its cache, each rank
 samples its own batches (loader seed ``seed + rank``), and only rank 0
 writes the checkpoint and the held-out error.
@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ltbench.errors import ConfigError
-from ltbench.learned import LearnedPolicy, PolicySpec
-from ltbench.presets import Preset, preset
-from ltbench.train import TrainConfig, train
+from ltbench.core.errors import ConfigError
+from ltbench.core.presets import Preset, preset
+from ltbench.learning.learned import LearnedPolicy, PolicySpec
+from ltbench.learning.train import TrainConfig, train
 
 DATA_VERSION = "v2"
 """Bumped when what a collection records changes (v2: noise-free labels)."""
@@ -74,7 +74,7 @@ class TrainPlan:
     episodes (15 of 20 after 800). The tiny plan's 2,400 steps are for the
     sequence models: a Gated DeltaNet at context 64 completed 9 of 20 Relay
     episodes after 1,600 steps (held-out error 0.19) and 16 of 20 after
-    2,400 (0.16), committing fresh noise (:data:`ltbench.model.COMMITS`);
+    2,400 (0.16), committing fresh noise (:data:`ltbench.core.types.COMMITS`);
     committing the clean chunk, 1 of 10 and 13 of 20. Every policy gets
     the same steps; RoboTTT started from its single-step base needs more
     (``--steps 3600``: 17, 18 and 18 of 20 over training seeds 0 to 2,
@@ -110,7 +110,7 @@ def cache_root() -> Path:
 def demonstrations(task: str, p: Preset, seed: int, obs_mode: str, workers: int = 1,
                    root: Path | None = None, progress: bool = False) -> Path:
     """The preset's expert demonstrations for ``task``, collected once and cached."""
-    from ltbench.data import CollectConfig, collect
+    from ltbench.data.collect import CollectConfig, collect
 
     plan = PLANS[p.name]
     mode = DATA_OBS_MODE if obs_mode in ("state", "privileged") else obs_mode
@@ -145,13 +145,13 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
     ``model`` overrides the preset's model config (:func:`model_overrides`),
     ``policy_options`` go to the policy factory, ``train_options`` to
     :class:`TrainConfig` and ``loader_options`` (``mode``, ``pair_video``) to
-    the :class:`~ltbench.loader.SequenceLoader`: the ablations and DAgger
+    the :class:`~ltbench.learning.loader.SequenceLoader`: the ablations and DAgger
     arms of ``ltbench reproduce``."""
     import ltbench
-    from ltbench import distributed
-    from ltbench.loader import SequenceLoader, read_episodes
-    from ltbench.policy import make_policy
-    from ltbench.registry import task_id
+    from ltbench.core.policy import make_policy
+    from ltbench.core.registry import task_id
+    from ltbench.experiments import distributed
+    from ltbench.learning.loader import SequenceLoader, read_episodes
 
     p = preset(preset_name)
     task = task_id(task)
@@ -213,7 +213,7 @@ def data_control_hz(paths: Sequence[Path], p: Preset, obs_mode: str) -> float:
     records the rate it was trained at and ``eval`` runs it there."""
     import sys
 
-    from ltbench.data import read_metadata
+    from ltbench.data.collect import read_metadata
 
     rates: dict[float, list[str]] = {}
     for path in paths:
@@ -240,7 +240,7 @@ def data_control_hz(paths: Sequence[Path], p: Preset, obs_mode: str) -> float:
 def _init_kwargs(init: str | None, policy: str) -> dict[str, Any]:
     """``--init`` of the same policy resumes from its weights; of another (RoboTTT
     from a single-step checkpoint), the policy's ``init`` option takes it."""
-    from ltbench.learned import read_spec
+    from ltbench.learning.learned import read_spec
 
     if init is None:
         return {}
@@ -283,10 +283,11 @@ def heldout_chunk_error(policy: LearnedPolicy, episodes: list[Any], mean: Any) -
     """
     import numpy as np
 
-    from ltbench.learned import teacher_forced_chunks
+    from ltbench.core.policy import teacher_forced_chunks
 
     h = policy.spec.model.chunk
-    chunks = teacher_forced_chunks(policy, episodes)
+    chunks = teacher_forced_chunks(policy, [e.obs for e in episodes],
+                                   [[e.instruction] * len(e) for e in episodes])
     model_se, mean_se, count = 0.0, 0.0, 0
     for e, pred in zip(episodes, chunks, strict=True):
         n = len(e)

@@ -19,14 +19,14 @@ policy may.
 from __future__ import annotations
 
 import abc
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ltbench.errors import ConfigError
-from ltbench.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+from ltbench.core.errors import ConfigError
+from ltbench.core.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
 
 class Policy(abc.ABC):
@@ -150,7 +150,7 @@ class PredictPolicy(Policy):
             keys = list(space.spaces)
         self.model, self.keys, self.deterministic = model, keys, deterministic
         self.flatten = flatten
-        """A :class:`envs.wrappers.StateFlattener` for a model trained on
+        """A :class:`ltbench.core.wrappers.StateFlattener` for a model trained on
         ``FlattenForSB3`` (each observation is flattened as the wrapper does)."""
         self.context_length = context_length
         count = sum(p.numel() for p in model.policy.parameters()) \
@@ -198,7 +198,7 @@ def load_sb3(env: Any = None, *, checkpoint: str | None = None, algo: str = "PPO
              **kwargs: Any) -> PredictPolicy:
     """The ``sb3`` policy: a saved stable-baselines3 model (``ALGO.save`` zip).
 
-    A model trained on ``envs.wrappers.FlattenForSB3`` (a ``Box``, or a
+    A model trained on ``ltbench.core.wrappers.FlattenForSB3`` (a ``Box``, or a
     ``Dict`` of ``state`` and images) sees each observation flattened as the
     wrapper does; one trained on a ``Dict`` of the env's own arrays (through
     ``FilterObservation``) gets those keys."""
@@ -225,11 +225,11 @@ def load_sb3(env: Any = None, *, checkpoint: str | None = None, algo: str = "PPO
 
 
 def _flattener_for(space: Any, env: Any, path: Path) -> Any:
-    """The :class:`envs.wrappers.StateFlattener` a model trained on
+    """The :class:`ltbench.core.wrappers.StateFlattener` a model trained on
     ``FlattenForSB3`` needs (``None`` for a model on the env's own keys)."""
     from gymnasium import spaces
 
-    from envs.wrappers import StateFlattener
+    from ltbench.core.wrappers import StateFlattener
 
     flat = isinstance(space, spaces.Box) or (
         isinstance(space, spaces.Dict) and "state" in space.spaces)
@@ -253,7 +253,7 @@ def _num_envs(env: Any) -> int:
 
 def make_policy(name: str, env: Any = None, **kwargs: Any) -> Policy:
     """Build a registered policy by name (``ltbench.policies`` entry points)."""
-    from ltbench.registry import policy_factory
+    from ltbench.core.registry import policy_factory
 
     policy = policy_factory(name)(env, **kwargs)
     if not isinstance(policy, Policy):
@@ -264,3 +264,63 @@ def make_policy(name: str, env: Any = None, **kwargs: Any) -> Policy:
 def batch_obs(obs: dict[str, Any]) -> ObsBatch:
     """One environment's observation as a batch of one."""
     return {k: (v,) if isinstance(v, str) else np.asarray(v)[None] for k, v in obs.items()}
+
+
+def policy_chunk(policy: Policy, obs: Mapping[str, Any]) -> np.ndarray:
+    """``act_chunk(obs)`` (``(num_envs, H, 16)``), or ``act(obs)`` as a chunk of one."""
+    act_chunk = getattr(policy, "act_chunk", None)
+    out = act_chunk(obs) if act_chunk is not None else np.asarray(policy.act(dict(obs)))[:, None]
+    chunk = np.asarray(out, dtype=np.float64)
+    if chunk.ndim != 3 or chunk.shape[0] != policy.num_envs or chunk.shape[2] != ACTION_DIM:
+        raise ConfigError(f"a policy chunk must have shape ({policy.num_envs}, H, {ACTION_DIM}), "
+                          f"got {chunk.shape}")
+    return chunk
+
+
+def teacher_forced_chunks(policy: Policy, observations: Sequence[Mapping[str, np.ndarray]],
+                          instructions: Sequence[Sequence[str]],
+                          seeds: Sequence[int] | None = None,
+                          steps: Sequence[int] | None = None) -> list[np.ndarray]:
+    """The policy's chunk at every timestep of recorded episodes, ``(T, H, 16)`` each.
+
+    Teacher forcing: at every step the policy is fed the episode's own
+    observation (``observations[i][key][t]``, the keys it may see, with
+    ``instructions[i][t]``), through the same chunk path a rollout uses, so
+    its memory holds the recorded history. The episodes run
+    ``policy.num_envs`` at a time, each env reset with its episode's seed
+    (``seeds``, else unseeded); shorter ones are padded with their last
+    observation (the padding is dropped). ``steps`` (one per episode) stops
+    each pass early: the chunks of its first ``steps[i]`` timesteps only
+    (none, and no pass, for 0), as a causal policy's chunk never depends on
+    what comes after it.
+    """
+    def length(o: Mapping[str, np.ndarray]) -> int:
+        return len(next(iter(o.values())))
+
+    full = [length(o) for o in observations]
+    lengths = full if steps is None else [min(f, int(n)) for f, n in
+                                          zip(full, steps, strict=True)]
+    out: list[np.ndarray] = [np.zeros((0, 0, ACTION_DIM)) for _ in observations]
+    todo = [i for i, n in enumerate(lengths) if n > 0]
+    n = policy.num_envs
+    for k in range(0, len(todo), n):
+        group = todo[k:k + n]
+        rows_of = group + [group[0]] * (n - len(group))
+        ends = [lengths[i] for i in group] + [1] * (n - len(group))
+        if seeds is None:
+            policy.reset()
+        else:
+            policy.reset(seeds=[seeds[i] for i in rows_of])
+        chunks = []
+        for t in range(max(ends)):
+            rows = [min(t, end - 1) for end in ends]
+            obs: dict[str, Any] = {key: np.stack([observations[i][key][r]
+                                                  for i, r in zip(rows_of, rows, strict=True)])
+                                   for key in observations[group[0]]}
+            obs["instruction"] = tuple(instructions[i][r] for i, r in zip(rows_of, rows,
+                                                                           strict=True))
+            chunks.append(policy_chunk(policy, obs))
+        stacked = np.stack(chunks, axis=1)  # (n, T, H, 16)
+        for j, i in enumerate(group):
+            out[i] = stacked[j, :lengths[i]]
+    return out

@@ -1,7 +1,7 @@
 """The trainer every learned policy shares (DESIGN 6, the paper's Sec. 3.2).
 
 One loop, whatever the temporal layer: sequence batches from
-:class:`ltbench.loader.SequenceLoader`; the per-timestep flow-matching loss
+:class:`ltbench.learning.loader.SequenceLoader`; the per-timestep flow-matching loss
 averaged over the sequence under its masks; sequence action forcing (or the
 shared-noise ablation); truncated BPTT, in which the temporal state is
 carried across segment boundaries and detached there; freezing all but the
@@ -11,10 +11,10 @@ that resume; a progress bar.
 
 Data parallel under ``torchrun`` (DDP). Started as ::
 
-    torchrun --nproc_per_node 2 -m ltbench.cli train --policy single_step \
+    torchrun --nproc_per_node 2 -m ltbench.cli.main train --policy single_step \
         --task Relay-v0 --preset tiny --out runs/relay
 
-each process is one rank of a gloo process group (:mod:`ltbench.distributed`
+each process is one rank of a gloo process group (:mod:`ltbench.experiments.distributed`
 joins it from torchrun's ``RANK``/``WORLD_SIZE``/``MASTER_*`` variables;
 :func:`train` does so itself when the caller has not). :func:`train` then
 wraps the model in :class:`~torch.nn.parallel.DistributedDataParallel`
@@ -24,7 +24,7 @@ buffers (the normalisation statistics) at the start and averages the
 gradients of every step, so all ranks take the same optimiser steps and
 end with identical weights. Each rank should draw different batches: the
 caller seeds its loader with ``seed + rank`` (as
-:func:`ltbench.experiment.train_policy` does), and the flow noise of rank
+:func:`ltbench.learning.pipeline.train_policy` does), and the flow noise of rank
 ``r`` comes from its own stream. A truncated-BPTT step runs every segment's
 backward without synchronising (``no_sync``) and reduces once, on the
 last. Only rank 0 shows the progress bar and writes the checkpoint; the
@@ -50,10 +50,10 @@ from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from ltbench import distributed
-from ltbench.errors import ConfigError
-from ltbench.learned import PolicySpec, save_checkpoint
-from ltbench.model import PolicyModel, to_tensors
+from ltbench.core.errors import ConfigError
+from ltbench.experiments import distributed
+from ltbench.learning.learned import PolicySpec, save_checkpoint
+from ltbench.learning.model import PolicyModel, to_tensors
 
 SCHEDULES = ("cosine", "wsd", "constant")
 TRAINABLE = ("all", "temporal")
@@ -133,7 +133,7 @@ def starting_state(model: PolicyModel, t: dict[str, Any]) -> tuple[Any, Any]:
     initial state (the TTT layer's ``W0``) at its true ``start_step``, so a
     layer that counts timesteps since the episode's start (the TTT layer's
     RoPE index) counts as it will at inference
-    (:class:`ltbench.model.TemporalLayer`); its first step then does not
+    (:class:`ltbench.learning.model.TemporalLayer`); its first step then does not
     reset that count. Without ``start_step``: a fresh state (``None``) and
     the batch's own mask."""
     first = t.get("start_step")

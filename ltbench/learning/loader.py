@@ -59,8 +59,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from ltbench.errors import ConfigError, UnknownNameError
-from ltbench.types import ACTION_DIM
+from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.core.types import ACTION_DIM
 
 MODES = ("full", "distillation", "dagger_standard", "relabel")
 
@@ -151,7 +151,7 @@ class SequenceBatch:
 # ----------------------------------------------------------------- reading
 def read_episodes(path: str | os.PathLike[str]) -> list[Episode]:
     """Every episode of a complete dataset written by ``ltbench collect`` or ``merge``."""
-    from ltbench.data import iterate_raw, read_metadata, resolve_dataset
+    from ltbench.data.collect import iterate_raw, read_metadata, resolve_dataset
 
     folder = resolve_dataset(path)
     source = str(read_metadata(folder)["settings"]["dataset_id"])

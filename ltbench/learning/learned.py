@@ -1,4 +1,4 @@
-"""Learned policies: a :class:`~ltbench.model.PolicyModel` behind the policy interface.
+"""Learned policies: a :class:`~ltbench.learning.model.PolicyModel` behind the policy interface.
 
 :class:`LearnedPolicy` keeps, per environment, the model's temporal state
 (fixed size), the frames the history model needs (``history_gap`` of them)
@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +21,10 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from ltbench.errors import ConfigError
-from ltbench.model import (
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import Policy
+from ltbench.core.types import ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+from ltbench.learning.model import (
     COMMITS,
     DEFAULT_COMMIT,
     ModelConfig,
@@ -30,8 +32,6 @@ from ltbench.model import (
     count_parameters,
     to_tensors,
 )
-from ltbench.policy import Policy
-from ltbench.types import ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
 INFERENCE_THREADS = 1
 """Torch intra-op threads while a learned policy acts. One step's batch is
@@ -49,7 +49,6 @@ class PolicySpec:
     obs_mode: str = "state"
     control_hz: float = 30
     trained_on: str = ""
-    temporal_kwargs: dict[str, Any] = field(default_factory=dict)
     preset: str = ""
     """The preset it was trained at ("": not recorded, or not trained)."""
     train_steps: int | None = None
@@ -62,6 +61,7 @@ class PolicySpec:
     @classmethod
     def from_json(cls, text: str) -> PolicySpec:
         d = json.loads(text)
+        d.pop("temporal_kwargs", None)  # recorded, always empty, by checkpoints before 0.1.1
         return cls(**{**d, "model": ModelConfig.from_dict(d["model"])})
 
 
@@ -158,35 +158,6 @@ class LearnedPolicy(Policy):
             noise=noise[:, 0], commit_noise=noise[:, 1] if draws == 2 else None)
         self._fresh[:] = False
         return chunk.numpy()
-
-
-def teacher_forced_chunks(policy: LearnedPolicy, episodes: Sequence[Any]) -> list[np.ndarray]:
-    """The chunks ``policy`` samples along recorded episodes, (len, H, 16) each.
-
-    Teacher forcing: at every step the policy is fed the episode's own
-    observation, through the same :meth:`LearnedPolicy.act_chunk` path a
-    rollout uses, so its memory holds the recorded history. Episodes run
-    side by side, ``policy.num_envs`` at a time (shorter ones are padded with
-    their last observation and the padding is dropped).
-    """
-    out: list[np.ndarray] = []
-    n = policy.num_envs
-    for k in range(0, len(episodes), n):
-        group = list(episodes[k:k + n])
-        policy.reset()
-        longest = max(len(e) for e in group)
-        chunks = []
-        for t in range(longest):
-            rows = [min(t, len(e) - 1) for e in group] + [0] * (n - len(group))
-            eps = group + [group[0]] * (n - len(group))
-            obs: dict[str, Any] = {key: np.stack([e.obs[key][r] for e, r in zip(eps, rows,
-                                                                                  strict=True)])
-                                   for key in eps[0].obs}
-            obs["instruction"] = tuple(e.instruction for e in eps)
-            chunks.append(policy.act_chunk(obs))
-        stacked = np.stack(chunks, axis=1)  # (n, longest, H, 16)
-        out.extend(stacked[i, :len(e)] for i, e in enumerate(group))
-    return out
 
 
 def _select_state(mask: torch.Tensor, init: Any, current: Any) -> Any:

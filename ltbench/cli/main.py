@@ -18,30 +18,21 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
-from ltbench.data import EVAL_SEED_START, register_collect, register_merge
-from ltbench.demo import DEMO_EPISODES, DEMO_STEPS
-from ltbench.errors import LtbenchError
-from ltbench.loader import MODES
-from ltbench.model import COMMITS
-from ltbench.probe import register_probe
-from ltbench.report import register_report
-from ltbench.reproduce import register_reproduce
-from ltbench.sweep import register_sweep
-from ltbench.tables import register_tables
-from ltbench.types import OBS_MODES
-
-Handler = Callable[[argparse.Namespace], int]
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit code 2, no usage dump)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
+from ltbench.cli.arguments import ArgumentParser, nonnegative_int, positive_int
+from ltbench.core.errors import LtbenchError
+from ltbench.core.types import COMMITS, OBS_MODES
+from ltbench.data.collect import EVAL_SEED_START, register_collect, register_merge
+from ltbench.evaluation.probe import register_probe
+from ltbench.experiments.demo import DEMO_EPISODES, DEMO_STEPS
+from ltbench.experiments.reproduce import register_reproduce
+from ltbench.experiments.sweep import register_sweep
+from ltbench.learning.loader import MODES
+from ltbench.reporting.report import register_report
+from ltbench.reporting.tables import register_tables
 
 
 def _emit(args: argparse.Namespace, doc: Any, human: str) -> None:
@@ -56,8 +47,8 @@ def _progress(total: int, desc: str, enabled: bool) -> Any:
 
 # --------------------------------------------------------------------- list
 def cmd_list(args: argparse.Namespace) -> int:
-    from ltbench.presets import PRESETS
-    from ltbench.registry import policy_entry_points, task_specs
+    from ltbench.core.presets import PRESETS
+    from ltbench.core.registry import policy_entry_points, task_specs
 
     tasks: list[dict[str, Any]] = [
         {"id": s.id, "modes": list(s.modes), "hooks": list(s.hooks), "configs": s.n_configs,
@@ -83,11 +74,11 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
                     policy_kwargs: dict[str, Any] | None = None,
                     context_length: int = 1, preset: str | None = None,
                     train_steps: int | None = None) -> list[Any]:
-    from ltbench.errors import ConfigError
-    from ltbench.registry import task_id
-    from ltbench.results import append_rows
-    from ltbench.runner import episode_json, episode_row, run_episodes
-    from ltbench.vector_eval import run_episodes_vector, run_prefix_episodes
+    from ltbench.core.errors import ConfigError
+    from ltbench.core.registry import task_id
+    from ltbench.core.results import append_rows
+    from ltbench.evaluation.rollout import episode_json, episode_row, run_episodes
+    from ltbench.evaluation.vector import run_episodes_vector, run_prefix_episodes
 
     task = task_id(args.task)
     configs = _chosen_configs(args, task, episodes)
@@ -140,7 +131,8 @@ def _run_and_report(args: argparse.Namespace, policy: str, episodes: int,
 
 
 def _videos(video: Path, episodes: int) -> list[Path]:
-    """Where ``--video`` put each episode's file (:func:`ltbench.runner._video_paths`)."""
+    """Where ``--video`` put each episode's file
+    (:func:`ltbench.evaluation.rollout._video_paths`)."""
     if video.suffix.lower() != ".mp4":
         return sorted(video.glob("*.mp4"), key=lambda f: int(f.stem.rsplit("-", 1)[-1]))
     if episodes == 1:
@@ -151,9 +143,9 @@ def _videos(video: Path, episodes: int) -> list[Path]:
 def _prefix_plan(args: argparse.Namespace, task: str, episodes: int,
                  configs: list[int] | None) -> list[Any]:
     """The takeovers of ``--expert-prefix``: the probe's closed-loop trials over
-    the expert's episodes of the evaluation seeds (``ltbench.probe.prefix_plan``)."""
-    from ltbench.probe import prefix_plan
-    from ltbench.registry import task_spec
+    the expert's episodes of the evaluation seeds (``ltbench.evaluation.probe.prefix_plan``)."""
+    from ltbench.core.registry import task_spec
+    from ltbench.evaluation.probe import prefix_plan
 
     hz = float(args.control_hz or task_spec(task).default_control_hz)
     return prefix_plan(task, range(args.seed, args.seed + episodes), control_hz=hz,
@@ -164,7 +156,7 @@ def _prefix_plan(args: argparse.Namespace, task: str, episodes: int,
 def _config_ids(task: str, split: str | None) -> tuple[int, ...]:
     """A task's configuration ids (of ``split``), from its env class's
     ``config_ids`` (a single-configuration task has only 0)."""
-    from ltbench.registry import load_attr, task_spec
+    from ltbench.core.registry import load_attr, task_spec
 
     env_cls = load_attr(task_spec(task).entry_point)
     if hasattr(env_cls, "config_ids"):
@@ -175,8 +167,8 @@ def _config_ids(task: str, split: str | None) -> tuple[int, ...]:
 def _chosen_configs(args: argparse.Namespace, task: str, episodes: int) -> list[int] | None:
     """One configuration per episode from ``--config`` / ``--all-configs``, or
     ``None`` (the env draws them, from ``--split`` when given)."""
-    from ltbench.errors import ConfigError
-    from ltbench.registry import task_spec
+    from ltbench.core.errors import ConfigError
+    from ltbench.core.registry import task_spec
 
     n = task_spec(task).n_configs
     if args.config is not None:
@@ -191,7 +183,7 @@ def _chosen_configs(args: argparse.Namespace, task: str, episodes: int) -> list[
 
 
 def _summary(results: Sequence[Any], label: str) -> str:
-    from ltbench.stats import bootstrap_interval
+    from ltbench.core.stats import bootstrap_interval
 
     n = len(results)
     if n == 0:
@@ -232,8 +224,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------- audit, probe-stage
 def cmd_audit(args: argparse.Namespace) -> int:
-    from ltbench import aliasing
-    from ltbench.registry import task_id
+    from ltbench.core.registry import task_id
+    from ltbench.evaluation import aliasing
 
     task = task_id(args.task)
     seeds = range(args.seed, args.seed + args.seeds)
@@ -257,8 +249,8 @@ def cmd_audit(args: argparse.Namespace) -> int:
 
 
 def cmd_probe_stage(args: argparse.Namespace) -> int:
-    from ltbench import aliasing
-    from ltbench.registry import task_id
+    from ltbench.core.registry import task_id
+    from ltbench.evaluation import aliasing
 
     task = task_id(args.task)
     n = args.seeds
@@ -284,8 +276,8 @@ def cmd_probe_stage(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------- demo, soak
 def cmd_demo(args: argparse.Namespace) -> int:
-    from ltbench.demo import run_demo
-    from ltbench.reproduce import probe_rows, render_probes
+    from ltbench.experiments.demo import run_demo
+    from ltbench.experiments.reproduce import probe_rows, render_probes
 
     start = time.perf_counter()
     paths = run_demo(Path(args.out), steps=args.steps, episodes=args.episodes,
@@ -303,8 +295,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_soak(args: argparse.Namespace) -> int:
-    from ltbench.demo import soak
-    from ltbench.registry import task_id, task_specs
+    from ltbench.core.registry import task_id, task_specs
+    from ltbench.evaluation.soak import soak
 
     tasks = [task_id(args.task)] if args.task else sorted(task_specs())
     ok = True
@@ -320,8 +312,8 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Under ``torchrun`` every rank trains (data parallel) and rank 0 reports."""
-    from ltbench import distributed
-    from ltbench.experiment import train_policy
+    from ltbench.experiments import distributed
+    from ltbench.learning.pipeline import train_policy
 
     out, losses = train_policy(
         args.policy, args.task, context_length=args.context_length, preset_name=args.preset,
@@ -350,7 +342,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from ltbench.learned import read_spec
+    from ltbench.learning.learned import read_spec
 
     if Path(args.checkpoint).suffix == ".zip":  # a stable-baselines3 model: the sb3 policy
         args.obs_mode = args.obs_mode or "state"
@@ -375,7 +367,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from ltbench import bench
-    from ltbench.registry import task_id, task_specs
+    from ltbench.core.registry import task_id, task_specs
 
     tasks = [task_id(args.task)] if args.task else sorted(task_specs())
     sections = bench.SECTIONS if args.what == "all" else (args.what,)
@@ -613,7 +605,7 @@ def build_parser() -> ArgumentParser:
     register_reproduce(sub)
     register_tables(sub)
 
-    from ltbench.registry import command_entry_points, load_attr
+    from ltbench.core.registry import command_entry_points, load_attr
 
     for path in command_entry_points().values():
         load_attr(path)(sub)
@@ -626,22 +618,6 @@ def _config_options(p: argparse.ArgumentParser, what: str) -> None:
                    help="draw configurations from a split")
     p.add_argument("--all-configs", action="store_true",
                    help=f"{what} per configuration of --split (all without)")
-
-
-def positive_int(text: str) -> int:
-    """An argparse type: an integer of at least 1."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def nonnegative_int(text: str) -> int:
-    """An argparse type: an integer of at least 0."""
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,14 +1,14 @@
 """``ltbench report``: tables and plots from results CSVs (DESIGN 7).
 
-Reads one or more results CSVs (one row per episode, :mod:`ltbench.results`),
+Reads one or more results CSVs (one row per episode, :mod:`ltbench.core.results`),
 groups the episodes by task, configuration split, mode, perturbation,
 setting (control rate, observation mode, preset and training steps:
-:data:`ltbench.results.SETTING_COLUMNS`), policy and context length (an
+:data:`ltbench.core.results.SETTING_COLUMNS`), policy and context length (an
 expert-prefix episode's mode reads ``<mode>+prefix@<takeover stage>``, so it
 is never pooled with full episodes), and for each group gives
 
 - the mean score with a 95% percentile bootstrap interval, resampling
-  training seeds and then episodes (:func:`ltbench.stats.bootstrap_interval`);
+  training seeds and then episodes (:func:`ltbench.core.stats.bootstrap_interval`);
 - full successes as k/n, with a Wilson interval;
 - recoveries: of the episodes where a perturbation fired (the ``fired``
   column lists the hooks that fired, ``recovered`` whether each was
@@ -27,7 +27,7 @@ row per group) and two plots, each as PNG and SVG:
   the longest context length they were evaluated at.
 
 Rows that differ in any of those are never pooled; exact duplicates (the
-same episode key, :data:`ltbench.results.KEY_COLUMNS`) count once, and the
+same episode key, :data:`ltbench.core.results.KEY_COLUMNS`) count once, and the
 console says how many were dropped. A file written before the setting
 columns still reads: its setting shows as unknown (``?``).
 
@@ -51,8 +51,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
-from ltbench.errors import LtbenchError
-from ltbench.results import (
+from ltbench.core.errors import LtbenchError
+from ltbench.core.results import (
     ADDED_COLUMNS,
     COLUMNS,
     SETTING_COLUMNS,
@@ -60,26 +60,21 @@ from ltbench.results import (
     read_rows,
     row_key,
 )
-from ltbench.stats import DEFAULT_RESAMPLES, Interval, bootstrap_interval, proportion_interval
+from ltbench.core.stats import DEFAULT_RESAMPLES, Interval, bootstrap_interval, proportion_interval
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-REFERENCE_POLICIES = {
-    "random": "chance (random)",
-    "single_step": "memoryless (single_step)",
-    "expert": "expert",
-    "oracle_stage": "oracle (oracle_stage)",
-    "oracle": "oracle",
-    "history": "history",
+REFERENCE_LINES: dict[str, tuple[str, str, str]] = {
+    "random": ("chance (random)", "tab:gray", ":"),
+    "single_step": ("memoryless (single_step)", "tab:red", "--"),
+    "expert": ("expert", "dimgray", "-"),
+    "oracle_stage": ("oracle (oracle_stage)", "tab:green", "-."),
+    "oracle": ("oracle", "tab:green", "-."),
+    "history": ("history", "tab:purple", "--"),
 }
-"""Policies with one context length, drawn as reference lines, and their labels."""
-
-_REFERENCE_STYLE = {
-    "random": ("tab:gray", ":"), "single_step": ("tab:red", "--"), "expert": ("dimgray", "-"),
-    "oracle_stage": ("tab:green", "-."), "oracle": ("tab:green", "-."),
-    "history": ("tab:purple", "--"),
-}
+"""Policies with one context length, drawn as reference lines in every plot
+(results, probes, reproductions): their label, colour and line style."""
 
 CURVE_COLORS = ("tab:blue", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan",
                 "black", "gold")
@@ -123,7 +118,7 @@ class GroupKey(NamedTuple):
 
 
 def setting_label(row: Mapping[str, str]) -> str:
-    """A row's :data:`ltbench.results.SETTING_COLUMNS` as one label, e.g.
+    """A row's :data:`ltbench.core.results.SETTING_COLUMNS` as one label, e.g.
     ``5 Hz · state · preset small · 1500 steps`` (``?`` marks a field a file
     written before those columns lacks; an empty one does not apply, as the
     training steps of a policy that is not trained)."""
@@ -242,7 +237,7 @@ def _parse(row: Mapping[str, str], where: str) -> Episode:
 def load_episodes(paths: Sequence[str | Path]) -> tuple[list[Episode], list[str]]:
     """Every episode of the results CSVs, and notes on what was skipped.
 
-    An episode whose key (:data:`ltbench.results.KEY_COLUMNS`) appeared in an
+    An episode whose key (:data:`ltbench.core.results.KEY_COLUMNS`) appeared in an
     earlier row or file is counted once. Raises :class:`ResultsError` for a
     missing, empty or malformed file, or when there are no episodes at all.
     """
@@ -323,7 +318,7 @@ def _condition_label(condition: tuple[str, str, str, str, str]) -> str:
 
 
 def _is_reference(policy: str, context_lengths: set[int]) -> bool:
-    return policy in REFERENCE_POLICIES and len(context_lengths) == 1
+    return policy in REFERENCE_LINES and len(context_lengths) == 1
 
 
 def _yerr(intervals: Sequence[Interval]) -> list[list[float]]:
@@ -345,10 +340,9 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[GroupSummary]],
     for policy, groups in sorted(policies.items()):
         groups = sorted(groups, key=lambda s: s.key.context_length)
         if _is_reference(policy, {s.key.context_length for s in groups}):
-            color, style = _REFERENCE_STYLE[policy]
+            label, color, style = REFERENCE_LINES[policy]
             score = groups[0].score
-            ax.axhline(score.mean, color=color, linestyle=style, linewidth=1.2,
-                       label=REFERENCE_POLICIES[policy])
+            ax.axhline(score.mean, color=color, linestyle=style, linewidth=1.2, label=label)
             ax.axhspan(score.low, score.high, color=color, alpha=0.1, linewidth=0)
             continue
         intervals = [s.score for s in groups]
@@ -401,7 +395,7 @@ def _bar_label(policy: str, groups: Sequence[GroupSummary]) -> tuple[str, GroupS
     """A policy's bar: its group at the longest context length it was run at."""
     longest = max(groups, key=lambda s: s.key.context_length)
     if _is_reference(policy, {s.key.context_length for s in groups}):
-        return REFERENCE_POLICIES[policy], longest
+        return REFERENCE_LINES[policy][0], longest
     return f"{policy} (L={longest.key.context_length})", longest
 
 
@@ -417,8 +411,8 @@ def plot_task_bars(summaries: Sequence[GroupSummary], preset: str | None = None)
     for x, (_, policies) in enumerate(panels):
         for i, (policy, groups) in enumerate(sorted(policies.items())):
             label, group = _bar_label(policy, groups)
-            color = _REFERENCE_STYLE[policy][0] if label == REFERENCE_POLICIES.get(policy) \
-                else None
+            line = REFERENCE_LINES.get(policy)
+            color = line[1] if line is not None and label == line[0] else None
             entry = bars.setdefault(label, (color, [], []))
             entry[1].append(x + (i - (len(policies) - 1) / 2) * width)
             entry[2].append(group)
@@ -549,8 +543,8 @@ def _confidence(text: str) -> float:
 
 def register_report(subparsers: Any) -> None:
     """Add ``ltbench report`` (the ``ltbench.commands`` entry-point signature)."""
-    from ltbench.cli import positive_int as _positive
-    from ltbench.presets import PRESETS
+    from ltbench.cli.arguments import positive_int as _positive
+    from ltbench.core.presets import PRESETS
 
     p = subparsers.add_parser("report", help="tables and plots (with bootstrap intervals) "
                                              "from results CSVs")

@@ -4,9 +4,9 @@ Episode ``i`` of a run with seed ``S`` uses seed ``S + i`` for the
 environment and the policy alike. Each episode's ``sha256`` hashes its whole
 observation and action stream, so two runs can be compared bit for bit.
 Expert-prefix episodes run in the batched loop only
-(:func:`ltbench.vector_eval.run_prefix_episodes`, on one environment or
+(:func:`ltbench.evaluation.vector.run_prefix_episodes`, on one environment or
 several); this runner formats their JSON records and results rows
-(:data:`ltbench.results.PREFIX_COLUMNS`).
+(:data:`ltbench.core.results.PREFIX_COLUMNS`).
 """
 
 from __future__ import annotations
@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from ltbench.errors import ConfigError
-from ltbench.policy import batch_obs, make_policy
-from ltbench.results import PREFIX_COLUMNS
-from ltbench.types import EpisodeResult
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import batch_obs, make_policy
+from ltbench.core.results import PREFIX_COLUMNS
+from ltbench.core.types import EpisodeResult
 
 
 class StreamHash:
@@ -211,7 +211,7 @@ def episode_row(r: EpisodeResult, perturbation: str | None = None,
                 preset: str | None = None, train_steps: int | None = None) -> dict[str, Any]:
     """The results-CSV row of an episode: ``preset`` and ``train_steps`` (the
     checkpoint's training, empty for a policy that is not trained) complete its
-    setting (:data:`ltbench.results.SETTING_COLUMNS`) beside the rate and
+    setting (:data:`ltbench.core.results.SETTING_COLUMNS`) beside the rate and
     observation mode it ran at."""
     return {
         "task": r.task, "config": r.config, "split": r.split, "mode": r.mode,

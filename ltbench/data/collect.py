@@ -35,7 +35,7 @@ way back. Episode metadata
 ``corrections``, ``interventions`` and ``sha256`` (of the episode's arrays).
 Dataset metadata key ``ltbench`` holds the env id and kwargs, split, seed
 range, collection settings, intervention rule, correction fractions, the
-content hash, and :func:`ltbench.results.provenance` (ltbench version, code
+content hash, and :func:`ltbench.core.results.provenance` (ltbench version, code
 revision, mujoco version, renderer; not the host's name).
 
 Seeds: episode ``i`` of a collection with seed ``S`` uses seed ``S + i`` for
@@ -72,7 +72,6 @@ import os
 import re
 import shutil
 import sys
-import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -82,8 +81,9 @@ from typing import Any, cast
 
 import numpy as np
 
-from ltbench.errors import ConfigError, LtbenchError, UnknownNameError
-from ltbench.types import ACTION_DIM, TaskSpec
+from ltbench.core.errors import ConfigError, LtbenchError, UnknownNameError
+from ltbench.core.processes import die_with_parent
+from ltbench.core.types import ACTION_DIM, TaskSpec
 
 COLLECTION_SEED_START = 0
 COLLECTION_SEED_STOP = 1_000_000
@@ -232,7 +232,7 @@ class CollectConfig:
     rule: InterventionRule = field(default_factory=InterventionRule)
 
     def __post_init__(self) -> None:
-        from ltbench.registry import task_id, task_spec
+        from ltbench.core.registry import task_id, task_spec
 
         object.__setattr__(self, "task", task_id(self.task))
         spec = task_spec(self.task)
@@ -266,14 +266,14 @@ class CollectConfig:
         elif self.mode not in spec.modes:
             raise UnknownNameError("mode", self.mode, spec.modes, where=spec.id)
         if self.policy is not None:
-            from ltbench.registry import policy_entry_points
+            from ltbench.core.registry import policy_entry_points
 
             if self.policy not in policy_entry_points():
                 raise UnknownNameError("policy", self.policy, policy_entry_points())
 
     @property
     def spec(self) -> TaskSpec:
-        from ltbench.registry import task_spec
+        from ltbench.core.registry import task_spec
 
         return task_spec(self.task)
 
@@ -352,11 +352,11 @@ class _Worker:
         self.configs = _split_configs(self.env, s["split"])
         self.policy: Any = None
         if s["kind"] == "expert":
-            from ltbench.policy import make_policy
+            from ltbench.core.policy import make_policy
 
             self.policy = make_policy("expert", self.env, seed=s["seed"], noise=s["noise"])
         elif s["kind"] == "dagger":
-            from ltbench.policy import make_policy
+            from ltbench.core.policy import make_policy
 
             kwargs: dict[str, Any] = {}
             if s["noise"]:
@@ -395,7 +395,7 @@ class _Worker:
 
     def _drive(self, rec: _Recorder, obs: dict[str, Any], info: dict[str, Any],
                seed: int) -> dict[str, Any]:
-        from ltbench.policy import batch_obs
+        from ltbench.core.policy import batch_obs
 
         s, base = self.settings, cast(Any, self.env.unwrapped)
         self.policy.reset(seeds=[seed])
@@ -508,7 +508,7 @@ def _summary(rec: _Recorder, info: dict[str, Any], interventions: int) -> dict[s
 
 
 def _spec(task: str) -> TaskSpec:
-    from ltbench.registry import task_spec
+    from ltbench.core.registry import task_spec
 
     return task_spec(task)
 
@@ -832,19 +832,7 @@ _WORKER: _Worker | None = None
 def _init_worker(job: _Job, parent: int) -> None:
     global _WORKER
     _WORKER = _Worker(job)
-    exit_with_parent(parent)
-
-
-def exit_with_parent(parent: int) -> None:
-    """In a pool worker: exit when the parent process is gone (e.g. SIGKILLed),
-    so no orphan keeps working."""
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
+    die_with_parent(parent)
 
 
 def _run_in_worker(index: int) -> dict[str, Any]:
@@ -880,9 +868,9 @@ def _dataset_metadata(config: CollectConfig, metas: list[dict[str, Any]]) -> dic
 
 
 def _dataset_provenance() -> dict[str, str]:
-    """:func:`ltbench.results.provenance` without the host's name: a dataset is
+    """:func:`ltbench.core.results.provenance` without the host's name: a dataset is
     shared, and where it was collected is nobody's business."""
-    from ltbench.results import provenance
+    from ltbench.core.results import provenance
 
     return {k: v for k, v in provenance().items() if k != "hostname"}
 
@@ -1023,7 +1011,7 @@ def merge_datasets(sources: Sequence[str | os.PathLike[str]], out: str | os.Path
 # --------------------------------------------------------------------- CLI
 def register_collect(subparsers: Any) -> None:
     """Add ``ltbench collect`` (the ``ltbench.commands`` entry-point signature)."""
-    from ltbench.cli import positive_int as _positive
+    from ltbench.cli.arguments import positive_int as _positive
 
     p = subparsers.add_parser("collect", help="write expert, demonstration-video or DAgger "
                                               "episodes as a Minari dataset")
@@ -1105,16 +1093,3 @@ def cmd_merge(args: argparse.Namespace) -> int:
                           "steps": meta["steps"], "correction_fraction":
                           meta["correction_fraction"]}))
     return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m ltbench.data collect|merge ...``: the ``ltbench`` CLI itself."""
-    from ltbench.cli import main as cli_main
-
-    return cli_main(argv)
-
-
-if __name__ == "__main__":
-    from ltbench.data import main as _main  # workers pickle ltbench.data, not __main__
-
-    sys.exit(_main())

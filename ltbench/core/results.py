@@ -16,11 +16,11 @@ observation mode, preset, training steps) and, for an expert-prefix episode,
 the prefix and takeover stage.
 
 Expert-prefix episodes (``ltbench eval --expert-prefix``,
-:func:`ltbench.vector_eval.run_prefix_episodes`) fill five columns that full
+:func:`ltbench.evaluation.vector.run_prefix_episodes`) fill five columns that full
 episodes leave empty: ``prefix`` (``expert``), ``takeover_stage`` (the stage
 at whose start the policy took over), ``takeover_step`` (the episode step at
 which it took over), ``takeover_completed`` (1 when the policy completed that
-stage) and ``takeover_outcome`` (:data:`envs.rubric.TAKEOVER_OUTCOMES`:
+stage) and ``takeover_outcome`` (:data:`ltbench.core.types.TAKEOVER_OUTCOMES`:
 completed, wrong_branch, motor_failure or broken_rule).
 
 Columns came after the first schema (:data:`ADDED_COLUMNS`). A file written
@@ -43,7 +43,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from ltbench.errors import ConfigError
+from ltbench.core.errors import ConfigError
 
 COLUMNS = (
     "task", "config", "split", "mode", "perturbation", "prefix", "takeover_stage", "policy",

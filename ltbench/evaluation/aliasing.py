@@ -53,8 +53,8 @@ import numpy.typing as npt
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from ltbench.errors import ConfigError
-from ltbench.types import ACTION_DIM, ARM_NAMES
+from ltbench.core.errors import ConfigError
+from ltbench.core.types import ACTION_DIM, ARM_NAMES
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -234,10 +234,10 @@ def collect_expert_trajectories(
 
     ``config``, when given, is passed in the reset options
     (``{"config": config}``) for tasks with several configurations. An
-    unknown task raises :class:`~ltbench.errors.UnknownNameError`.
+    unknown task raises :class:`~ltbench.core.errors.UnknownNameError`.
     """
     import ltbench
-    from ltbench.registry import task_id
+    from ltbench.core.registry import task_id
 
     full_id = task_id(task)
     if chunk_seconds <= 0:
@@ -686,9 +686,9 @@ def probe_stage(
 
     A pair without test points reports ``n_test = 0`` and ``None``
     accuracies, and is left out of the means. An unknown task raises
-    :class:`~ltbench.errors.UnknownNameError`.
+    :class:`~ltbench.core.errors.UnknownNameError`.
     """
-    from ltbench.registry import load_attr, task_spec
+    from ltbench.core.registry import load_attr, task_spec
 
     env_cls = load_attr(task_spec(task).entry_point)
     if not hasattr(env_cls, "aliased_stage_pairs") or not hasattr(env_cls, "leak_object"):

@@ -23,6 +23,30 @@ ARM_NAMES = ("left", "right")
 CAMERAS = ("top", "bottom", "left_wrist", "right_wrist")
 OBS_MODES = ("state", "rgb", "state+rgb", "privileged")
 MODES = ("language", "one_shot")
+TAKEOVER_OUTCOMES = ("completed", "wrong_branch", "broken_rule", "motor_failure")
+"""How an expert-prefix takeover ended (:meth:`envs.base.LtbenchEnv.takeover_outcome`),
+checked in this order: the stage completed; the aliased decision taken the
+other way (the task's :meth:`~envs.base.LtbenchEnv.wrong_branch`); another
+rule broken; else the right branch, not executed (a motor failure)."""
+COMMITS = ("noise", "clean", "last")
+"""How :meth:`PolicyModel.sample` commits the temporal state of a timestep.
+
+``"noise"`` (the default): one more pass at tau = 0 over a fresh noise
+chunk, drawn apart from the noise the chunk was sampled from (tau = 0 is
+the flow time training sees most often), so the state carried forward
+holds what the timestep observed and nothing of the chunk the policy
+chose. ``"clean"``: one more pass over the final chunk at tau = 0.999.
+``"last"``: the last denoising pass's own update.
+
+Why the default is ``"noise"``: a temporal layer that remembers the chunks
+it chose can learn to copy its own last actions (the copycat problem), and
+closed-loop errors then persist instead of being corrected. Measured at
+``tiny`` on Relay (context 64, 20 evaluation episodes): a Gated DeltaNet
+trained 1,600 steps completed 1 committing the clean chunk and 9
+committing noise; one trained 600 steps more completed 6 (clean), 11
+(last), 15 (noise), and 8 when the noise committed was the chunk's own
+starting noise (which the chosen chunk depends on) rather than a fresh
+draw."""
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ltbench.errors import ConfigError
+from ltbench.core.errors import ConfigError
 
 RATES = (5, 10, 30)
 MARKER = re.compile(r"(<!-- table:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table -->)",
@@ -104,7 +104,7 @@ def demand_table(root: Path) -> str:
 
 def _pilot_rows(root: Path) -> dict[tuple[str, str], dict[str, list[dict[str, str]]]]:
     """``(task, mode) -> policy -> rows`` of the takeover rows under ``small_pilot*``."""
-    from ltbench.results import read_rows
+    from ltbench.core.results import read_rows
 
     out: dict[tuple[str, str], dict[str, list[dict[str, str]]]] = defaultdict(
         lambda: defaultdict(list))
@@ -129,7 +129,7 @@ def _probe_accuracy(root: Path, task: str, policy: str) -> str:
 def _outcomes(rows: Sequence[dict[str, str]]) -> str:
     """The takeovers' outcomes as counts (``not recorded``: rows from before the
     ``takeover_outcome`` column)."""
-    from envs.rubric import TAKEOVER_OUTCOMES
+    from ltbench.core.types import TAKEOVER_OUTCOMES
 
     counts = Counter(r["takeover_outcome"] for r in rows)
     parts = [f"{o.replace('_', ' ')} {counts.pop(o)}" for o in TAKEOVER_OUTCOMES if o in counts]
@@ -141,7 +141,7 @@ def _outcomes(rows: Sequence[dict[str, str]]) -> str:
 def pilot_table(root: Path) -> str:
     """Per task and policy: takeover-stage completion (Wilson 95%), mean
     score (bootstrap 95%), per stage, the probe; and the memory gap."""
-    from ltbench.stats import bootstrap_interval, difference_interval, proportion_interval
+    from ltbench.core.stats import bootstrap_interval, difference_interval, proportion_interval
 
     lines = ["| task | mode | policy | stage completed [95% CI] | mean score [95% CI] "
              "| by takeover stage | outcomes | probe accuracy [95% CI] (decisions) |",
@@ -213,8 +213,8 @@ def _policy_order(folder: Path) -> list[str]:
 def scaling_table(folder: Path) -> str:
     """Per policy and context length of the run in ``folder``: mean score
     (bootstrap 95%), completions, and the probe's accuracy (Wilson 95%)."""
-    from ltbench.report import load_episodes, summarise
-    from ltbench.reproduce import probe_rows
+    from ltbench.experiments.reproduce import probe_rows
+    from ltbench.reporting.report import load_episodes, summarise
 
     if not (folder / "results.csv").is_file():
         raise ConfigError(f"{folder}/results.csv does not exist (run it first)")
@@ -243,8 +243,8 @@ PLOTTED = {"tiny_scaling": "tiny", "demo": "demo"}
 def draw_plots(root: Path, docs: Path) -> list[Path]:
     """Redraw ``docs/STEM_context_scaling.png`` and ``docs/STEM_probe_scaling.png``
     from each :data:`PLOTTED` run that is in ``root``."""
-    from ltbench.report import load_episodes, plot_context_scaling, save_figure, summarise
-    from ltbench.reproduce import plot_probes, probe_rows
+    from ltbench.experiments.reproduce import plot_probes, probe_rows
+    from ltbench.reporting.report import load_episodes, plot_context_scaling, save_figure, summarise
 
     written: list[Path] = []
     for name, stem in PLOTTED.items():

@@ -84,7 +84,7 @@ class FlattenForSB3(gym.ObservationWrapper[Any, np.ndarray, dict[str, Any]]):
 class StateFlattener:
     """:class:`FlattenForSB3`'s flattening for an observation space alone (no
     environment): what the ``sb3`` policy applies to a model trained on the
-    wrapper (:func:`ltbench.policy.load_sb3`)."""
+    wrapper (:func:`ltbench.core.policy.load_sb3`)."""
 
     def __init__(self, source: spaces.Space[Any], buckets: int = INSTRUCTION_BUCKETS) -> None:
         if not isinstance(source, spaces.Dict):

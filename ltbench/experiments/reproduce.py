@@ -1,8 +1,8 @@
 """``ltbench reproduce``: the paper's experiments as sweeps, scaled by a preset.
 
 ``ltbench reproduce EXPERIMENT --preset tiny|small|paper --out DIR`` runs the
-experiment's sweeps (:mod:`ltbench.sweep`) into ``DIR/results.csv``, writes
-the report (:func:`ltbench.report.make_report`) into ``DIR/report``, and
+experiment's sweeps (:mod:`ltbench.experiments.sweep`) into ``DIR/results.csv``, writes
+the report (:func:`ltbench.reporting.report.make_report`) into ``DIR/report``, and
 prints the paper's numbers (``ltbench/paper_numbers.json``, each with the
 line of ``robottt.tex`` it comes from) beside ours, also written to
 ``DIR/paper_comparison.md``. A rerun resumes: finished episodes are kept,
@@ -16,7 +16,7 @@ narrows any of them):
   references, random as chance.
 - ``main``: RoboTTT and GDN at the preset's post-training context against
   single_step and history trained to a matched compute budget (the same
-  timesteps per batch, ``ltbench.experiment.TrainPlan.timesteps``), with
+  timesteps per batch, ``ltbench.learning.pipeline.TrainPlan.timesteps``), with
   the expert and random as references.
 - ``one_shot``: RoboTTT and GDN trained on one-shot episodes (the
   demonstration phase is context, its loss masked) of the training
@@ -51,8 +51,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from ltbench.errors import ConfigError
-from ltbench.sweep import (
+from ltbench.core.errors import ConfigError
+from ltbench.experiments.sweep import (
     DataSpec,
     SweepResult,
     SweepSpec,
@@ -75,7 +75,7 @@ DAGGER_DRIVERS = ("robottt", "single_step")
 REPRODUCE_STEPS = {"tiny": 1000}
 """Training steps of every cell of ``ltbench reproduce`` at a preset named
 here, unless ``--steps`` says otherwise (others train their preset's plan,
-``ltbench.experiment.PLANS``). ``tiny`` is a smoke test that must finish the
+``ltbench.learning.pipeline.PLANS``). ``tiny`` is a smoke test that must finish the
 scaling experiment (ten trained cells) in 20 minutes on a 2-core CPU, so it
 trains 1,000 of the tiny plan's 2,400 steps: RoboTTT from its single-step
 base at context 64 then completed 16 of 20 Relay episodes (seed 0, 3.3
@@ -95,7 +95,8 @@ class Overrides:
     context_lengths: tuple[int, ...] | None = None
     train_seeds: tuple[int, ...] | None = None
     probe: bool | None = None
-    """Run the memory probe on every checkpoint (default: when ``ltbench.probe`` is there)."""
+    """Run the memory probe on every checkpoint (default: when
+    ``ltbench.evaluation.probe`` is there)."""
     probe_episodes: int | None = None
     """Held-out expert episodes per memory probe (default: the probe's)."""
     dagger_episodes: int | None = None
@@ -148,7 +149,7 @@ class Setup:
                          probe_episodes=o.probe_episodes, **kwargs)
 
     def post_context(self) -> int:
-        from ltbench.presets import preset
+        from ltbench.core.presets import preset
 
         post = preset(self.preset).post_training_context
         lengths = self.overrides.context_lengths
@@ -158,8 +159,8 @@ class Setup:
                       hooks: bool = False) -> tuple[str, ...]:
         """The preset's tasks (``tiny``: Relay only), or ``--tasks``; for one
         experiment of the paper's ``PupGoCar-v0`` alone, where registered."""
-        from ltbench.presets import preset
-        from ltbench.registry import task_specs
+        from ltbench.core.presets import preset
+        from ltbench.core.registry import task_specs
 
         registered = {s.id.removeprefix("ltbench/"): s for s in task_specs().values()}
         if self.tasks is not None:
@@ -198,7 +199,8 @@ class Setup:
         for v in variants:
             missing = sorted(set(v.training_options()) - have)
             if missing:
-                self.gaps.append(f"{v.name}: not run; needs ltbench.experiment.train_policy to "
+                self.gaps.append(f"{v.name}: not run; needs "
+                                 "ltbench.learning.pipeline.train_policy to "
                                  f"take {missing} ({_describe(v)})")
             else:
                 keep.append(v)
@@ -227,7 +229,7 @@ def base_variants(preset_name: str) -> dict[str, Variant]:
     task and seed), then trained with its TTT layers. Measured at ``tiny`` on
     Relay (context 64, 20 episodes, 2,400 steps, seed 0): from scratch 10/20
     (commit ``noise``), from the single-step base 20/20."""
-    from ltbench.presets import preset
+    from ltbench.core.presets import preset
 
     registers = preset(preset_name).registers
     return {"single_step+registers": Variant("single_step+registers", "single_step",
@@ -240,7 +242,7 @@ def _scaling(s: Setup) -> None:
     s.gaps.extend(TRAINING_GAPS)
     post = None
     if s.preset != "tiny":
-        from ltbench.presets import preset
+        from ltbench.core.presets import preset
 
         post = preset(s.preset).post_training_context
     else:
@@ -263,7 +265,7 @@ def _main(s: Setup) -> None:
 
 
 def _one_shot(s: Setup) -> None:
-    from ltbench.presets import preset
+    from ltbench.core.presets import preset
 
     tasks = s.default_tasks(mode="one_shot")
     s.gaps.extend(TRAINING_GAPS)
@@ -280,7 +282,7 @@ def _one_shot(s: Setup) -> None:
 
 
 def _perturbation(s: Setup) -> None:
-    from ltbench.registry import task_spec
+    from ltbench.core.registry import task_spec
 
     tasks = s.default_tasks(paper_task=True, hooks=True)
     s.gaps.extend(TRAINING_GAPS)
@@ -299,7 +301,7 @@ def _perturbation(s: Setup) -> None:
 
 
 def _ablations(s: Setup) -> None:
-    from ltbench.presets import preset
+    from ltbench.core.presets import preset
 
     tasks = s.default_tasks(paper_task=True)
     s.gaps.extend(TRAINING_GAPS)
@@ -319,7 +321,7 @@ def _ablations(s: Setup) -> None:
 
 
 def _dagger(s: Setup) -> None:
-    from ltbench.experiment import PLANS
+    from ltbench.learning.pipeline import PLANS
 
     tasks = s.default_tasks(paper_task=True)
     s.gaps.extend(TRAINING_GAPS)
@@ -355,11 +357,11 @@ def _dagger(s: Setup) -> None:
 def dagger_pool(base: SweepSpec, task: str, episodes: int, cache: Path) -> Path:
     """The DAgger pool of ``task``: ``episodes`` driven by each of
     :data:`DAGGER_DRIVERS` (their checkpoints from ``base``), merged."""
-    from ltbench.data import CollectConfig, collect, merge_datasets
-    from ltbench.experiment import DATA_OBS_MODE
-    from ltbench.presets import preset
-    from ltbench.registry import task_id
-    from ltbench.sweep import FIXED_CONTEXT, ensure_trained
+    from ltbench.core.presets import preset
+    from ltbench.core.registry import task_id
+    from ltbench.data.collect import CollectConfig, collect, merge_datasets
+    from ltbench.experiments.sweep import FIXED_CONTEXT, ensure_trained
+    from ltbench.learning.pipeline import DATA_OBS_MODE
 
     p = preset(base.preset)
     full = task_id(task)
@@ -499,7 +501,7 @@ def compare(experiment: str, summaries: Sequence[Any], preset_name: str) -> list
     """The paper's values of ``experiment`` beside ours (ours ``not run`` where
     we have no group of that policy and task; at ``tiny``, whose experiments
     run Relay only, Relay stands in for the paper's tasks and says so)."""
-    from ltbench.presets import preset
+    from ltbench.core.presets import preset
 
     post = preset(preset_name).post_training_context
     rows = []
@@ -570,16 +572,12 @@ def render_probes(rows: Sequence[ProbeRow]) -> str:
     return "\n".join(lines) + "\n"
 
 
-_PROBE_REFERENCE_STYLE = {"single_step": ("tab:red", "--"), "history": ("tab:purple", "--"),
-                         "oracle_stage": ("tab:green", "-."), "expert": ("dimgray", "-")}
-
-
 def plot_probes(rows: Sequence[ProbeRow], preset_name: str, stem: Path) -> tuple[Path, Path]:
     """Probe accuracy against context length per policy and task, chance dotted."""
     from matplotlib.figure import Figure
 
-    from ltbench.report import curve_color, preset_label, save_figure
-    from ltbench.sweep import FIXED_CONTEXT
+    from ltbench.experiments.sweep import FIXED_CONTEXT
+    from ltbench.reporting.report import REFERENCE_LINES, curve_color, preset_label, save_figure
 
     tasks = sorted({p.task for p in rows})
     fig = Figure(figsize=(7.0 * len(tasks), 3.8), layout="constrained")
@@ -589,7 +587,7 @@ def plot_probes(rows: Sequence[ProbeRow], preset_name: str, stem: Path) -> tuple
         for policy in sorted({p.policy for p in mine}):
             pts = sorted((p for p in mine if p.policy == policy), key=lambda p: p.context_length)
             if policy in FIXED_CONTEXT:  # one context length: a reference line
-                color, style = _PROBE_REFERENCE_STYLE.get(policy, ("black", "--"))
+                _, color, style = REFERENCE_LINES.get(policy, (policy, "black", "--"))
                 ax.axhline(pts[0].accuracy, color=color, linestyle=style, linewidth=1.2,
                            label=f"{policy} (L={pts[0].context_length})")
                 continue
@@ -631,12 +629,12 @@ def reproduce(experiment: str, preset_name: str, out: str | Path, *,
               cache: str | None = None, progress: bool = True,
               log: Callable[[str], None] | None = None) -> ReproduceResult:
     """Run ``experiment`` at ``preset_name`` into ``out``; report and compare."""
-    from ltbench.experiment import cache_root
-    from ltbench.presets import preset
-    from ltbench.report import make_report
+    from ltbench.core.presets import preset
+    from ltbench.learning.pipeline import cache_root
+    from ltbench.reporting.report import make_report
 
     if experiment not in BUILDERS:
-        from ltbench.errors import UnknownNameError
+        from ltbench.core.errors import UnknownNameError
 
         raise UnknownNameError("experiment", experiment, BUILDERS)
     preset(preset_name)
@@ -656,7 +654,7 @@ def reproduce(experiment: str, preset_name: str, out: str | Path, *,
                   overrides or Overrides(), run, root)
     BUILDERS[experiment](setup)
     if not probe_available():
-        setup.gaps.append("the memory probe (ltbench.probe) is not available: no probe "
+        setup.gaps.append("the memory probe (ltbench.evaluation.probe) is not available: no probe "
                           "accuracies")
     results = folder / "results.csv"
     report = make_report([results], folder / "report", preset=preset_name)
@@ -706,13 +704,13 @@ def reproduce_dry_run(experiment: str, preset_name: str, out: str | Path, *,
                       cache: str | None = None,
                       costs: Sequence[str | Path] = ()) -> dict[str, Any]:
     """The cells ``experiment`` would play and their predicted CPU minutes
-    (:func:`ltbench.sweep.dry_run` of each of its sweeps); nothing runs."""
-    from ltbench.experiment import cache_root
-    from ltbench.presets import preset
-    from ltbench.sweep import dry_run
+    (:func:`ltbench.experiments.sweep.dry_run` of each of its sweeps); nothing runs."""
+    from ltbench.core.presets import preset
+    from ltbench.experiments.sweep import dry_run
+    from ltbench.learning.pipeline import cache_root
 
     if experiment not in BUILDERS:
-        from ltbench.errors import UnknownNameError
+        from ltbench.core.errors import UnknownNameError
 
         raise UnknownNameError("experiment", experiment, BUILDERS)
     preset(preset_name)
@@ -737,9 +735,9 @@ def reproduce_dry_run(experiment: str, preset_name: str, out: str | Path, *,
 # --------------------------------------------------------------------- CLI
 def register_reproduce(subparsers: Any) -> None:
     """Add ``ltbench reproduce`` (the ``ltbench.commands`` entry-point signature)."""
-    from ltbench.cli import positive_int
-    from ltbench.presets import PRESETS
-    from ltbench.sweep import add_dry_run_flags, csv_list
+    from ltbench.cli.arguments import positive_int
+    from ltbench.core.presets import PRESETS
+    from ltbench.experiments.sweep import add_dry_run_flags, csv_list
 
     p = subparsers.add_parser("reproduce", help="one of the paper's experiments, scaled by a "
                                                 "preset: results, report, the paper's numbers")
@@ -779,7 +777,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                           dagger_episodes=args.dagger_episodes)
     out = args.out or f"reproduce_{args.experiment}_{args.preset}"
     if args.dry_run:
-        from ltbench.sweep import cost_sources, render_dry_run
+        from ltbench.experiments.sweep import cost_sources, render_dry_run
 
         doc = reproduce_dry_run(args.experiment, args.preset, out, tasks=args.tasks,
                                 overrides=overrides, cache=args.cache,
@@ -809,9 +807,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m ltbench.reproduce EXPERIMENT ...`` (the same as ``ltbench reproduce``)."""
-    from ltbench.cli import ArgumentParser
-    from ltbench.errors import LtbenchError
+    """``python -m ltbench.experiments.reproduce EXPERIMENT ...`` (the same as
+    ``ltbench reproduce``)."""
+    from ltbench.cli.arguments import ArgumentParser
+    from ltbench.core.errors import LtbenchError
 
     parser = ArgumentParser(prog="ltbench")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)

@@ -1,9 +1,9 @@
 """Evaluation in batches: a gymnasium vector env and the policy stepped together.
 
-:func:`run_episodes_vector` runs the episodes of :func:`ltbench.runner.run_episodes`
+:func:`run_episodes_vector` runs the episodes of :func:`ltbench.evaluation.rollout.run_episodes`
 (episode ``i`` on seed ``seed + i``, for the environment and the policy
 alike, with the same per-episode options) on ``num_envs`` environments at
-once, and yields the same :class:`~ltbench.types.EpisodeResult` records, in
+once, and yields the same :class:`~ltbench.core.types.EpisodeResult` records, in
 episode order. Each environment takes the next episode when its current one
 ends: it is reset alone, with that episode's seed and options, and the
 policy's memory and random stream for that environment are reset with it
@@ -32,7 +32,7 @@ each latency is that of one batched ``act`` call.
 
 Expert-prefix episodes (:func:`run_prefix_episodes`, ``ltbench eval
 --expert-prefix``; DESIGN 3.4 and 6). The takeover points are the memory
-probe's closed-loop trials (:func:`ltbench.probe.takeover_plan`): the
+probe's closed-loop trials (:func:`ltbench.evaluation.probe.takeover_plan`): the
 aliasing audit's decisions in the noise-free expert's episodes of the same
 seeds, and the start of each stage that holds one. The episode is reset
 plainly, with its seed, and the scripted expert drives it, live, until the
@@ -53,7 +53,7 @@ counted from its first step, as for a full episode.
 From the takeover the policy drives. With ``horizon="stage"`` (the
 default) the episode ends when the policy completes the stage it took over
 in (the rubric enters the next one), breaks a rule, runs out of the
-stage's budget (:func:`ltbench.probe.stage_budget`: twice the expert's
+stage's budget (:func:`ltbench.evaluation.probe.stage_budget`: twice the expert's
 steps in that stage, at least 5 s) or reaches the time limit: short
 episodes that isolate one aliased decision, as DESIGN 3.4 describes them,
 and the probe's closed-loop trial. With ``horizon="episode"`` the policy
@@ -76,13 +76,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ltbench.errors import ConfigError
-from ltbench.policy import Policy, make_policy
-from ltbench.runner import StreamHash, make_env
-from ltbench.types import EpisodeResult
+from ltbench.core.errors import ConfigError
+from ltbench.core.policy import Policy, make_policy
+from ltbench.core.types import EpisodeResult
+from ltbench.evaluation.rollout import StreamHash, make_env
 
 if TYPE_CHECKING:
-    from ltbench.probe import Takeover
+    from ltbench.evaluation.probe import Takeover
 
 HORIZONS = ("stage", "episode")
 """How long the policy drives an expert-prefix episode (module docstring)."""
@@ -152,7 +152,7 @@ def run_episodes_vector(
 ) -> Iterator[EpisodeResult]:
     """Yield one :class:`EpisodeResult` per episode, in episode order, running
     ``min(num_envs, episodes)`` environments side by side (arguments as
-    :func:`ltbench.runner.run_episodes`; no video). ``policy`` may also be a
+    :func:`ltbench.evaluation.rollout.run_episodes`; no video). ``policy`` may also be a
     builder, ``build(vector_env, num_envs)``, of a policy that is not
     registered (``policy_kwargs`` are then not used)."""
     if configs is not None and len(configs) != episodes:
@@ -187,7 +187,7 @@ def run_prefix_episodes(
     options: dict[str, Any] | None = None,
 ) -> Iterator[EpisodeResult]:
     """Yield one expert-prefix episode per takeover of ``plan``
-    (:func:`ltbench.probe.takeover_plan`), in plan order (module docstring).
+    (:func:`ltbench.evaluation.probe.takeover_plan`), in plan order (module docstring).
 
     Each runs on its takeover's seed and configuration; the policy's root
     seed is the first takeover's. ``horizon`` is ``stage`` (the episode ends

@@ -39,9 +39,9 @@ that trains). A folder counts once its ``sweep_training.json`` is written,
 after training; training holds an ``flock`` on the key, so two sweeps (or
 two workers) never train the same key at once.
 
-Results: ``OUT/results.csv`` through :func:`ltbench.results.append_rows`
+Results: ``OUT/results.csv`` through :func:`ltbench.core.results.append_rows`
 (one atomic append per episode). A rerun reads the rows already there and
-plays only the missing episodes (a row's key is :data:`ltbench.results.KEY_COLUMNS`;
+plays only the missing episodes (a row's key is :data:`ltbench.core.results.KEY_COLUMNS`;
 ``config`` is left out of the match because the environment draws it from
 the evaluation seed), so a killed sweep resumes with nothing lost and
 nothing counted twice. Rows from several machines merge by concatenation:
@@ -70,7 +70,7 @@ when Ray is already initialised in the process the sweep uses that
 instance and leaves it running.
 
 Probes: with ``probe = true`` every trained cell also runs the memory
-probe, once per checkpoint: :data:`PROBE_ENTRY` (``ltbench.probe:run_probe``)
+probe, once per checkpoint: :data:`PROBE_ENTRY` (``ltbench.evaluation.probe:run_probe``)
 is called with the keyword arguments it declares among ``task``,
 ``checkpoint``, ``mode``, ``obs_mode``, ``control_hz``, ``preset``,
 ``context_length``, ``seed`` (the cell's first evaluation seed),
@@ -87,8 +87,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
-import ctypes.util
 import fcntl
 import hashlib
 import importlib.util
@@ -99,9 +97,7 @@ import os
 import platform
 import resource
 import shutil
-import signal
 import sys
-import threading
 import time
 import tomllib
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -110,9 +106,10 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from ltbench.data import EVAL_SEED_START
-from ltbench.errors import ConfigError, UnknownNameError
-from ltbench.results import KEY_COLUMNS, append_rows, read_rows, row_key
+from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.core.processes import WATCH_S, die_with_parent
+from ltbench.core.results import KEY_COLUMNS, append_rows, read_rows, row_key
+from ltbench.data.collect import EVAL_SEED_START
 
 FIXED_CONTEXT = {"random": 1, "expert": 1, "single_step": 1, "oracle_stage": 1, "history": 5}
 """Policies with one context length, and the one their rows record (history:
@@ -127,22 +124,19 @@ DEFAULT_EPISODES = 20
 PREFIX_ENVS = 4
 """Environments a prefix cell's takeovers play in, batched through the policy."""
 DEFAULT_SPLIT = "test"
-PROBE_ENTRY = "ltbench.probe:run_probe"
-PROBE_ARGUMENTS = ("checkpoint", "task", "policy", "preset", "context_length", "obs_mode",
-                   "control_hz", "seed")
+PROBE_ENTRY = "ltbench.evaluation.probe:run_probe"
 MARKER = "sweep_training.json"
 TRAINING_OPTIONS = ("model", "policy_options", "train_options", "loader_options")
-"""Variant fields passed to :func:`ltbench.experiment.train_policy` as keyword
+"""Variant fields passed to :func:`ltbench.learning.pipeline.train_policy` as keyword
 arguments of the same name (only when not empty)."""
-CODE_PACKAGES = ("ltbench", "baselines", "robottt", "envs")
-NOT_TRAINING = frozenset({"sweep.py", "reproduce.py", "report.py", "stats.py", "cli.py",
-                          "bench", "demo.py", "probe.py", "results.py", "aliasing.py"})
-"""ltbench modules (and the ``bench`` package) that cannot change a
-checkpoint, left out of :func:`code_version`."""
+TRAINING_CODE = ("ltbench.core", "ltbench.learning", "ltbench.data", "envs", "baselines",
+                 "robottt")
+"""The packages whose source can change a checkpoint (and ``ltbench/__init__.py``),
+hashed file by file into :func:`code_version`; evaluation, experiments,
+reporting, the bench and the command line cannot."""
 LIBRARIES = ("torch", "numpy", "mujoco", "gymnasium")
 """Libraries whose version is part of :func:`code_version`: a checkpoint
 trained under another version of one of them is trained anew."""
-_WATCH_S = 0.5
 
 
 # ---------------------------------------------------------------- the spec
@@ -164,7 +158,7 @@ class DataSpec:
     hash; ``dagger``: those expert demonstrations pooled with ``rollouts``
     DAgger episodes (as many as the demonstrations by default) that the
     ``driver`` variant's checkpoint of the same task and training seed
-    drives and the scripted expert corrects (:class:`ltbench.data.InterventionRule`'s
+    drives and the scripted expert corrects (:class:`ltbench.data.collect.InterventionRule`'s
     defaults), collected on seeds 500,000 above the demonstrations'. The
     pool is keyed by the driver's training, so a retrained driver makes a
     new pool.
@@ -202,7 +196,7 @@ class DataSpec:
         d: dict[str, Any] = {k: v for k, v in asdict(self).items() if k != "path"
                              and (v is not None or k not in ("driver", "rollouts"))}
         if self.path is not None:
-            from ltbench.data import read_metadata
+            from ltbench.data.collect import read_metadata
 
             d["content_sha256"] = read_metadata(self.path).get("content_sha256")
         return d
@@ -214,8 +208,8 @@ class Variant:
 
     ``model`` (model-config overrides), ``policy_options`` (the policy
     factory's keyword arguments when training), ``train_options``
-    (:class:`ltbench.train.TrainConfig` fields) and ``loader_options``
-    (:class:`ltbench.loader.SequenceLoader` ``mode`` and ``pair_video``) go
+    (:class:`ltbench.learning.train.TrainConfig` fields) and ``loader_options``
+    (:class:`ltbench.learning.loader.SequenceLoader` ``mode`` and ``pair_video``) go
     to training; ``eval_options`` to the policy at evaluation (e.g.
     ``commit``). ``init`` names another label of the sweep: this variant
     starts from that one's checkpoint of the same task, context length and
@@ -323,7 +317,7 @@ class Cell:
 
     @property
     def setting(self) -> dict[str, Any]:
-        """The cell's :data:`ltbench.results.SETTING_COLUMNS`."""
+        """The cell's :data:`ltbench.core.results.SETTING_COLUMNS`."""
         return {"control_hz": self.control_hz, "obs_mode": self.obs_mode, "preset": self.preset,
                 "train_steps": None if self.training is None else self.training.steps}
 
@@ -337,7 +331,7 @@ class Cell:
 
 
 def resume_key(row: Mapping[str, Any]) -> tuple[str, ...]:
-    """:func:`ltbench.results.row_key` without ``config`` (the env draws it
+    """:func:`ltbench.core.results.row_key` without ``config`` (the env draws it
     from the evaluation seed, so the cell and seed already fix it)."""
     return tuple(v for c, v in zip(KEY_COLUMNS, row_key(row), strict=True) if c != "config")
 
@@ -363,13 +357,13 @@ class SweepSpec:
     probe_episodes: int | None = None
     prefix: str | None = None
     """Play expert-prefix takeovers instead of full episodes: ``all``,
-    ``first``, ``last`` or a stage name (:func:`ltbench.probe.takeover_plan`)
+    ``first``, ``last`` or a stage name (:func:`ltbench.evaluation.probe.takeover_plan`)
     over the expert's episodes of the cell's evaluation seeds."""
     variants: Mapping[str, Variant] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from ltbench.data import check_eval_seeds
-        from ltbench.presets import preset
+        from ltbench.core.presets import preset
+        from ltbench.data.collect import check_eval_seeds
 
         preset(self.preset)
         if not self.policies:
@@ -395,7 +389,7 @@ class SweepSpec:
                               "imported")
 
     def _check_policies(self) -> None:
-        from ltbench.registry import policy_entry_points
+        from ltbench.core.registry import policy_entry_points
 
         registered = policy_entry_points()
         for label in self.policies:
@@ -417,12 +411,12 @@ class SweepSpec:
             missing = sorted(set(v.training_options()) - train_policy_options())
             if missing:
                 raise ConfigError(
-                    f"variant {label!r} needs ltbench.experiment.train_policy to take "
+                    f"variant {label!r} needs ltbench.learning.pipeline.train_policy to take "
                     f"{missing}, which this version does not (it takes "
                     f"{sorted(train_policy_options()) or 'none of them'})")
 
     def _check_conditions(self) -> None:
-        from ltbench.registry import task_spec
+        from ltbench.core.registry import task_spec
 
         specs = [task_spec(t) for t in self.tasks]
         for mode in self.modes:
@@ -440,8 +434,8 @@ class SweepSpec:
     def cells(self) -> list[Cell]:
         """Every cell, in a stable order (policies, tasks, modes, perturbations,
         context lengths, training seeds)."""
-        from ltbench.presets import preset
-        from ltbench.registry import task_id, task_spec
+        from ltbench.core.presets import preset
+        from ltbench.core.registry import task_id, task_spec
 
         p = preset(self.preset)
         contexts = self.context_lengths or p.context_lengths
@@ -464,7 +458,7 @@ class SweepSpec:
 
     def _cell(self, v: Variant, task: str, mode: str, hook: str, length: int,
               seed: int | None) -> Cell:
-        from ltbench.presets import preset
+        from ltbench.core.presets import preset
 
         p = preset(self.preset)
         short = task.removeprefix("ltbench/")
@@ -480,7 +474,7 @@ class SweepSpec:
 
     def training(self, v: Variant, task: str, length: int, seed: int) -> Training:
         """The :class:`Training` of variant ``v`` on ``task`` at ``length``, ``seed``."""
-        from ltbench.experiment import PLANS
+        from ltbench.learning.pipeline import PLANS
 
         init = None
         if v.init is not None:
@@ -607,20 +601,17 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
 @cache
 def code_version() -> str:
     """ltbench's version and a hash of the source that can change a checkpoint
-    (every ``.py`` file of :data:`CODE_PACKAGES` but :data:`NOT_TRAINING`,
-    found by :func:`package_roots`) and of the :data:`LIBRARIES`' versions."""
+    (every ``.py`` file of :data:`TRAINING_CODE`, by its path inside its
+    package's folder, :func:`source_files`) and of the :data:`LIBRARIES`'
+    versions."""
     import importlib.metadata
 
     import ltbench
 
     h = hashlib.sha256()
-    for package, root in package_roots().items():
-        for f in sorted(root.rglob("*.py")):
-            top = f.relative_to(root).parts[0]
-            if package == "ltbench" and top in NOT_TRAINING:
-                continue
-            h.update(f"{package}/{f.relative_to(root)}\0".encode())
-            h.update(f.read_bytes())
+    for label, f in source_files(("ltbench", *TRAINING_CODE), top_only=("ltbench",)):
+        h.update(f"{label}\0".encode())
+        h.update(f.read_bytes())
     for lib in LIBRARIES:
         try:
             h.update(f"{lib}=={importlib.metadata.version(lib)}\0".encode())
@@ -629,14 +620,32 @@ def code_version() -> str:
     return f"{ltbench.__version__}+{h.hexdigest()[:12]}"
 
 
-def package_roots() -> dict[str, Path]:
-    """The folder each of :data:`CODE_PACKAGES` is imported from."""
-    roots = {}
-    for package in CODE_PACKAGES:
-        found = importlib.util.find_spec(package)
-        if found is not None and found.origin is not None:
-            roots[package] = Path(found.origin).parent
-    return roots
+def package_folder(package: str) -> Path:
+    """The folder ``package`` is imported from; a package that is not there is
+    an error, never a silently smaller hash."""
+    found = importlib.util.find_spec(package)
+    locations = list(found.submodule_search_locations or []) if found is not None else []
+    if not locations:
+        raise ConfigError(f"cannot find the package {package!r} to hash its source")
+    return Path(locations[0])
+
+
+def source_files(packages: Sequence[str], top_only: Sequence[str] = (),
+                 names: Mapping[str, Sequence[str]] | None = None,
+                 ) -> list[tuple[str, Path]]:
+    """``(package/relative/path.py, file)`` for every ``.py`` file under each
+    package's folder (only its own top level for ``top_only``; only ``names``
+    of it where given), sorted: the files :func:`code_version` and
+    :func:`plan_code_version` hash."""
+    out = []
+    for package in packages:
+        root = package_folder(package)
+        if names and package in names:
+            files = [root / n for n in names[package]]
+        else:
+            files = sorted(root.glob("*.py") if package in top_only else root.rglob("*.py"))
+        out += [(f"{package}/{f.relative_to(root)}", f) for f in files]
+    return out
 
 
 @cache
@@ -644,22 +653,17 @@ def plan_code_version() -> str:
     """A hash of the source that decides an expert-prefix plan: the envs
     (their experts) and the probe's decision finding."""
     h = hashlib.sha256()
-    for package, names in (("envs", None), ("ltbench", ("probe.py", "aliasing.py"))):
-        found = importlib.util.find_spec(package)
-        if found is None or found.origin is None:
-            continue
-        root = Path(found.origin).parent
-        files = sorted(root.rglob("*.py")) if names is None else [root / n for n in names]
-        for f in files:
-            h.update(f"{package}/{f.relative_to(root)}\0".encode())
-            h.update(f.read_bytes())
+    for label, f in source_files(("envs", "ltbench.evaluation"),
+                                 names={"ltbench.evaluation": ("probe.py", "aliasing.py")}):
+        h.update(f"{label}\0".encode())
+        h.update(f.read_bytes())
     return h.hexdigest()[:12]
 
 
 @cache
 def train_policy_options() -> frozenset[str]:
     """Which of :data:`TRAINING_OPTIONS` ``train_policy`` takes in this version."""
-    from ltbench.experiment import train_policy
+    from ltbench.learning.pipeline import train_policy
 
     return frozenset(TRAINING_OPTIONS) & frozenset(inspect.signature(train_policy).parameters)
 
@@ -684,7 +688,7 @@ class Job:
     probe: bool = False
     probe_episodes: int | None = None
     takeovers: tuple[tuple[Any, ...] | None, ...] = ()
-    """Per prefix cell, the takeovers (:class:`ltbench.probe.Takeover`) still
+    """Per prefix cell, the takeovers (:class:`ltbench.evaluation.probe.Takeover`) still
     to play, one per ``todo`` entry; ``None`` for a cell of full episodes."""
 
     @property
@@ -887,9 +891,9 @@ def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int],
     Episode ``s`` depends on its seed alone (the environment and the policy
     are reseeded at every reset), so playing a subset after a kill gives the
     rows an uninterrupted run would have."""
-    from ltbench.results import provenance
-    from ltbench.runner import episode_row, run_episodes
-    from ltbench.vector_eval import run_prefix_episodes
+    from ltbench.core.results import provenance
+    from ltbench.evaluation.rollout import episode_row, run_episodes
+    from ltbench.evaluation.vector import run_prefix_episodes
 
     kwargs: dict[str, Any] = dict(cell.eval_options)
     if checkpoint is not None:
@@ -921,7 +925,7 @@ def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int],
 def ensure_trained(training: Training, root: Path) -> tuple[Path, bool]:
     """The checkpoint of ``training``: from the cache, else trained into it.
     Returns the folder and whether it was trained now."""
-    from ltbench.experiment import train_policy
+    from ltbench.learning.pipeline import train_policy
 
     folder = root / training.dirname
     if (folder / MARKER).exists():
@@ -952,8 +956,8 @@ def ensure_trained(training: Training, root: Path) -> tuple[Path, bool]:
 def ensure_data(training: Training, root: Path) -> Path:
     """The training data of ``training``, collected once and cached (each
     dataset under its own lock)."""
-    from ltbench.experiment import DATA_OBS_MODE, PLANS, data_version, demonstrations
-    from ltbench.presets import preset
+    from ltbench.core.presets import preset
+    from ltbench.learning.pipeline import DATA_OBS_MODE, PLANS, data_version, demonstrations
 
     spec, p = training.data, preset(training.preset)
     if spec.kind == "path":
@@ -990,7 +994,7 @@ def _collect(out: Path, task: str, episodes: int, seed: int, noise: float, obs_m
     """One collection into ``out``, under a lock of its own: two cells that
     need the same dataset collect it once, and cells that need different
     datasets of the same task never wait for each other."""
-    from ltbench.data import CollectConfig, collect
+    from ltbench.data.collect import CollectConfig, collect
 
     with _locked(out.parent / f".{task.removeprefix('ltbench/')}-{out.name}.lock"):
         report = collect(CollectConfig(task=task, episodes=episodes, out=str(out), seed=seed,
@@ -1001,7 +1005,7 @@ def _collect(out: Path, task: str, episodes: int, seed: int, noise: float, obs_m
 
 def _merged(pool_root: Path, task: str, parts: Callable[[], list[Path]], name: str) -> Path:
     """The pool under ``pool_root``: found, else merged from ``parts()`` (under a lock)."""
-    from ltbench.data import merge_datasets
+    from ltbench.data.collect import merge_datasets
 
     with _locked(pool_root.parent / f".{task.removeprefix('ltbench/')}-{pool_root.name}.lock"):
         existing = sorted(pool_root.glob(f"ltbench/*/{name}-*"))
@@ -1014,8 +1018,8 @@ def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: P
                        obs_mode: str) -> Path:
     """The expert episodes pooled with perturbed ones (each hook on its own
     seeds, ``spec.perturbed`` episodes in all, a quarter of ``n`` by default)."""
-    from ltbench.experiment import PLANS, data_version
-    from ltbench.presets import preset
+    from ltbench.core.presets import preset
+    from ltbench.learning.pipeline import PLANS, data_version
 
     p = preset(training.preset)
     noise, seed = PLANS[p.name].noise, training.train_seed
@@ -1038,8 +1042,8 @@ def _dagger_pool(root: Path, training: Training, driver: Training, checkpoint: P
                  expert: Path, demos: int, rollouts: int, obs_mode: str) -> Path:
     """The expert demonstrations pooled with ``rollouts`` DAgger episodes of
     ``driver``'s checkpoint (seeds 500,000 above the demonstrations')."""
-    from ltbench.experiment import data_version
-    from ltbench.presets import preset
+    from ltbench.core.presets import preset
+    from ltbench.learning.pipeline import data_version
 
     p = preset(training.preset)
     name = f"dagger-{driver.dirname}-n{rollouts}-{data_version()}"
@@ -1057,7 +1061,7 @@ def run_probe(cell: Cell, checkpoint: Path, training: Training, episodes: int | 
     """Call the probe entry with the keyword arguments it declares (the seam
     the memory probe plugs into; see the module docstring) and return its
     result as JSON-ready data: a mapping as it is, else its ``document``."""
-    from ltbench.registry import load_attr
+    from ltbench.core.registry import load_attr
 
     fn = load_attr(entry)
     offered: dict[str, Any] = {
@@ -1076,30 +1080,6 @@ def run_probe(cell: Cell, checkpoint: Path, training: Training, episodes: int | 
 
 
 # ---------------------------------------------------- worker process setup
-PR_SET_PDEATHSIG = 1
-
-
-def die_with_parent(parent: int) -> None:
-    """Make this process exit when ``parent`` does (it was started by it).
-
-    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; everywhere: a daemon thread
-    that polls ``os.getppid()``. A parent already gone by now is caught by
-    the first check."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != parent:
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(_WATCH_S)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="ltbench-parent-watch").start()
-
-
 def _init_local_worker(parent: int) -> None:
     die_with_parent(parent)
     import torch
@@ -1171,7 +1151,7 @@ def takeover_plans(cells: Sequence[Cell], root: Path, workers: int = 1,
     that asks for it and cached under ``root/plans`` (keyed by those and the
     code of the envs and of the plan), so no rerun records its expert
     episodes again."""
-    from ltbench.probe import prefix_plan
+    from ltbench.evaluation.probe import prefix_plan
 
     out: dict[str, list[Any]] = {}
     for cell in cells:
@@ -1256,7 +1236,7 @@ def _run_local(jobs: Sequence[Job], out: Path, workers: int, bars: _Progress) ->
                              initializer=_init_local_worker, initargs=(os.getpid(),)) as pool:
         pending = {pool.submit(run_job, job, str(out), "local"): job for job in jobs}
         while pending:
-            done, _ = wait(list(pending), timeout=_WATCH_S, return_when=FIRST_COMPLETED)
+            done, _ = wait(list(pending), timeout=WATCH_S, return_when=FIRST_COMPLETED)
             bars.poll()
             for future in done:
                 job = pending.pop(future)
@@ -1287,7 +1267,7 @@ def _run_ray(jobs: Sequence[Job], out: Path, workers: int, address: str | None,
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
         pending = {task.remote(job, rows): job for job in jobs}
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1, timeout=_WATCH_S)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=WATCH_S)
             _drain(rows, out)  # the rows of the episodes played so far
             for ref in ready:
                 job = pending.pop(ref)
@@ -1358,7 +1338,7 @@ def run_sweep(spec: SweepSpec, out: str | os.PathLike[str], *, backend: str = "l
     A folder that holds another sweep's rows is refused
     (:func:`check_folder_spec`; ``check_spec=False`` for a caller that
     checks the folder itself, as ``ltbench reproduce`` does per experiment)."""
-    from ltbench.experiment import cache_root
+    from ltbench.learning.pipeline import cache_root
 
     RunOptions(str(out), backend, address, workers)  # checks them
     t0 = time.perf_counter()
@@ -1451,7 +1431,7 @@ def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = No
     file or a folder searched for them): training (and its demonstrations)
     unless cached, the probe unless done, and evaluation per seed.
     Nothing is trained, recorded or written."""
-    from ltbench.experiment import cache_root
+    from ltbench.learning.pipeline import cache_root
 
     folder = Path(out)
     check_folder_spec(folder, spec, add_cells=True)
@@ -1541,7 +1521,7 @@ def _plan_path(cell: Cell, root: Path) -> Path:
 
 
 def _cached_plan(cell: Cell, root: Path) -> list[Any] | None:
-    from ltbench.probe import Takeover
+    from ltbench.evaluation.probe import Takeover
 
     path = _plan_path(cell, root)
     if not path.exists():
@@ -1569,8 +1549,8 @@ FLAG_KEYS = {"policies": "policies", "tasks": "tasks", "modes": "modes",
 
 def add_sweep_flags(p: argparse.ArgumentParser) -> None:
     """The spec's flags (each overrides the config file's key)."""
-    from ltbench.cli import positive_int
-    from ltbench.presets import PRESETS
+    from ltbench.cli.arguments import positive_int
+    from ltbench.core.presets import PRESETS
 
     p.add_argument("--policies", type=csv_list(str), default=None, metavar="A,B")
     p.add_argument("--tasks", type=csv_list(str), default=None, metavar="A,B")
@@ -1590,7 +1570,7 @@ def add_sweep_flags(p: argparse.ArgumentParser) -> None:
 
 
 def add_run_flags(p: argparse.ArgumentParser) -> None:
-    from ltbench.cli import positive_int
+    from ltbench.cli.arguments import positive_int
 
     p.add_argument("--out", default=None, metavar="DIR", help="results.csv goes here")
     p.add_argument("--backend", default=None, choices=BACKENDS)
@@ -1671,9 +1651,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m ltbench.sweep [CONFIG.toml] ...`` (the same as ``ltbench sweep``)."""
-    from ltbench.cli import ArgumentParser
-    from ltbench.errors import LtbenchError
+    """``python -m ltbench.experiments.sweep [CONFIG.toml] ...`` (the same as ``ltbench sweep``)."""
+    from ltbench.cli.arguments import ArgumentParser
+    from ltbench.core.errors import LtbenchError
 
     parser = ArgumentParser(prog="ltbench")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)

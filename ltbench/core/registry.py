@@ -3,7 +3,7 @@
 Every entry is a lazy ``"module:attribute"`` string: nothing is imported until
 it is used, and a third-party package registers its own task, policy or
 command by declaring an entry point in one of the groups below. An unknown
-name raises :class:`~ltbench.errors.UnknownNameError`, which lists the valid
+name raises :class:`~ltbench.core.errors.UnknownNameError`, which lists the valid
 names and suggests the closest one.
 """
 
@@ -14,8 +14,8 @@ from functools import cache
 from importlib.metadata import entry_points
 from typing import Any
 
-from ltbench.errors import UnknownNameError
-from ltbench.types import TaskSpec
+from ltbench.core.errors import UnknownNameError
+from ltbench.core.types import TaskSpec
 
 TASK_GROUP = "ltbench.tasks"
 POLICY_GROUP = "ltbench.policies"
@@ -80,6 +80,16 @@ def policy_factory(name: str) -> Any:
     if name not in eps:
         raise UnknownNameError("policy", name, eps)
     return load_attr(eps[name])
+
+
+def policy_hook(name: str, hook: str) -> Any:
+    """An optional function a policy's plugin offers beside its factory (the
+    factory's module attribute ``hook``), or ``None``: how the benchmarks ask a
+    policy for its own fast-path figures without the core importing it."""
+    eps = policy_entry_points()
+    if name not in eps:
+        raise UnknownNameError("policy", name, eps)
+    return getattr(load_attr(eps[name].partition(":")[0]), hook, None)
 
 
 @cache

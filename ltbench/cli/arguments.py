@@ -1,0 +1,35 @@
+"""Argument types and the parser class every ``ltbench`` subcommand uses.
+
+A leaf module (it imports nothing of ltbench), so that the modules that add
+their own subcommands (collect, probe, report, reproduce, sweep, the
+leaderboard) take these from here, not from :mod:`ltbench.cli.main`, which imports
+them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import NoReturn
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit code 2, no usage dump)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """An argparse type: an integer of at least 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value

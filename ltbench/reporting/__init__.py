@@ -1,0 +1,1 @@
+"""Reporting: tables and plots with their intervals, from results CSVs."""

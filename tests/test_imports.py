@@ -1,0 +1,133 @@
+"""The package's import graph: no circles, a core that loads its plugins only
+through the registry, and a command line whose help needs no torch."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CORE = "ltbench"
+PLUGINS = ("envs", "baselines", "robottt", "leaderboard")
+"""The plugin packages: tasks, baseline policies, RoboTTT and the leaderboard,
+which the core finds through entry points (:mod:`ltbench.core.registry`)."""
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for package in (CORE, *PLUGINS):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+            out[name] = path
+    return out
+
+
+def _type_checking_only(tree: ast.Module) -> set[int]:
+    """Line numbers of the imports under ``if TYPE_CHECKING:`` (never run)."""
+    lines = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            for inner in node.body:
+                for sub in ast.walk(inner):
+                    lines.add(getattr(sub, "lineno", -1))
+    return lines
+
+
+def _imports(path: Path) -> Iterator[str]:
+    """Every module an import statement names, at any depth of the file."""
+    tree = ast.parse(path.read_text())
+    skip = _type_checking_only(tree)
+    for node in ast.walk(tree):
+        if getattr(node, "lineno", None) in skip:
+            continue
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.module
+            yield from (f"{node.module}.{a.name}" for a in node.names)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the project's modules it imports (a name resolves to its
+    longest known module: ``from ltbench.data.collect import X`` is ``ltbench.data.collect``)."""
+    modules = _modules()
+    graph: dict[str, set[str]] = {name: set() for name in modules}
+    for name, path in modules.items():
+        for target in _imports(path):
+            while target and target not in modules:
+                target = target.rpartition(".")[0]
+            if target and target != name and not name.startswith(target + "."):
+                graph[name].add(target)
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 10_000))
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_walk_finds_a_planted_circle_and_a_planted_plugin_import() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert circles(graph) == [["a", "b", "c"]]
+    real = import_graph()
+    assert "ltbench.core.registry" in real["ltbench"], "the walk must see the package's imports"
+    assert any("ltbench.learning.learned" in deps for name, deps in real.items()
+               if name.startswith("baselines")), "plugins import the core"
+
+
+def test_no_module_imports_itself_back_in_a_circle() -> None:
+    assert circles(import_graph()) == []
+
+
+def test_the_core_imports_no_plugin() -> None:
+    bad = sorted((name, dep) for name, deps in import_graph().items()
+                 if name.split(".")[0] == CORE for dep in deps
+                 if dep.split(".")[0] in PLUGINS)
+    assert bad == [], "the core reaches a plugin only through the registry: " + repr(bad)
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["list"]])
+def test_the_command_line_answers_help_and_list_without_torch(argv: list[str]) -> None:
+    code = ("import sys\nfrom ltbench.cli.main import main\n"
+            f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+            "print('TORCH' if 'torch' in sys.modules else 'NO TORCH')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120, cwd=ROOT).stdout
+    assert out.strip().splitlines()[-1] == "NO TORCH"
