@@ -20,9 +20,15 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ltbench demo --out demo_out
 
+# mypy reads the tree as it installs: ltbench with the plugin folders under it
+# (pyproject's package-dir), as links in build/lint (the editable install's
+# import hook is nothing mypy can follow).
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy
+	rm -rf build/lint && mkdir -p build/lint/ltbench
+	for f in ltbench/*; do ln -s "$(CURDIR)/$$f" build/lint/ltbench/; done
+	for p in envs baselines robottt leaderboard; do ln -s "$(CURDIR)/$$p" build/lint/ltbench/$$p; done
+	cd build/lint && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml
 
 sysdeps:
 	bash .ci/system-deps

@@ -1,7 +1,7 @@
 """ltbench's MuJoCo tasks and the framework they share.
 
 This package never imports torch. Importing it is cheap: the simulator code
-loads only when a task is built (``envs.specs`` holds the registry entries).
+loads only when a task is built (``ltbench.envs.specs`` holds the registry entries).
 """
 
 import os

@@ -51,10 +51,12 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from envs.mechanics import Welds
-from envs.perturbation import Hook, PerturbationRunner, resolve_schedules
-from envs.rubric import RubricResult
-from envs.scene import (
+from ltbench.core.errors import ActionError, ConfigError, UnknownNameError
+from ltbench.core.types import ACTION_DIM, ARM_NAMES, CAMERAS, OBS_MODES, TaskSpec
+from ltbench.envs.mechanics import Welds
+from ltbench.envs.perturbation import Hook, PerturbationRunner, resolve_schedules
+from ltbench.envs.rubric import RubricResult
+from ltbench.envs.scene import (
     MAX_OPENING,
     TABLE_HALF,
     TABLE_Z,
@@ -63,9 +65,7 @@ from envs.scene import (
     euler_delta_quat,
     quat_mul,
 )
-from envs.visibility import Visibility
-from ltbench.core.errors import ActionError, ConfigError, UnknownNameError
-from ltbench.core.types import ACTION_DIM, ARM_NAMES, CAMERAS, OBS_MODES, TaskSpec
+from ltbench.envs.visibility import Visibility
 
 MAX_SPEED = 0.15
 """Largest mocap speed in m/s (an action of 1 on one axis)."""

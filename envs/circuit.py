@@ -3,7 +3,7 @@
 Read top to bottom: constants, the MJCF build, the named physics accessors,
 the task logic and rubric, the one-shot demonstration (the scripted hand),
 the scripted expert, the perturbation hook. The 80-configuration table, the
-split and the instruction text live in :mod:`envs.circuit_configs`.
+split and the instruction text live in :mod:`ltbench.envs.circuit_configs`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv, grasp_weld
-from envs.circuit_configs import (
+from ltbench.core.errors import ConfigError
+from ltbench.core.types import ARM_NAMES, TaskSpec
+from ltbench.envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv, grasp_weld
+from ltbench.envs.circuit_configs import (
     CONDUCTORS,
     LOADS,
     N_CONFIGS,
@@ -28,12 +30,12 @@ from envs.circuit_configs import (
     split_ids,
     split_of,
 )
-from envs.circuit_configs import config as config_by_id
-from envs.mechanics import SnapFit, add_weld, reduce_symmetry_rows
-from envs.parts import add_socket, set_free_pose
-from envs.perturbation import Hook, PerturbationSchedule
-from envs.rubric import RubricResult
-from envs.scene import (
+from ltbench.envs.circuit_configs import config as config_by_id
+from ltbench.envs.mechanics import SnapFit, add_weld, reduce_symmetry_rows
+from ltbench.envs.parts import add_socket, set_free_pose
+from ltbench.envs.perturbation import Hook, PerturbationSchedule
+from ltbench.envs.rubric import RubricResult
+from ltbench.envs.scene import (
     PALM_HALF,
     TABLE_Z,
     TIP_BELOW_PALM,
@@ -43,9 +45,7 @@ from envs.scene import (
     compile_model,
     quat_mul,
 )
-from envs.specs import CIRCUIT
-from ltbench.core.errors import ConfigError
-from ltbench.core.types import ARM_NAMES, TaskSpec
+from ltbench.envs.specs import CIRCUIT
 
 # ------------------------------------------------------------------ constants
 PARTS = ("red_led", "green_led", "colorful_led", "lamp", "motor", "wire_a", "wire_b",
@@ -94,7 +94,7 @@ LANDING = 0.0008
 XY_TOLERANCE = 0.0015
 YAW_TOLERANCE = np.radians(2.0)
 GRASP_BELOW_PALM = PALM_HALF[2] + 0.03
-"""Depth of the grasp site below the palm (envs.scene)."""
+"""Depth of the grasp site below the palm (ltbench.envs.scene)."""
 GRASP_ABOVE_CENTRE = 0.002
 MOCAP_TRAVEL_Z = TABLE_Z + 0.17
 """Palm height while travelling: fingertips 11 cm above the table."""
@@ -184,9 +184,9 @@ class CircuitEnv(LtbenchEnv):
     body: a 3.2 cm square base (grasped by its sides) with its feature on
     top (a bulb, a rotor, a stripe, a cap). A part snaps into a free socket
     when a gripper lets go of it within 5 mm and 10 degrees (modulo a
-    quarter turn) of the socket (``envs.mechanics.SnapFit``); an installed
+    quarter turn) of the socket (``ltbench.envs.mechanics.SnapFit``); an installed
     part cannot be grasped again. The target (one of the 80 configurations
-    of ``envs.circuit_configs``) puts a load in L and conductors in R (and M
+    of ``ltbench.envs.circuit_configs``) puts a load in L and conductors in R (and M
     for three pieces), assembled left-first (L, M, R) or right-first (R, M,
     L). The circuit is *powered* when L holds a load, R a conductor, M a
     conductor or nothing, every switch in it is on and every press button
@@ -197,7 +197,7 @@ class CircuitEnv(LtbenchEnv):
     rotor.
 
     ## Action Space
-    The framework's 16-dimensional action (``envs.base``). In the
+    The framework's 16-dimensional action (``ltbench.envs.base``). In the
     demonstration phase of ``one_shot`` mode actions are checked (shape,
     finite) and then ignored: the arms stay parked.
 
@@ -213,7 +213,7 @@ class CircuitEnv(LtbenchEnv):
     ``hand`` (the demonstration's scripted hand; out of sight, zeros, in the
     robot phase and in ``language`` mode). ``instruction``: the target in
     words in ``language`` mode (``"assemble red LED in left, switch in
-    right, left first"``, see ``envs.circuit_configs``), always
+    right, left first"``, see ``ltbench.envs.circuit_configs``), always
     ``"assemble circuit"`` in ``one_shot`` mode. ``phase``: 1 during the
     demonstration, else 0. ``hidden`` (privileged): the target
     configuration, 13 flags: the load in L (5, one-hot), M (empty, wire,

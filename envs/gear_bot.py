@@ -14,13 +14,14 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from envs.base import CAMERA_NAMES, grasp_weld
-from envs.mechanics import SnapFit, Tolerance, add_weld, holder
-from envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
-from envs.parts import set_free_pose
-from envs.perturbation import Hook, PerturbationSchedule
-from envs.rubric import RubricResult
-from envs.scene import (
+from ltbench.core.types import ARM_NAMES, CAMERAS, TaskSpec
+from ltbench.envs.base import CAMERA_NAMES, grasp_weld
+from ltbench.envs.mechanics import SnapFit, Tolerance, add_weld, holder
+from ltbench.envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
+from ltbench.envs.parts import set_free_pose
+from ltbench.envs.perturbation import Hook, PerturbationSchedule
+from ltbench.envs.rubric import RubricResult
+from ltbench.envs.scene import (
     PALM_HALF,
     TABLE_Z,
     GripperModel,
@@ -31,9 +32,8 @@ from envs.scene import (
     quat_angle,
     quat_mul,
 )
-from envs.specs import GEAR_BOT
-from envs.visibility import Visibility
-from ltbench.core.types import ARM_NAMES, CAMERAS, TaskSpec
+from ltbench.envs.specs import GEAR_BOT
+from ltbench.envs.visibility import Visibility
 
 # ------------------------------------------------------------------ geometry
 CHASSIS_HALF = (0.09, 0.05, 0.065)
@@ -265,7 +265,7 @@ class GearBotEnv(ScriptedArmsEnv):
     parts remain: they wait inside the housing, which no camera sees into.
 
     ## Action Space
-    The framework's 16-dimensional action (``envs.base``).
+    The framework's 16-dimensional action (``ltbench.envs.base``).
 
     ## Observation Space
     The framework's observation. ``objects`` rows, in order, each a role

@@ -10,7 +10,7 @@ and restoring a simulator state restores the attachments too
 (``eq_active`` is part of ``mjSTATE_INTEGRATION``; ``eq_data`` is saved
 beside it).
 
-- **Grasp** (run by ``envs.base.LtbenchEnv``): a part is welded to the palm
+- **Grasp** (run by ``ltbench.envs.base.LtbenchEnv``): a part is welded to the palm
   when the grip command closes the fingers with the part's centre near the
   grasp site, and released when the grip opens.
 - **Snap-fit** (:class:`SnapFit`): a part's insertion site snaps to a socket
@@ -42,9 +42,9 @@ import numpy as np
 import numpy.typing as npt
 from dm_control import mjcf
 
-from envs.scene import quat_angle
 from ltbench.core.errors import UnknownNameError
 from ltbench.core.types import ARM_NAMES
+from ltbench.envs.scene import quat_angle
 
 _REL_POS = slice(3, 6)
 _REL_QUAT = slice(6, 10)

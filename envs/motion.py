@@ -15,9 +15,9 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv
-from envs.scene import quat_angle, quat_mul
 from ltbench.core.types import ARM_NAMES
+from ltbench.envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv
+from ltbench.envs.scene import quat_angle, quat_mul
 
 ANGLE_READY = math.radians(2.0)
 """A hand this close to its target orientation counts as turned."""

@@ -2,7 +2,7 @@
 
 Each builder adds plain bodies to an ``mjcf`` tree (to ``parent``, the world
 body by default) and returns a small record of the compiled element names,
-so task code and the attachment classes of :mod:`envs.mechanics` refer to
+so task code and the attachment classes of :mod:`ltbench.envs.mechanics` refer to
 parts by name only:
 
 - :func:`add_box_part`, :func:`add_cylinder_part`: a graspable part on a
@@ -18,7 +18,7 @@ parts by name only:
   the bit, away from the handle; optionally standing in a fixed fork dock.
 
 Weld equality constraints for grasps and snap-fits are declared separately
-with :func:`envs.mechanics.add_weld`. Frames as in :mod:`envs.scene`: z up,
+with :func:`ltbench.envs.mechanics.add_weld`. Frames as in :mod:`ltbench.envs.scene`: z up,
 positions in metres.
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 from dm_control import mjcf
 
-from envs.mechanics import Screw
+from ltbench.envs.mechanics import Screw
 
 Vec3 = tuple[float, float, float]
 RGBA = tuple[float, float, float, float]
@@ -89,7 +89,7 @@ class ScrewModel:
     speed: float
 
     def mechanism(self) -> Screw:
-        """The :class:`envs.mechanics.Screw` that drives this screw."""
+        """The :class:`ltbench.envs.mechanics.Screw` that drives this screw."""
         return Screw(self.joint, self.actuator, self.head_site, self.turns_to_tighten, self.speed)
 
 

@@ -13,8 +13,9 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from envs.base import WORKSPACE_LOW, grasp_weld
-from envs.mechanics import (
+from ltbench.core.types import ARM_NAMES, TaskSpec
+from ltbench.envs.base import WORKSPACE_LOW, grasp_weld
+from ltbench.envs.mechanics import (
     DRILL_TOLERANCE,
     Drill,
     SnapFit,
@@ -25,11 +26,11 @@ from envs.mechanics import (
     holder,
     pose_error,
 )
-from envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
-from envs.parts import add_screw, set_free_pose
-from envs.perturbation import Hook, PerturbationSchedule
-from envs.rubric import PrefixRubric, RubricResult
-from envs.scene import (
+from ltbench.envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
+from ltbench.envs.parts import add_screw, set_free_pose
+from ltbench.envs.perturbation import Hook, PerturbationSchedule
+from ltbench.envs.rubric import PrefixRubric, RubricResult
+from ltbench.envs.scene import (
     PALM_HALF,
     TABLE_Z,
     GripperModel,
@@ -40,8 +41,7 @@ from envs.scene import (
     quat_angle,
     quat_mul,
 )
-from envs.specs import PUP_GO_CAR
-from ltbench.core.types import ARM_NAMES, TaskSpec
+from ltbench.envs.specs import PUP_GO_CAR
 
 # ------------------------------------------------------------------ geometry
 CAR_HALF = (0.07, 0.035, 0.04)
@@ -182,7 +182,7 @@ class PupGoCarEnv(ScriptedArmsEnv):
     screw and hands the drill back to the left hand.
 
     ## Action Space
-    The framework's 16-dimensional action (``envs.base``): per arm
+    The framework's 16-dimensional action (``ltbench.envs.base``): per arm
     ``[dx, dy, dz, droll, dpitch, dyaw, grip, trigger]``. The trigger turns
     a screw while the drill is held and its tip is on the screw head.
 

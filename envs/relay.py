@@ -13,12 +13,12 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv
-from envs.perturbation import Hook, PerturbationSchedule
-from envs.rubric import PrefixRubric, RubricResult
-from envs.scene import TABLE_Z, TIP_BELOW_PALM, add_grippers, build_arena, compile_model
-from envs.specs import RELAY
 from ltbench.core.types import TaskSpec
+from ltbench.envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv
+from ltbench.envs.perturbation import Hook, PerturbationSchedule
+from ltbench.envs.rubric import PrefixRubric, RubricResult
+from ltbench.envs.scene import TABLE_Z, TIP_BELOW_PALM, add_grippers, build_arena, compile_model
+from ltbench.envs.specs import RELAY
 
 PAD_HALF = (0.035, 0.035, 0.008)
 BUTTON_SIZE = (0.028, 0.008)
@@ -73,7 +73,7 @@ class RelayEnv(LtbenchEnv):
     expert, says whether to go to B or to the button.
 
     ## Action Space
-    The framework's 16-dimensional action (``envs.base``). Only the right arm's
+    The framework's 16-dimensional action (``ltbench.envs.base``). Only the right arm's
     translation matters; the fingers start closed.
 
     ## Observation Space

@@ -9,7 +9,7 @@ from ltbench.core.types import TaskSpec
 
 RELAY = TaskSpec(
     id="ltbench/Relay-v0",
-    entry_point="envs.relay:RelayEnv",
+    entry_point="ltbench.envs.relay:RelayEnv",
     modes=("language",),
     hooks=("push_gripper",),
     n_configs=1,
@@ -22,7 +22,7 @@ RELAY = TaskSpec(
 
 PUP_GO_CAR = TaskSpec(
     id="ltbench/PupGoCar-v0",
-    entry_point="envs.pup_go_car:PupGoCarEnv",
+    entry_point="ltbench.envs.pup_go_car:PupGoCarEnv",
     modes=("language",),
     hooks=("remove_roof", "remove_tire"),
     n_configs=1,
@@ -34,7 +34,7 @@ PUP_GO_CAR = TaskSpec(
 
 CIRCUIT = TaskSpec(
     id="ltbench/Circuit-v0",
-    entry_point="envs.circuit:CircuitEnv",
+    entry_point="ltbench.envs.circuit:CircuitEnv",
     modes=("language", "one_shot"),
     hooks=("remove_component",),
     n_configs=80,
@@ -47,7 +47,7 @@ CIRCUIT = TaskSpec(
 
 GEAR_BOT = TaskSpec(
     id="ltbench/GearBot-v1",
-    entry_point="envs.gear_bot:GearBotEnv",
+    entry_point="ltbench.envs.gear_bot:GearBotEnv",
     modes=("language",),
     hooks=("remove_wheel",),
     n_configs=1,

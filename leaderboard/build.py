@@ -1,6 +1,6 @@
 """``ltbench leaderboard build``: the board as Markdown and a static HTML page.
 
-From every ``BOARD/<id>/entry.json`` (:mod:`leaderboard.evaluate`) it writes,
+From every ``BOARD/<id>/entry.json`` (:mod:`ltbench.leaderboard.evaluate`) it writes,
 under ``--out``:
 
 - ``leaderboard.md`` and ``index.html``: a scores table (per task: mean
@@ -11,7 +11,7 @@ under ``--out``:
   official entries first, then by mean score;
 - ``scaling.png`` and ``scaling.svg``: mean score per task and probe
   accuracy against each entry's claimed context length (entries at the same
-  length side by side); references (:mod:`leaderboard.references`: the
+  length side by side); references (:mod:`ltbench.leaderboard.references`: the
   expert, random and the stage oracle, ltbench's own policies run
   in-process) as dashed lines across, their intervals as bands;
 - ``entries/<id>/episodes.csv`` (and ``probe.csv``): copies of the raw CSVs
@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from leaderboard.evaluate import ENTRY_FILE
+from ltbench.leaderboard.evaluate import ENTRY_FILE
 
 PLOT_STEM = "scaling"
 REFERENCE_STYLES = (("0.1", "--"), ("0.45", ":"), ("0.65", "-."))

@@ -1,6 +1,6 @@
 """The sandboxed side: load a submission's policy and serve it over the pipe.
 
-Run by :mod:`leaderboard.sandbox` as ``python -I -m leaderboard.child
+Run by :mod:`ltbench.leaderboard.sandbox` as ``python -I -m ltbench.leaderboard.child
 FOLDER ENTRY_POINT`` inside the sandbox (own network and mount namespaces,
 a read-only filesystem but for a scratch folder, no capabilities, resource
 limits). ``FOLDER`` is the staged copy of the submission; it goes first on
@@ -25,7 +25,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from leaderboard.protocol import (
+from ltbench.leaderboard.protocol import (
     ProtocolError,
     read_message_blocking,
     space_from_json,

@@ -51,7 +51,7 @@ def register(subparsers: Any) -> None:
         "reference", help="evaluate one of ltbench's own reference policies (the expert, "
                           "random, a privileged learned policy) in-process and write its entry")
     r.add_argument("which", metavar="expert|random|WEIGHTS",
-                   help="expert, random, or a weights file written by leaderboard.weights")
+                   help="expert, random, or a weights file written by ltbench.leaderboard.weights")
     r.add_argument("--name", default=None, help="the entry's name (default from the policy)")
     r.add_argument("--control-hz", type=float, default=5.0,
                    help="control rate of expert and random (a weights file's own rate wins)")
@@ -61,8 +61,8 @@ def register(subparsers: Any) -> None:
 
 def _plan_arguments(p: Any, sandbox: bool = True) -> None:
     """The evaluation plan's options, shared by ``submit`` and ``leaderboard reference``."""
-    from leaderboard.evaluate import EVAL_SEED_START, OFFICIAL_LATENCY_POSITIONS
-    from leaderboard.sandbox import SandboxLimits
+    from ltbench.leaderboard.evaluate import EVAL_SEED_START, OFFICIAL_LATENCY_POSITIONS
+    from ltbench.leaderboard.sandbox import SandboxLimits
 
     limits = SandboxLimits()
     p.add_argument("--board", default=DEFAULT_BOARD, help=f"entries folder ({DEFAULT_BOARD})")
@@ -96,10 +96,11 @@ def _plan_arguments(p: Any, sandbox: bool = True) -> None:
 
 
 def _plan(args: argparse.Namespace) -> Any:
-    """The :class:`leaderboard.evaluate.EvalPlan` of ``submit``'s or ``reference``'s options."""
-    from leaderboard.evaluate import EvalPlan
-    from leaderboard.sandbox import SandboxLimits
+    """The :class:`ltbench.leaderboard.evaluate.EvalPlan` of ``submit``'s or
+    ``reference``'s options."""
     from ltbench.core.errors import ConfigError
+    from ltbench.leaderboard.evaluate import EvalPlan
+    from ltbench.leaderboard.sandbox import SandboxLimits
 
     base = SandboxLimits()
     secret: bytes | None = None
@@ -122,8 +123,8 @@ def _plan(args: argparse.Namespace) -> Any:
 
 def cmd_submit(args: argparse.Namespace) -> int:
     """Each folder in turn; a refused or failing one never stops the others."""
-    from leaderboard.evaluate import evaluate
-    from leaderboard.submission import SubmissionError, validate
+    from ltbench.leaderboard.evaluate import evaluate
+    from ltbench.leaderboard.submission import SubmissionError, validate
 
     plan = _plan(args)
     refused = 0
@@ -149,7 +150,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 def cmd_reference(args: argparse.Namespace) -> int:
-    from leaderboard.references import evaluate_reference
+    from ltbench.leaderboard.references import evaluate_reference
 
     path = evaluate_reference(args.which, _plan(args), args.board, name=args.name,
                               control_hz=args.control_hz)
@@ -163,7 +164,7 @@ def cmd_reference(args: argparse.Namespace) -> int:
 
 
 def cmd_build(args: argparse.Namespace) -> int:
-    from leaderboard.build import build
+    from ltbench.leaderboard.build import build
 
     pages = build(args.board, args.out)
     for label, path in pages.items():

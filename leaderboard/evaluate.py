@@ -8,7 +8,7 @@ configurations, spread evenly); the memory probe (:mod:`ltbench.evaluation.probe
 ``probe_episodes`` held-out expert episodes; and the per-step latency at
 the context positions ``latency_positions``, on the first task the policy
 can be built for. The policy runs in the sandbox
-(:mod:`leaderboard.sandbox`) the whole time.
+(:mod:`ltbench.leaderboard.sandbox`) the whole time.
 
 A failure (exception, crash, hang, bad action, memory) ends its episode with
 score 0, is recorded with its kind and message, and a fresh sandbox starts
@@ -49,8 +49,6 @@ from typing import Any
 
 import numpy as np
 
-from leaderboard.sandbox import PolicyFailure, SandboxedPolicy, SandboxLimits
-from leaderboard.submission import Submission, stage
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import batch_obs
 from ltbench.core.results import COLUMNS, append_rows, provenance
@@ -58,6 +56,8 @@ from ltbench.core.stats import bootstrap_interval, proportion_interval
 from ltbench.core.types import EpisodeResult
 from ltbench.data.collect import EVAL_SEED_START
 from ltbench.evaluation.rollout import Rollout, episode_row
+from ltbench.leaderboard.sandbox import PolicyFailure, SandboxedPolicy, SandboxLimits
+from ltbench.leaderboard.submission import Submission, stage
 
 OFFICIAL_LATENCY_POSITIONS = (16, 1024, 8192)
 MIN_SECRET_BYTES = 16
@@ -366,7 +366,7 @@ def evaluate(submission: Submission, plan: EvalPlan, board: str | Path,
 
     Its policies run each in a sandbox, from a staged copy of its folder;
     ``starter`` replaces that for ltbench's own reference policies
-    (:mod:`leaderboard.references`), which run in this process."""
+    (:mod:`ltbench.leaderboard.references`), which run in this process."""
     say = log or (lambda text: print(text, file=sys.stderr, flush=True))
     started = time.perf_counter()
     board = Path(board)

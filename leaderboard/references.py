@@ -8,13 +8,13 @@ only ``state``, ``rgb`` or ``state+rgb``:
   state and the stage); the upper bound. Its probe is the recorded expert's
   own chunks (accuracy 1.0 by construction);
 - ``random``: uniform random actions; the floor;
-- a weights file (:mod:`leaderboard.weights`) of a learned policy that
+- a weights file (:mod:`ltbench.leaderboard.weights`) of a learned policy that
   observes ``privileged``: the stage oracle ``oracle_stage``, told the stage
   a memory policy has to remember; the gap between it and ``single_step``
   is the task's memory gap.
 
 They are ltbench's own code, so they run in the evaluator's process (no
-sandbox) under the same :class:`leaderboard.evaluate.EvalPlan` as a
+sandbox) under the same :class:`ltbench.leaderboard.evaluate.EvalPlan` as a
 submission: the same seeds, configurations, probe episodes and latency
 positions (their latency has no pipe in it). Their entries say
 ``"reference": true`` and the page labels them as references.
@@ -30,11 +30,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from leaderboard.evaluate import EvalPlan, PolicyStarter, evaluate
-from leaderboard.sandbox import SandboxLimits
-from leaderboard.submission import Submission, weight_elements
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import Policy, make_policy
+from ltbench.leaderboard.evaluate import EvalPlan, PolicyStarter, evaluate
+from ltbench.leaderboard.sandbox import SandboxLimits
+from ltbench.leaderboard.submission import Submission, weight_elements
 
 SCRIPTED = {
     "expert": "scripted expert (reads the simulator)",
@@ -46,7 +46,7 @@ CONTACT = "https://github.com/ltbench/ltbench/issues"
 
 @dataclass(frozen=True)
 class InProcess:
-    """A :data:`leaderboard.evaluate.Starter` for a trusted policy built in this process."""
+    """A :data:`ltbench.leaderboard.evaluate.Starter` for a trusted policy built in this process."""
 
     build: Callable[[Any, int, int], Policy]
     """``build(env, num_envs, seed)``."""
@@ -76,7 +76,7 @@ def reference(which: str, *, name: str | None = None, control_hz: float = 5.0,
     path = Path(which)
     if not path.is_file():
         raise ConfigError(f"reference {which!r}: not 'expert', 'random' or a weights file")
-    from leaderboard.weights import load, read_record
+    from ltbench.leaderboard.weights import load, read_record
 
     spec, task = read_record(path)
     record = _record(name or f"{spec.name} (reference, {spec.preset}, "

@@ -68,16 +68,16 @@ from typing import Any
 
 import numpy as np
 
-from leaderboard.protocol import (
+from ltbench.core.errors import ConfigError, LtbenchError
+from ltbench.core.policy import Policy
+from ltbench.core.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
+from ltbench.leaderboard.protocol import (
     ProtocolError,
     encode,
     read_message,
     space_to_json,
     write_all,
 )
-from ltbench.core.errors import ConfigError, LtbenchError
-from ltbench.core.policy import Policy
-from ltbench.core.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
 STDERR_TAIL_BYTES = 16 * 1024
 """How much of a policy's standard error is kept for failure messages."""
@@ -141,7 +141,8 @@ _SYSTEM_PATHS = ("/usr", "/bin", "/sbin", "/lib", "/lib32", "/lib64", "/libx32",
 """Host paths every sandbox sees, read-only: the system's programs and shared
 libraries, the loader's cache, and the CPU list that torch reads."""
 
-_PACKAGES = ("leaderboard", "ltbench", "envs", "baselines", "robottt")
+_PACKAGES = ("ltbench", "ltbench.envs", "ltbench.baselines", "ltbench.robottt",
+             "ltbench.leaderboard")
 """The packages a policy may import from ltbench's own install."""
 
 _uids = itertools.count()
@@ -244,7 +245,7 @@ def _readable(folder: Path) -> None:
 
 
 class PolicyProcess:
-    """One sandboxed ``leaderboard.child`` process and its pipes."""
+    """One sandboxed ``ltbench.leaderboard.child`` process and its pipes."""
 
     def __init__(self, folder: Path, entry_point: str, limits: SandboxLimits) -> None:
         check_sandbox_tools()
@@ -259,7 +260,7 @@ class PolicyProcess:
             "sh", "-c", _SANDBOX_SCRIPT, "sandbox", str(self._root), str(self.uid),
             str(limits.scratch_mib), str(len(binds)), *binds,
             str(len(limits.hidden)), *limits.hidden, str(folder),
-            sys.executable, "-I", "-m", "leaderboard.child", str(folder), entry_point,
+            sys.executable, "-I", "-m", "ltbench.leaderboard.child", str(folder), entry_point,
         ]
         env = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
                "HOME": "/tmp", "TMPDIR": "/tmp", "LANG": "C.UTF-8", "OMP_NUM_THREADS": "1",

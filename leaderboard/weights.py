@@ -8,14 +8,14 @@ tensors, with the record (``ltbench_spec``) and the task (``ltbench_task``)
 in its safetensors metadata: one file is the whole checkpoint.
 
 :func:`make` is a ready submission factory for such files (a submission's
-``policy.py`` can be ``from leaderboard.weights import make``): it picks the
+``policy.py`` can be ``from ltbench.leaderboard.weights import make``): it picks the
 file trained on the task asked for and rebuilds the policy its record names
 through the policy registry (``ltbench.policies``), exactly as ``ltbench
 eval --checkpoint`` builds it. For a task it has no file for, or a control
 rate other than the one trained at, it raises, and the board records that
 task's episodes as failures naming the reason.
 
-    python -m leaderboard.weights CHECKPOINT_DIR TASK OUT.safetensors
+    python -m ltbench.leaderboard.weights CHECKPOINT_DIR TASK OUT.safetensors
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def read_record(path: str | Path) -> tuple[PolicySpec, str]:
         meta = f.metadata() or {}
     if SPEC_KEY not in meta or TASK_KEY not in meta:
         raise ConfigError(f"{path.name} has no {SPEC_KEY!r} and {TASK_KEY!r} metadata "
-                          f"(write it with leaderboard.weights.export)")
+                          f"(write it with ltbench.leaderboard.weights.export)")
     return PolicySpec.from_json(meta[SPEC_KEY]), task_id(meta[TASK_KEY])
 
 
@@ -93,5 +93,5 @@ def make(*, task: str, num_envs: int, seed: int | None, weights: list[Path],
 
 if __name__ == "__main__":
     if len(sys.argv) != 4:
-        sys.exit("usage: python -m leaderboard.weights CHECKPOINT_DIR TASK OUT.safetensors")
+        sys.exit("usage: python -m ltbench.leaderboard.weights CHECKPOINT_DIR TASK OUT.safetensors")
     print(export(sys.argv[1], sys.argv[2], sys.argv[3]))

@@ -16,7 +16,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 from ltbench.core.registry import register_gymnasium
 
-__version__ = "0.1.0"
+__version__ = "0.1.1"
 
 register_gymnasium()
 

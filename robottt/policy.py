@@ -2,7 +2,7 @@
 
 ``make`` is the ``ltbench.policies`` entry point (``robottt``). It builds a
 :class:`ltbench.learning.learned.LearnedPolicy` whose blocks each carry a
-:class:`robottt.ttt.TTTLayer`, 16 register tokens by default (a ``model``
+:class:`ltbench.robottt.ttt.TTTLayer`, 16 register tokens by default (a ``model``
 override sets another count: the ``tiny`` preset passes 4), context length
 64 unless told, and the commit rule of :meth:`ltbench.learning.model.PolicyModel.sample`
 (:data:`ltbench.core.types.COMMITS`: ``"noise"``, the default, commits from one
@@ -13,7 +13,7 @@ Decisions fixed here:
 
 - The layer's options travel in ``ModelConfig.temporal`` (``"ttt-mlp-all"``,
   ``"ttt-linear-state+action"``, ...), which the checkpoint's
-  ``config.json`` records, so the module-level :func:`robottt.ttt.ttt_factory`
+  ``config.json`` records, so the module-level :func:`ltbench.robottt.ttt.ttt_factory`
   rebuilds the same layer from ``load_checkpoint`` alone.
 - ``fast_model`` and ``tokens`` default to ``None``: ``"mlp"`` and ``"all"``
   for a fresh policy, the checkpoint's own when loading one (naming a
@@ -40,7 +40,7 @@ from safetensors.torch import load_file
 from ltbench.core.errors import ConfigError
 from ltbench.learning.learned import LearnedPolicy, PolicySpec, build_policy
 from ltbench.learning.model import DEFAULT_COMMIT, ModelConfig, PolicyModel
-from robottt.ttt import parse_temporal, temporal_name, ttt_factory
+from ltbench.robottt.ttt import parse_temporal, temporal_name, ttt_factory
 
 NAME = "robottt"
 DEFAULT_REGISTERS = 16
@@ -138,6 +138,6 @@ def init_from_single_step(model: PolicyModel, checkpoint_dir: str | Path) -> lis
 def bench_fast_paths(repeats: int) -> dict[str, Any]:
     """``ltbench bench train``'s figure for RoboTTT (:func:`ltbench.core.registry.policy_hook`):
     the analytic inner gradient against autograd."""
-    from robottt.ttt import inner_update_speed
+    from ltbench.robottt.ttt import inner_update_speed
 
     return {"inner_gradient": inner_update_speed(repeats=max(10, 10 * repeats))}

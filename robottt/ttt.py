@@ -70,7 +70,7 @@ Decisions fixed here (DESIGN 6 fixes the rest):
   layer: ``4 d^2`` projections, ``n_heads (8 hd^2 + 5 hd)`` of ``W0`` (mlp;
   ``hd^2 + hd`` linear), ``d n_heads + n_heads`` inner learning rate, ``6 d``
   of LayerNorms: 25 540 at d 64, 4 heads (the figure GDN is matched to,
-  ``baselines.gdn.ttt_layer_parameter_count``, leaves out the norms).
+  ``ltbench.baselines.gdn.ttt_layer_parameter_count``, leaves out the norms).
 - Initialisation as ttt-lm: ``W0`` matrices normal(0, 0.02), biases zero,
   inner LN scale 1 and shift 0, the learning-rate projection normal(0, 0.02)
   with zero bias (so ``eta`` starts at 0.05).

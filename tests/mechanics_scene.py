@@ -1,7 +1,7 @@
 """Mechanics-v0: a test-only task that exercises every attachment mechanism.
 
 One graspable square peg, one socket it snaps into, one screw and a
-graspable drill standing in a fork dock, all built from ``envs.parts``. It
+graspable drill standing in a fork dock, all built from ``ltbench.envs.parts``. It
 is not registered; the tests build it directly.
 """
 
@@ -13,9 +13,10 @@ from typing import Any, ClassVar
 import mujoco
 import numpy as np
 
-from envs.base import LtbenchEnv, grasp_weld
-from envs.mechanics import Drill, SnapFit, add_weld, drive_screws, reduce_symmetry
-from envs.parts import (
+from ltbench.core.types import ARM_NAMES
+from ltbench.envs.base import LtbenchEnv, grasp_weld
+from ltbench.envs.mechanics import Drill, SnapFit, add_weld, drive_screws, reduce_symmetry
+from ltbench.envs.parts import (
     SCREW_BOSS,
     add_box_part,
     add_drill,
@@ -23,9 +24,8 @@ from envs.parts import (
     add_socket,
     set_free_pose,
 )
-from envs.rubric import PrefixRubric, RubricResult
-from envs.scene import TABLE_Z, GripperModel, add_grippers, build_arena, compile_model
-from ltbench.core.types import ARM_NAMES
+from ltbench.envs.rubric import PrefixRubric, RubricResult
+from ltbench.envs.scene import TABLE_Z, GripperModel, add_grippers, build_arena, compile_model
 
 PEG_HALF = (0.012, 0.012, 0.03)
 PEG_XY = (-0.15, 0.0)
@@ -48,7 +48,7 @@ class MechanicsEnv(LtbenchEnv):
     """Grasp the peg, snap it into the socket, tighten the screw with the drill.
 
     ## Description
-    A test scene for ``envs.mechanics``: a 2.4 x 2.4 x 6 cm square peg (4-fold
+    A test scene for ``ltbench.envs.mechanics``: a 2.4 x 2.4 x 6 cm square peg (4-fold
     symmetric about its vertical axis), a socket plate, a table-mounted screw
     (two turns to tighten) and a drill standing in a fork dock.
 

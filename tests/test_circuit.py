@@ -17,7 +17,9 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import ltbench  # noqa: F401  (registers the built-in tasks)
-from envs.circuit import (
+from ltbench.core.errors import ConfigError
+from ltbench.core.wrappers import FlattenForSB3
+from ltbench.envs.circuit import (
     BASE_HALF,
     HOME,
     KIND,
@@ -26,7 +28,7 @@ from envs.circuit import (
     SOCKET_TOP,
     CircuitEnv,
 )
-from envs.circuit_configs import (
+from ltbench.envs.circuit_configs import (
     CONTROLS,
     LOADS,
     N_CONFIGS,
@@ -42,9 +44,7 @@ from envs.circuit_configs import (
     parse_instruction,
     split_ids,
 )
-from envs.specs import CIRCUIT
-from ltbench.core.errors import ConfigError
-from ltbench.core.wrappers import FlattenForSB3
+from ltbench.envs.specs import CIRCUIT
 from ltbench.evaluation.aliasing import LogisticProbe, Trajectory, audit, flatten_observation
 
 HZ = 10

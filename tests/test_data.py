@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 import ltbench
-from envs.relay import RelayEnv
 from ltbench.cli.main import main as cli_main
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import ExpertPolicy, batch_obs
@@ -35,6 +34,7 @@ from ltbench.data.collect import (
     merge_datasets,
     read_metadata,
 )
+from ltbench.envs.relay import RelayEnv
 from ltbench.learning.loader import SequenceLoader, read_episodes
 
 HZ = 10
@@ -94,6 +94,32 @@ def test_expert_dataset_loads_with_minari_and_round_trips_exactly(
     assert not np.array_equal(raw.infos["expert_action"][:-1], raw.actions)
     assert np.array_equal(episodes[0].actions, raw.infos["expert_action"][:-1])
     assert episodes[0].instruction == raw.observations["instruction"][0]
+
+
+def test_a_dataset_naming_the_old_top_level_entry_point_recovers_after_the_upgrade(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Datasets collected before the plugins moved under ``ltbench`` name
+    ``envs.relay:RelayEnv``; ``ltbench upgrade-datasets`` makes them recover."""
+    _collect(tmp_path, episodes=1, control_hz=5)
+    meta_path = next(tmp_path.rglob("data/metadata.json"))
+    doc = json.loads(meta_path.read_text())
+    spec = json.loads(doc["env_spec"])
+    assert spec["entry_point"] == "ltbench.envs.relay:RelayEnv"
+    doc["env_spec"] = json.dumps({**spec, "entry_point": "envs.relay:RelayEnv"})
+    meta_path.write_text(json.dumps(doc))  # as an old collection recorded it
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    recover = ("import minari; minari.load_dataset('ltbench/Relay-v0/expert-train-v0')"
+               ".recover_environment()")
+    before = subprocess.run([sys.executable, "-c", recover], capture_output=True, text=True,
+                            cwd=tmp_path, timeout=120)  # away from the repository's folders
+    assert before.returncode != 0 and "No module named 'envs'" in before.stderr
+    assert cli_main(["upgrade-datasets", str(tmp_path)]) == 0
+    assert "1 dataset(s) upgraded" in capsys.readouterr().out
+    env = minari.load_dataset("ltbench/Relay-v0/expert-train-v0").recover_environment()
+    assert type(env.unwrapped).__module__ == "ltbench.envs.relay"
+    env.close()
+    assert data.upgrade_entry_points(tmp_path) == []  # once is enough
 
 
 def test_the_recovered_environment_truncates_at_the_time_limit_at_5_hz(
@@ -368,7 +394,7 @@ def test_a_rerun_with_other_settings_starts_clean_and_says_so(tmp_path: Path) ->
 
 @pytest.mark.skipif("ltbench/Circuit-v0" not in task_specs(), reason="Circuit is not registered")
 def test_circuit_human_video_holds_its_demonstration(tmp_path: Path) -> None:
-    from envs.circuit_configs import split_of
+    from ltbench.envs.circuit_configs import split_of
 
     report = collect(CollectConfig(task="Circuit-v0", episodes=1, out=str(tmp_path),
                                    kind="video", seed=2))

@@ -19,10 +19,10 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import ltbench
-from envs.base import MAX_SPEED
 from ltbench.core.registry import task_spec
 from ltbench.core.types import ACTION_DIM, OBS_MODES
 from ltbench.core.wrappers import FlattenForSB3, instruction_bag
+from ltbench.envs.base import MAX_SPEED
 
 SOAK_STEPS = 10_000
 SOAK_EPISODE_STEPS = SOAK_STEPS // 2

@@ -10,8 +10,13 @@ import torch
 from model_helpers import fake_obs, loss_reaches_every_temporal_parameter
 
 import ltbench
-from baselines import gdn
-from baselines.gdn import GatedDeltaNet, gdn_layer, gdn_parameter_count, ttt_layer_parameter_count
+from ltbench.baselines import gdn
+from ltbench.baselines.gdn import (
+    GatedDeltaNet,
+    gdn_layer,
+    gdn_parameter_count,
+    ttt_layer_parameter_count,
+)
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import batch_obs
 from ltbench.learning.learned import save_checkpoint

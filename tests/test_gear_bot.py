@@ -23,9 +23,10 @@ import pytest
 from task_helpers import expert_until, make_task, mujoco_warnings, unwrapped_as
 
 import ltbench  # noqa: F401  (registers the other tasks)
-from envs import gear_bot
-from envs.base import CAMERA_NAMES, grasp_weld
-from envs.gear_bot import (
+from ltbench.core.types import CAMERAS
+from ltbench.envs import gear_bot
+from ltbench.envs.base import CAMERA_NAMES, grasp_weld
+from ltbench.envs.gear_bot import (
     EVENTS,
     FLAT_TOLERANCE_DEG,
     JOYSTICK_ON_DEG,
@@ -36,11 +37,10 @@ from envs.gear_bot import (
     reduce_flip,
     remove_wheel,
 )
-from envs.parts import set_free_pose, set_site_pose
-from envs.scene import quat_mul
-from envs.specs import GEAR_BOT
-from envs.visibility import Visibility
-from ltbench.core.types import CAMERAS
+from ltbench.envs.parts import set_free_pose, set_site_pose
+from ltbench.envs.scene import quat_mul
+from ltbench.envs.specs import GEAR_BOT
+from ltbench.envs.visibility import Visibility
 from ltbench.evaluation.aliasing import (
     ACTION_THRESHOLD,
     FeatureLayout,

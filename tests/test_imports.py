@@ -4,6 +4,7 @@ through the registry, and a command line whose help needs no torch."""
 from __future__ import annotations
 
 import ast
+import importlib.metadata
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -12,20 +13,27 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CORE = "ltbench"
-PLUGINS = ("envs", "baselines", "robottt", "leaderboard")
-"""The plugin packages: tasks, baseline policies, RoboTTT and the leaderboard,
+PLUGINS = {"ltbench.envs": "envs", "ltbench.baselines": "baselines",
+           "ltbench.robottt": "robottt", "ltbench.leaderboard": "leaderboard"}
+"""The plugin packages and their folders: tasks, baseline policies, RoboTTT and
+the leaderboard, which install under ltbench (pyproject's package-dir) and
 which the core finds through entry points (:mod:`ltbench.core.registry`)."""
 
 
 def _modules() -> dict[str, Path]:
+    """Every module of the distribution by its import name: the core from
+    ``ltbench/``, each plugin from its own top-level folder."""
     out = {}
-    for package in (CORE, *PLUGINS):
-        for path in sorted((ROOT / package).rglob("*.py")):
-            parts = path.relative_to(ROOT).with_suffix("").parts
-            name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-            out[name] = path
+    for package, folder in {"ltbench": "ltbench", **PLUGINS}.items():
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            parts = path.relative_to(ROOT / folder).with_suffix("").parts
+            parts = parts[:-1] if parts[-1] == "__init__" else parts
+            out[".".join((package, *parts))] = path
     return out
+
+
+def _plugin(module: str) -> str | None:
+    return next((p for p in PLUGINS if module == p or module.startswith(p + ".")), None)
 
 
 def _type_checking_only(tree: ast.Module) -> set[int]:
@@ -109,7 +117,7 @@ def test_the_walk_finds_a_planted_circle_and_a_planted_plugin_import() -> None:
     real = import_graph()
     assert "ltbench.core.registry" in real["ltbench"], "the walk must see the package's imports"
     assert any("ltbench.learning.learned" in deps for name, deps in real.items()
-               if name.startswith("baselines")), "plugins import the core"
+               if name.startswith("ltbench.baselines")), "plugins import the core"
 
 
 def test_no_module_imports_itself_back_in_a_circle() -> None:
@@ -117,9 +125,8 @@ def test_no_module_imports_itself_back_in_a_circle() -> None:
 
 
 def test_the_core_imports_no_plugin() -> None:
-    bad = sorted((name, dep) for name, deps in import_graph().items()
-                 if name.split(".")[0] == CORE for dep in deps
-                 if dep.split(".")[0] in PLUGINS)
+    bad = sorted((name, dep) for name, deps in import_graph().items() if _plugin(name) is None
+                 for dep in deps if _plugin(dep) is not None)
     assert bad == [], "the core reaches a plugin only through the registry: " + repr(bad)
 
 
@@ -131,3 +138,25 @@ def test_the_command_line_answers_help_and_list_without_torch(argv: list[str]) -
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=120, cwd=ROOT).stdout
     assert out.strip().splitlines()[-1] == "NO TORCH"
+
+
+def test_the_distribution_installs_ltbench_alone(tmp_path: Path) -> None:
+    """The wheel's file list: ``ltbench`` is its one top-level package, with
+    every package folder of the repository under it (none forgotten)."""
+    import zipfile
+
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+                    "-q", "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True,
+                   timeout=300)
+    (wheel,) = tmp_path.glob("ltbench-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names}
+    assert {t for t in tops if not t.endswith(".dist-info")} == {"ltbench"}
+    installed = {str(Path(n).parent).replace("/", ".") for n in names if n.endswith("__init__.py")}
+    assert installed == set(_packages()), "a package folder is missing from pyproject's list"
+    top_level = importlib.metadata.distribution("ltbench").read_text("top_level.txt") or ""
+    assert top_level.split() == ["ltbench"]  # the editable install this suite runs on
+
+
+def _packages() -> list[str]:
+    return sorted({name for name, path in _modules().items() if path.name == "__init__.py"})

@@ -10,8 +10,8 @@ import torch
 from model_helpers import loss_reaches_every_temporal_parameter
 
 import ltbench
-from baselines import kv_transformer
-from baselines.kv_transformer import KVAttention, episode_positions, kv_layer
+from ltbench.baselines import kv_transformer
+from ltbench.baselines.kv_transformer import KVAttention, episode_positions, kv_layer
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import batch_obs
 from ltbench.learning.learned import _select_state, save_checkpoint

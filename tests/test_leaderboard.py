@@ -28,13 +28,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from leaderboard.build import md_escape
-from leaderboard.evaluate import EVAL_SEED_START, EvalPlan, evaluate, split_configs
-from leaderboard.sandbox import SANDBOX_UID_BASE, SandboxLimits, derived_seed
-from leaderboard.submission import SizeLimits, SubmissionError, validate
 from ltbench.cli.main import main
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import batch_obs
+from ltbench.leaderboard.build import md_escape
+from ltbench.leaderboard.evaluate import EVAL_SEED_START, EvalPlan, evaluate, split_configs
+from ltbench.leaderboard.sandbox import SANDBOX_UID_BASE, SandboxLimits, derived_seed
+from ltbench.leaderboard.submission import SizeLimits, SubmissionError, validate
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "leaderboard" / "examples" / "single_step_tiny"
 SB3_EXAMPLE = EXAMPLE.parent / "sb3_ppo_relay"
@@ -395,8 +395,8 @@ def test_the_committed_board_holds_every_baseline_as_committed(tmp_path: Path) -
     """``leaderboard/entries``: each baseline submission's entry was evaluated
     from exactly the folder committed beside it (its content hash), the
     references from the committed weights, and the board builds whole."""
-    from leaderboard.build import load_board
-    from leaderboard.references import reference
+    from ltbench.leaderboard.build import load_board
+    from ltbench.leaderboard.references import reference
 
     committed = EXAMPLE.parents[1] / "entries"
     board = load_board(committed)
@@ -436,8 +436,8 @@ def test_a_reference_that_is_none_is_refused_with_a_message(tmp_path: Path) -> N
 
 def test_an_exported_checkpoint_acts_as_the_checkpoint_does(tmp_path: Path) -> None:
     import ltbench
-    from leaderboard.weights import export, load, make
     from ltbench.core.policy import make_policy
+    from ltbench.leaderboard.weights import export, load, make
     from ltbench.learning.learned import save_checkpoint
 
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
@@ -545,7 +545,7 @@ REPLAY_POLICY = """\
 import numpy as np
 
 import ltbench
-from leaderboard.evaluate import EvalPlan
+from ltbench.leaderboard.evaluate import EvalPlan
 from ltbench.core.policy import Policy
 from ltbench.core.types import PolicyMetadata
 
@@ -790,8 +790,8 @@ def test_a_sandbox_that_cannot_start_is_an_evaluator_error(good: Path) -> None:
     """Python cannot even load numpy in 20 MiB: that is no failure of the policy's
     (none of its code ran), so the evaluation stops with the reason."""
     import ltbench
-    from leaderboard.sandbox import SandboxedPolicy
     from ltbench.core.errors import ConfigError
+    from ltbench.leaderboard.sandbox import SandboxedPolicy
 
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
     with pytest.raises(ConfigError, match=r"the sandbox did not start .*--memory-mib too low"):
@@ -804,8 +804,8 @@ def test_a_sandbox_that_cannot_start_is_an_evaluator_error(good: Path) -> None:
 def test_the_per_episode_time_limit_ends_a_slow_episode(tmp_path: Path) -> None:
     """Each step (0.3 s) is within the 2 s step limit; the episode's 1 s is not."""
     import ltbench
-    from leaderboard.sandbox import PolicyFailure, SandboxedPolicy
     from ltbench.core.policy import batch_obs
+    from ltbench.leaderboard.sandbox import PolicyFailure, SandboxedPolicy
 
     folder = write_submission(tmp_path, "slow", name="slow",
                               behaviour="        import time\n        time.sleep(0.3)")
@@ -830,8 +830,8 @@ def test_the_per_episode_time_limit_ends_a_slow_episode(tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------ split
 def test_official_evaluations_use_only_the_test_split(tmp_path: Path) -> None:
-    from envs.circuit_configs import TEST_IDS, TRAIN_IDS
     from ltbench.core.registry import load_attr, task_spec, task_specs
+    from ltbench.envs.circuit_configs import TEST_IDS, TRAIN_IDS
 
     official = EvalPlan(seed_secret=b"the board operator's secret")
     assert official.official and official.split == "test"

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 from mechanics_scene import PEG_HALF, SNAP_WELD, MechanicsEnv
 
-from envs.base import GRASP_RADIUS, grasp_weld
-from envs.mechanics import (
+from ltbench.core.errors import UnknownNameError
+from ltbench.envs.base import GRASP_RADIUS, grasp_weld
+from ltbench.envs.mechanics import (
     SNAP_TOLERANCE,
     Drill,
     SnapFit,
@@ -27,15 +28,14 @@ from envs.mechanics import (
     pose_error,
     reduce_symmetry,
 )
-from envs.parts import set_free_pose, set_site_pose
-from envs.scene import PALM_HALF, quat_angle
-from ltbench.core.errors import UnknownNameError
+from ltbench.envs.parts import set_free_pose, set_site_pose
+from ltbench.envs.scene import PALM_HALF, quat_angle
 
 SIDE = "right"
 ARM = 8
 """Index of the right arm's first action entry."""
 GRASP_BELOW_PALM = PALM_HALF[2] + 0.03
-"""The grasp site's depth below the palm's centre (envs.scene)."""
+"""The grasp site's depth below the palm's centre (ltbench.envs.scene)."""
 IDLE = np.zeros(16)
 
 

@@ -321,7 +321,7 @@ def test_a_batched_policy_keeps_environments_apart(case: str) -> None:
 def test_the_hidden_reading_oracle_acts_on_the_hidden_state_and_only_it_does() -> None:
     """``oracle_stage`` with ``hidden_dim = -1`` (Circuit's upper bound) reads
     the privileged target; without it, the hidden state changes nothing."""
-    from baselines.oracle_stage import make
+    from ltbench.baselines.oracle_stage import make
     from ltbench.core.errors import ConfigError
 
     env = ltbench.make("Circuit-v0", mode="one_shot", obs_mode="privileged", control_hz=5)

@@ -22,12 +22,12 @@ import numpy as np
 import pytest
 
 import ltbench
-from envs.relay import EVENTS
 from ltbench.cli import main as cli
 from ltbench.core.errors import ConfigError, UnknownNameError
 from ltbench.core.policy import Policy
 from ltbench.core.results import COLUMNS, append_rows, read_rows
 from ltbench.core.types import BoolMask, ObsBatch, PolicyMetadata
+from ltbench.envs.relay import EVENTS
 from ltbench.evaluation import probe
 from ltbench.evaluation.rollout import episode_row
 from ltbench.evaluation.vector import run_prefix_episodes

@@ -253,7 +253,7 @@ def test_closed_loop_takes_the_branch_the_policy_remembers(relay: probe.ProbeSet
 
 
 def test_one_shot_decisions_pair_targets_on_one_layout() -> None:
-    from envs.circuit_configs import split_ids
+    from ltbench.envs.circuit_configs import split_ids
 
     ps = probe.ProbeSet.collect("Circuit-v0", [1_000_000], control_hz=HZ, mode="one_shot",
                                 configs=2)

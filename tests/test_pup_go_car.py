@@ -21,10 +21,10 @@ import pytest
 from task_helpers import expert_until, make_task, mujoco_warnings, unwrapped_as
 
 import ltbench  # noqa: F401  (registers the other tasks)
-from envs.base import MAX_SPEED, grasp_weld
-from envs.mechanics import DRILL_TOLERANCE, SNAP_TOLERANCE
-from envs.parts import set_free_pose, set_site_pose
-from envs.pup_go_car import (
+from ltbench.envs.base import MAX_SPEED, grasp_weld
+from ltbench.envs.mechanics import DRILL_TOLERANCE, SNAP_TOLERANCE
+from ltbench.envs.parts import set_free_pose, set_site_pose
+from ltbench.envs.pup_go_car import (
     ACCEL,
     FAST,
     MILESTONES,
@@ -35,7 +35,7 @@ from envs.pup_go_car import (
     remove_roof,
     remove_tire,
 )
-from envs.specs import PUP_GO_CAR
+from ltbench.envs.specs import PUP_GO_CAR
 from ltbench.evaluation.aliasing import Trajectory, audit, chunk_steps_for, flatten_observation
 
 NAMES = [name for name, _ in MILESTONES]

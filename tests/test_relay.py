@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import ltbench
-from envs.base import MAX_SPEED
-from envs.relay import COMMAND_DEPTH, HOVER, PAD_TOP, RelayEnv
-from envs.scene import TIP_BELOW_PALM
+from ltbench.envs.base import MAX_SPEED
+from ltbench.envs.relay import COMMAND_DEPTH, HOVER, PAD_TOP, RelayEnv
+from ltbench.envs.scene import TIP_BELOW_PALM
 
 TASK = "ltbench/Relay-v0"
 STAGES = ("tap_a", "tap_b", "tap_a_again", "press_button", "done")

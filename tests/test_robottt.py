@@ -19,8 +19,8 @@ from ltbench.core.errors import ConfigError
 from ltbench.core.policy import batch_obs
 from ltbench.learning.learned import LearnedPolicy, PolicySpec, save_checkpoint
 from ltbench.learning.model import COMMITS, GATE_INIT, ModelConfig, PolicyModel
-from robottt.policy import init_from_single_step, make
-from robottt.ttt import (
+from ltbench.robottt.policy import init_from_single_step, make
+from ltbench.robottt.ttt import (
     TTTLayer,
     inner_grad,
     inner_loss,
@@ -237,7 +237,7 @@ def test_a_sequence_cut_from_mid_episode_trains_at_the_positions_inference_uses(
     index must then count from the sequence's true start step (inference
     counts from the episode's start), across truncated-BPTT segments too,
     while the fast weights still start from ``W0``."""
-    import robottt.ttt as ttt_module
+    import ltbench.robottt.ttt as ttt_module
     from ltbench.learning.train import TrainConfig, sequence_loss, starting_state
 
     cfg = ModelConfig(**SMALL, temporal=temporal_name())
@@ -407,7 +407,7 @@ def test_the_noise_commit_remembers_nothing_of_the_chosen_chunk() -> None:
 
 
 def test_make_starts_from_a_single_step_checkpoint(tmp_path: Path) -> None:
-    from baselines.single_step import make as single_step
+    from ltbench.baselines.single_step import make as single_step
 
     env = ltbench.make("ltbench/Relay-v0", control_hz=5)
     single = single_step(env, seed=0, model=SMALL, registers=SMALL["registers"])

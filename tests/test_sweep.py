@@ -403,13 +403,17 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
     roots = {name: tmp_path / name for name in ("ltbench", "envs")}
     for name, root in roots.items():
         shutil.copytree(ROOT / name, root, ignore=shutil.ignore_patterns("__pycache__"))
-    real_folder = sweep.package_folder
+    from ltbench.core import source
+
+    real_folder = source.package_folder
 
     def folder(package: str) -> Path:  # the copies, found by the packages' names
+        if package == "ltbench.envs":
+            return roots["envs"]
         top, _, sub = package.partition(".")
         return roots[top].joinpath(*sub.split(".")) if top in roots else real_folder(package)
 
-    monkeypatch.setattr(sweep, "package_folder", folder)
+    monkeypatch.setattr(source, "package_folder", folder)
 
     def version() -> str:
         sweep.code_version.cache_clear()
@@ -438,21 +442,16 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
 
 def test_cached_demonstrations_follow_the_env_and_expert_code(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import importlib.util
     import shutil
 
+    from ltbench.core import source
     from ltbench.learning import pipeline as experiment
 
     envs = tmp_path / "envs"
     shutil.copytree(ROOT / "envs", envs, ignore=shutil.ignore_patterns("__pycache__"))
-    real = importlib.util.find_spec
-
-    def find_spec(name: str, *args: object) -> object:
-        if name == "envs":
-            return importlib.util.spec_from_file_location("envs", envs / "__init__.py")
-        return real(name, *args)  # type: ignore[arg-type]
-
-    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+    real = source.package_folder
+    monkeypatch.setattr(source, "package_folder",
+                        lambda name: envs if name == "ltbench.envs" else real(name))
     experiment.data_version.cache_clear()
     before = experiment.data_version()
     with (envs / "pup_go_car.py").open("a") as f:

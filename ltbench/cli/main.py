@@ -25,7 +25,12 @@ from typing import Any
 from ltbench.cli.arguments import ArgumentParser, nonnegative_int, positive_int
 from ltbench.core.errors import LtbenchError
 from ltbench.core.types import COMMITS, OBS_MODES
-from ltbench.data.collect import EVAL_SEED_START, register_collect, register_merge
+from ltbench.data.collect import (
+    EVAL_SEED_START,
+    register_collect,
+    register_merge,
+    register_upgrade,
+)
 from ltbench.evaluation.probe import register_probe
 from ltbench.experiments.demo import DEMO_EPISODES, DEMO_STEPS
 from ltbench.experiments.reproduce import register_reproduce
@@ -599,6 +604,7 @@ def build_parser() -> ArgumentParser:
 
     register_collect(sub)
     register_merge(sub)
+    register_upgrade(sub)
     register_report(sub)
     register_probe(sub)
     register_sweep(sub)

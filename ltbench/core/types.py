@@ -24,9 +24,9 @@ CAMERAS = ("top", "bottom", "left_wrist", "right_wrist")
 OBS_MODES = ("state", "rgb", "state+rgb", "privileged")
 MODES = ("language", "one_shot")
 TAKEOVER_OUTCOMES = ("completed", "wrong_branch", "broken_rule", "motor_failure")
-"""How an expert-prefix takeover ended (:meth:`envs.base.LtbenchEnv.takeover_outcome`),
+"""How an expert-prefix takeover ended (:meth:`ltbench.envs.base.LtbenchEnv.takeover_outcome`),
 checked in this order: the stage completed; the aliased decision taken the
-other way (the task's :meth:`~envs.base.LtbenchEnv.wrong_branch`); another
+other way (the task's :meth:`~ltbench.envs.base.LtbenchEnv.wrong_branch`); another
 rule broken; else the right branch, not executed (a motor failure)."""
 COMMITS = ("noise", "clean", "last")
 """How :meth:`PolicyModel.sample` commits the temporal state of a timestep.

@@ -938,6 +938,35 @@ def _raw_to_shard(episode: Any, meta: dict[str, Any], source: str) -> tuple[
                     "source": meta.get("source", source)}
 
 
+# ----------------------------------------------------------------- upgrade
+OLD_ROOTS = ("envs", "baselines", "robottt", "leaderboard")
+"""The top-level names ltbench's plugins were installed under before 0.1.1,
+when they moved under ``ltbench`` (``envs.relay:RelayEnv`` is now
+``ltbench.envs.relay:RelayEnv``)."""
+
+
+def upgrade_entry_points(root: str | os.PathLike[str]) -> list[Path]:
+    """Rewrite the env entry point that Minari recorded in every dataset under
+    ``root`` from a pre-0.1.1 top-level name to its name under ``ltbench``, so
+    that ``recover_environment()`` builds the task again. Returns the
+    datasets it changed (a dataset already upgraded is left alone)."""
+    changed = []
+    for meta_path in sorted(Path(root).rglob("data/metadata.json")):
+        doc = json.loads(meta_path.read_text())
+        spec = json.loads(doc["env_spec"]) if isinstance(doc.get("env_spec"), str) else None
+        entry = str((spec or {}).get("entry_point") or "")
+        if entry.split(".")[0] not in OLD_ROOTS:
+            continue
+        assert spec is not None
+        spec["entry_point"] = f"ltbench.{entry}"
+        doc["env_spec"] = json.dumps(spec)
+        tmp = meta_path.with_name(meta_path.name + ".tmp")
+        tmp.write_text(json.dumps(doc))
+        os.replace(tmp, meta_path)
+        changed.append(meta_path.parent.parent)
+    return changed
+
+
 # ------------------------------------------------------------------- merge
 def merge_datasets(sources: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str],
                    name: str = "dagger-pool", log: Log | None = None) -> Path:
@@ -1056,6 +1085,22 @@ def register_merge(subparsers: Any) -> None:
     p.add_argument("--name", default="dagger-pool", help="dataset name (default dagger-pool)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_merge)
+
+
+def register_upgrade(subparsers: Any) -> None:
+    """Add ``ltbench upgrade-datasets`` (old env entry points, see :func:`upgrade_entry_points`)."""
+    p = subparsers.add_parser(
+        "upgrade-datasets", help="make datasets collected before 0.1.1 recover their env again")
+    p.add_argument("root", metavar="DIR", help="a Minari datasets root (MINARI_DATASETS_PATH)")
+    p.set_defaults(func=cmd_upgrade)
+
+
+def cmd_upgrade(args: argparse.Namespace) -> int:
+    changed = upgrade_entry_points(args.root)
+    for folder in changed:
+        print(f"upgraded {folder}")
+    print(f"{len(changed)} dataset(s) upgraded under {args.root}")
+    return 0
 
 
 def cmd_collect(args: argparse.Namespace) -> int:

@@ -61,7 +61,7 @@ drives to the episode's own end. Either way the score is the rubric's for
 the whole episode (the prefix's milestones included), ``steps`` counts the
 prefix, ``takeover_step`` says where the policy took over,
 ``takeover_completed`` whether it completed that stage,
-``takeover_outcome`` how it ended (:meth:`envs.base.LtbenchEnv.takeover_outcome`:
+``takeover_outcome`` how it ended (:meth:`ltbench.envs.base.LtbenchEnv.takeover_outcome`:
 completed, wrong_branch, broken_rule or motor_failure), and the latency
 figures cover the steps the policy drove.
 """

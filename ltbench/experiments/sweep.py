@@ -113,7 +113,7 @@ from ltbench.data.collect import EVAL_SEED_START
 
 FIXED_CONTEXT = {"random": 1, "expert": 1, "single_step": 1, "oracle_stage": 1, "history": 5}
 """Policies with one context length, and the one their rows record (history:
-the current frame and one four steps back, ``baselines.history.DEFAULT_GAP``
+the current frame and one four steps back, ``ltbench.baselines.history.DEFAULT_GAP``
 = 4). Every other policy is a sequence policy, swept over context lengths."""
 UNTRAINED = ("random", "expert")
 PRIVILEGED = ("oracle_stage",)
@@ -129,8 +129,8 @@ MARKER = "sweep_training.json"
 TRAINING_OPTIONS = ("model", "policy_options", "train_options", "loader_options")
 """Variant fields passed to :func:`ltbench.learning.pipeline.train_policy` as keyword
 arguments of the same name (only when not empty)."""
-TRAINING_CODE = ("ltbench.core", "ltbench.learning", "ltbench.data", "envs", "baselines",
-                 "robottt")
+TRAINING_CODE = ("ltbench.core", "ltbench.learning", "ltbench.data", "ltbench.envs",
+                 "ltbench.baselines", "ltbench.robottt")
 """The packages whose source can change a checkpoint (and ``ltbench/__init__.py``),
 hashed file by file into :func:`code_version`; evaluation, experiments,
 reporting, the bench and the command line cannot."""
@@ -602,16 +602,14 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
 def code_version() -> str:
     """ltbench's version and a hash of the source that can change a checkpoint
     (every ``.py`` file of :data:`TRAINING_CODE`, by its path inside its
-    package's folder, :func:`source_files`) and of the :data:`LIBRARIES`'
-    versions."""
+    package's folder: :func:`ltbench.core.source.source_files`) and of the
+    :data:`LIBRARIES`' versions."""
     import importlib.metadata
 
     import ltbench
+    from ltbench.core.source import source_hash
 
-    h = hashlib.sha256()
-    for label, f in source_files(("ltbench", *TRAINING_CODE), top_only=("ltbench",)):
-        h.update(f"{label}\0".encode())
-        h.update(f.read_bytes())
+    h = hashlib.sha256(source_hash(("ltbench", *TRAINING_CODE), top_only=("ltbench",)).encode())
     for lib in LIBRARIES:
         try:
             h.update(f"{lib}=={importlib.metadata.version(lib)}\0".encode())
@@ -620,44 +618,14 @@ def code_version() -> str:
     return f"{ltbench.__version__}+{h.hexdigest()[:12]}"
 
 
-def package_folder(package: str) -> Path:
-    """The folder ``package`` is imported from; a package that is not there is
-    an error, never a silently smaller hash."""
-    found = importlib.util.find_spec(package)
-    locations = list(found.submodule_search_locations or []) if found is not None else []
-    if not locations:
-        raise ConfigError(f"cannot find the package {package!r} to hash its source")
-    return Path(locations[0])
-
-
-def source_files(packages: Sequence[str], top_only: Sequence[str] = (),
-                 names: Mapping[str, Sequence[str]] | None = None,
-                 ) -> list[tuple[str, Path]]:
-    """``(package/relative/path.py, file)`` for every ``.py`` file under each
-    package's folder (only its own top level for ``top_only``; only ``names``
-    of it where given), sorted: the files :func:`code_version` and
-    :func:`plan_code_version` hash."""
-    out = []
-    for package in packages:
-        root = package_folder(package)
-        if names and package in names:
-            files = [root / n for n in names[package]]
-        else:
-            files = sorted(root.glob("*.py") if package in top_only else root.rglob("*.py"))
-        out += [(f"{package}/{f.relative_to(root)}", f) for f in files]
-    return out
-
-
 @cache
 def plan_code_version() -> str:
     """A hash of the source that decides an expert-prefix plan: the envs
     (their experts) and the probe's decision finding."""
-    h = hashlib.sha256()
-    for label, f in source_files(("envs", "ltbench.evaluation"),
-                                 names={"ltbench.evaluation": ("probe.py", "aliasing.py")}):
-        h.update(f"{label}\0".encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:12]
+    from ltbench.core.source import source_hash
+
+    return source_hash(("ltbench.envs", "ltbench.evaluation"),
+                       names={"ltbench.evaluation": ("probe.py", "aliasing.py")})[:12]
 
 
 @cache

@@ -34,21 +34,15 @@ DATA_VERSION = "v2"
 
 @functools.cache
 def data_version() -> str:
-    """:data:`DATA_VERSION` and a hash of the ``envs`` package's source (the
-    tasks and their experts): the name of every cached collection carries
+    """:data:`DATA_VERSION` and a hash of the ``ltbench.envs`` package's source
+    (the tasks and their experts): the name of every cached collection carries
     it, so demonstrations recorded before an env or expert change are never
     trained on after it."""
-    import hashlib
-    import importlib.util
+    from ltbench.core.source import source_hash
 
-    h = hashlib.sha256()
-    found = importlib.util.find_spec("envs")
-    if found is not None and found.origin is not None:
-        root = Path(found.origin).parent
-        for f in sorted(root.rglob("*.py")):
-            h.update(f"{f.relative_to(root)}\0".encode())
-            h.update(f.read_bytes())
-    return f"{DATA_VERSION}-envs{h.hexdigest()[:10]}"
+    return f"{DATA_VERSION}-envs{source_hash(('ltbench.envs',))[:10]}"
+
+
 DATA_OBS_MODE = "privileged"
 """Demonstrations are stored with the privileged keys, a superset of what
 every state-based policy reads (the oracle reads ``stage``)."""

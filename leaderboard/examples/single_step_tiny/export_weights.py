@@ -4,12 +4,12 @@
 
 The tensors are the checkpoint's ``model.safetensors``; the file's metadata
 carries the checkpoint's ``config.json`` and the task, which
-:func:`leaderboard.weights.make` reads back (:func:`leaderboard.weights.export`).
+:func:`ltbench.leaderboard.weights.make` reads back (:func:`ltbench.leaderboard.weights.export`).
 """
 
 import sys
 
-from leaderboard.weights import export
+from ltbench.leaderboard.weights import export
 
 if __name__ == "__main__":
     print(export(sys.argv[1], sys.argv[2], sys.argv[3]))
