@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_every_readme_table_equals_what_its_data_renders() -> None:
     text = (ROOT / "README.md").read_text()
     names = {m["name"] for m in MARKER.finditer(text)}
-    assert {"verify", "demand", "pilot", "costs", "tiny_scaling", "demo"} <= names
+    assert {"verify", "demand", "pilot", "remedy", "costs", "tiny_scaling", "demo"} <= names
     _, changed = render(text, ROOT / "results")
     assert changed == [], f"run `ltbench tables`: {changed} differ from results/"
     for m in MARKER.finditer(text):  # each renders rows of data, not a bare header

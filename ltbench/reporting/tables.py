@@ -102,28 +102,39 @@ def demand_table(root: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _pilot_rows(root: Path) -> dict[tuple[str, str], dict[str, list[dict[str, str]]]]:
-    """``(task, mode) -> policy -> rows`` of the takeover rows under ``small_pilot*``."""
+def _pilot_rows(root: Path, runs: str) -> dict[tuple[str, str], dict[str, list[dict[str, str]]]]:
+    """``(task, mode) -> policy -> rows`` of the takeover rows under ``root/runs``."""
     from ltbench.core.results import read_rows
 
     out: dict[tuple[str, str], dict[str, list[dict[str, str]]]] = defaultdict(
         lambda: defaultdict(list))
-    for path in sorted(root.glob("small_pilot*/results.csv")):
+    for path in sorted(root.glob(f"{runs}/results.csv")):
         for r in read_rows(path):
             if r["prefix"]:
                 out[(r["task"].removeprefix("ltbench/"), r["mode"])][r["policy"]].append(r)
     return out
 
 
-def _probe_accuracy(root: Path, task: str, policy: str) -> str:
-    for path in sorted(root.glob(f"small_pilot*/probes/{policy}-{task}-L*.json")):
-        doc = json.loads(path.read_text())
-        if "accuracy" in doc and doc.get("decisions"):
-            return (f"{doc['accuracy']:.3f} [{doc['accuracy_low']:.3f}, "
-                    f"{doc['accuracy_high']:.3f}] ({doc['decisions']})")
-        if "error" in doc:
-            return "probe failed"
-    return "-"
+def _probe_accuracy(root: Path, runs: str, task: str, policy: str) -> str:
+    """The probe of the latest run of ``policy`` (a sweep label) on ``task``,
+    found through the runs' ``cells.jsonl``."""
+    found = None
+    for cells in sorted(root.glob(f"{runs}/cells.jsonl")):
+        for line in cells.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if (r.get("policy") == policy and r.get("probe")
+                    and str(r.get("task", "")).removeprefix("ltbench/") == task):
+                found = cells.parent / r["probe"]
+    if found is None or not found.exists():
+        return "-"
+    doc = json.loads(found.read_text())
+    if "accuracy" in doc and doc.get("decisions"):
+        return (f"{doc['accuracy']:.3f} [{doc['accuracy_low']:.3f}, "
+                f"{doc['accuracy_high']:.3f}] ({doc['decisions']})")
+    return "probe failed" if "error" in doc else "-"
 
 
 def _outcomes(rows: Sequence[dict[str, str]]) -> str:
@@ -138,16 +149,17 @@ def _outcomes(rows: Sequence[dict[str, str]]) -> str:
     return ", ".join(parts + [f"{o} {n}" for o, n in sorted(counts.items())])
 
 
-def pilot_table(root: Path) -> str:
-    """Per task and policy: takeover-stage completion (Wilson 95%), mean
-    score (bootstrap 95%), per stage, the probe; and the memory gap."""
+def pilot_table(root: Path, runs: str = "small_pilot*") -> str:
+    """Per task and policy of the runs ``root/runs``: takeover-stage completion
+    (Wilson 95%), mean score (bootstrap 95%), per stage, the probe; and the
+    memory gap where both the stage oracle and the single-step policy ran."""
     from ltbench.core.stats import bootstrap_interval, difference_interval, proportion_interval
 
     lines = ["| task | mode | policy | stage completed [95% CI] | mean score [95% CI] "
              "| by takeover stage | outcomes | probe accuracy [95% CI] (decisions) |",
              "|---|---|---|---|---|---|---|---|"]
     gaps = []
-    for (task, mode), policies in sorted(_pilot_rows(root).items()):
+    for (task, mode), policies in sorted(_pilot_rows(root, runs).items()):
         done: dict[str, list[float]] = {}
         for policy, rows in sorted(policies.items()):
             ok = [float(r["takeover_completed"] == "1") for r in rows]
@@ -160,12 +172,13 @@ def pilot_table(root: Path) -> str:
             by_stage = ", ".join(f"{st} {int(sum(v))}/{len(v)}" for st, v in stages.items())
             lines.append(f"| {task} | {mode} | {policy} | {int(sum(ok))}/{len(ok)}, "
                          f"{iv.format(3)} | {score.format(3)} | {by_stage} | "
-                         f"{_outcomes(rows)} | {_probe_accuracy(root, task, policy)} |")
+                         f"{_outcomes(rows)} | {_probe_accuracy(root, runs, task, policy)} |")
         if "oracle_stage" in done and "single_step" in done:
             gap = difference_interval(done["oracle_stage"], done["single_step"])
             gaps.append(f"| {task} | {mode} | {gap.format(3)} |")
-    lines += ["", "| task | mode | memory gap: oracle_stage minus single_step, stage "
-              "completion [95% CI] |", "|---|---|---|", *gaps]
+    if gaps:
+        lines += ["", "| task | mode | memory gap: oracle_stage minus single_step, stage "
+                  "completion [95% CI] |", "|---|---|---|", *gaps]
     return "\n".join(lines) + "\n"
 
 
@@ -264,6 +277,7 @@ def draw_plots(root: Path, docs: Path) -> list[Path]:
 
 TABLES: dict[str, Callable[[Path], str]] = {
     "verify": verify_table, "demand": demand_table, "pilot": pilot_table, "costs": costs_table,
+    "remedy": lambda root: pilot_table(root, "small_remedy*"),
     "tiny_scaling": lambda root: scaling_table(root / "tiny_scaling"),
     "demo": lambda root: scaling_table(root / "demo"),
 }
