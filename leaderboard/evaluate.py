@@ -52,9 +52,9 @@ import numpy as np
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import batch_obs
 from ltbench.core.results import COLUMNS, append_rows, provenance
+from ltbench.core.seeds import EVAL_SEED_START
 from ltbench.core.stats import bootstrap_interval, proportion_interval
 from ltbench.core.types import EpisodeResult
-from ltbench.data.collect import EVAL_SEED_START
 from ltbench.evaluation.rollout import Rollout, episode_row
 from ltbench.leaderboard.sandbox import PolicyFailure, SandboxedPolicy, SandboxLimits
 from ltbench.leaderboard.submission import Submission, stage

@@ -21,15 +21,14 @@ from ltbench.cli.main import main as cli_main
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import ExpertPolicy, batch_obs
 from ltbench.core.registry import task_specs
+from ltbench.core.seeds import EVAL_SEED_START, check_eval_seeds
 from ltbench.core.types import TaskSpec
 from ltbench.data import collect as data
 from ltbench.data.collect import (
-    EVAL_SEED_START,
     CollectConfig,
     DatasetError,
     Intervention,
     InterventionRule,
-    check_eval_seeds,
     collect,
     merge_datasets,
     read_metadata,

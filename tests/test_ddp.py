@@ -82,7 +82,7 @@ SCRIPT = textwrap.dedent('''
     from ddp_common import CFG, TRAIN, Carry, batches
     from safetensors.torch import save_file
 
-    from ltbench.experiments import distributed
+    from ltbench.learning import distributed
     from ltbench.learning.learned import PolicySpec
     from ltbench.learning.model import PolicyModel
     from ltbench.learning.train import train

@@ -130,6 +130,36 @@ def test_the_core_imports_no_plugin() -> None:
     assert bad == [], "the core reaches a plugin only through the registry: " + repr(bad)
 
 
+LAYERS = ("core", "data", "learning", "evaluation", "reporting", "experiments", "bench", "cli")
+"""The core's subpackages from the bottom up: a module imports only from its
+own layer and the ones below it."""
+NOT_YET = {
+    ("ltbench.data.collect", "ltbench.cli.arguments"),
+    ("ltbench.evaluation.probe", "ltbench.cli.arguments"),
+    ("ltbench.experiments.reproduce", "ltbench.cli.arguments"),
+    ("ltbench.experiments.sweep", "ltbench.cli.arguments"),
+    ("ltbench.reporting.report", "ltbench.cli.arguments"),
+}
+"""Upward imports left, each from a subcommand's argument parser that still
+lives beside the code it runs (``register_*`` and ``cmd_*``); they go when
+the parsers move into ``ltbench/cli``. No other upward import may appear."""
+
+
+def _layer(module: str) -> int | None:
+    parts = module.split(".")
+    if parts[0] != "ltbench" or len(parts) < 2 or parts[1] not in LAYERS:
+        return None
+    return LAYERS.index(parts[1])
+
+
+def test_the_core_layers_import_downwards_only() -> None:
+    upward = {(a, b) for a, deps in import_graph().items() for b in deps
+              if _layer(a) is not None and _layer(b) is not None
+              and _layer(b) > _layer(a)}  # type: ignore[operator]
+    assert upward - NOT_YET == set(), "an import against the layers"
+    assert NOT_YET - upward == set(), "an upward import went: take it off NOT_YET"
+
+
 @pytest.mark.parametrize("argv", [["--help"], ["list"]])
 def test_the_command_line_answers_help_and_list_without_torch(argv: list[str]) -> None:
     code = ("import sys\nfrom ltbench.cli.main import main\n"

@@ -26,6 +26,7 @@ from ltbench.core.policy import Policy
 from ltbench.core.stats import proportion_interval
 from ltbench.core.types import BoolMask, ObsBatch, PolicyMetadata
 from ltbench.evaluation import aliasing, probe
+from ltbench.reporting import probe_plots
 
 TASK = "ltbench/Relay-v0"
 HZ = 5
@@ -309,13 +310,13 @@ def test_plot_draws_context_scaling_with_reference_lines(relay: probe.ProbeSet,
     for name, window in (("single_step", 1), ("history", 1), ("gdn", 1), ("gdn", 16)):
         info = probe.RunInfo(name, "state", window)
         rows += probe.ProbeResult(relay, info, scores[window], None, {}).rows()
-    fig = probe.probe_figure(rows)
+    fig = probe_plots.probe_figure(rows)
     left = fig.axes[0]
     labels = left.get_legend_handles_labels()[1]
     assert "chance (0.5)" in labels and "expert (1.0 by construction)" in labels
     assert any(label.startswith("memoryless (single_step)") for label in labels)
     assert "gdn" in labels and left.get_xscale() == "log"
-    png, svg = probe.plot_probe(rows, tmp_path / "probe")
+    png, svg = probe_plots.plot_probe(rows, tmp_path / "probe")
     assert png.stat().st_size > 0 and "Memory probe" in svg.read_text()
 
 

@@ -13,7 +13,8 @@ import ltbench
 from ltbench.cli.main import main
 from ltbench.core.policy import make_policy
 from ltbench.core.presets import preset
-from ltbench.data.collect import EVAL_SEED_START, CollectConfig, collect
+from ltbench.core.seeds import EVAL_SEED_START
+from ltbench.data.collect import CollectConfig, collect
 from ltbench.learning.learned import LearnedPolicy, read_spec
 from ltbench.learning.pipeline import model_overrides, train_policy
 

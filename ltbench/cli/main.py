@@ -23,10 +23,11 @@ from pathlib import Path
 from typing import Any
 
 from ltbench.cli.arguments import ArgumentParser, nonnegative_int, positive_int
+from ltbench.cli.probe_plot import register_probe_plot
 from ltbench.core.errors import LtbenchError
+from ltbench.core.seeds import EVAL_SEED_START
 from ltbench.core.types import COMMITS, OBS_MODES
 from ltbench.data.collect import (
-    EVAL_SEED_START,
     register_collect,
     register_merge,
     register_upgrade,
@@ -282,7 +283,7 @@ def cmd_probe_stage(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------- demo, soak
 def cmd_demo(args: argparse.Namespace) -> int:
     from ltbench.experiments.demo import run_demo
-    from ltbench.experiments.reproduce import probe_rows, render_probes
+    from ltbench.reporting.probe_plots import probe_rows, render_probes
 
     start = time.perf_counter()
     paths = run_demo(Path(args.out), steps=args.steps, episodes=args.episodes,
@@ -317,7 +318,7 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Under ``torchrun`` every rank trains (data parallel) and rank 0 reports."""
-    from ltbench.experiments import distributed
+    from ltbench.learning import distributed
     from ltbench.learning.pipeline import train_policy
 
     out, losses = train_policy(
@@ -607,6 +608,7 @@ def build_parser() -> ArgumentParser:
     register_upgrade(sub)
     register_report(sub)
     register_probe(sub)
+    register_probe_plot(sub)
     register_sweep(sub)
     register_reproduce(sub)
     register_tables(sub)

@@ -28,6 +28,11 @@ import numpy as np
 from ltbench.core.errors import ConfigError
 from ltbench.core.types import ACTION_DIM, ActionBatch, BoolMask, ObsBatch, PolicyMetadata
 
+FIXED_CONTEXT = {"random": 1, "expert": 1, "single_step": 1, "oracle_stage": 1, "history": 5}
+"""Policies with one context length, and the one their rows record (history:
+the current frame and one four steps back, ``ltbench.baselines.history.DEFAULT_GAP``
+= 4). Every other policy is a sequence policy, swept over context lengths."""
+
 
 class Policy(abc.ABC):
     """Base class of every policy. Subclasses implement ``_reset`` and ``act``."""

@@ -83,13 +83,14 @@ import numpy as np
 
 from ltbench.core.errors import ConfigError, LtbenchError, UnknownNameError
 from ltbench.core.processes import die_with_parent
+from ltbench.core.seeds import (
+    COLLECTION_SEED_START,
+    COLLECTION_SEED_STOP,
+    EVAL_SEED_START,
+    check_collection_seeds,
+)
 from ltbench.core.types import ACTION_DIM, TaskSpec
 
-COLLECTION_SEED_START = 0
-COLLECTION_SEED_STOP = 1_000_000
-"""Collection seeds lie in ``[COLLECTION_SEED_START, COLLECTION_SEED_STOP)``."""
-EVAL_SEED_START = 1_000_000
-"""Evaluation seeds start here: they never overlap collection seeds."""
 NAMESPACE = "ltbench"
 STAGING = ".ltbench-partial"
 KINDS = ("expert", "video", "dagger")
@@ -103,26 +104,6 @@ Log = Callable[[str], None]
 
 class DatasetError(LtbenchError):
     """A dataset that is missing, incomplete, or does not match what was asked."""
-
-
-# ------------------------------------------------------------------ seeds
-def check_collection_seeds(seed: int, episodes: int) -> None:
-    """Raise unless seeds ``seed .. seed + episodes - 1`` are collection seeds."""
-    last = seed + episodes - 1
-    if seed < COLLECTION_SEED_START or last >= COLLECTION_SEED_STOP:
-        raise ConfigError(
-            f"collection seeds must lie in [{COLLECTION_SEED_START}, {COLLECTION_SEED_STOP}) "
-            f"(evaluation seeds start at {EVAL_SEED_START}); got {seed}..{last}"
-        )
-
-
-def check_eval_seeds(seed: int, episodes: int = 1) -> None:
-    """Raise unless seeds ``seed .. seed + episodes - 1`` are evaluation seeds."""
-    if seed < EVAL_SEED_START:
-        raise ConfigError(
-            f"evaluation seeds start at {EVAL_SEED_START} (below it are collection seeds); "
-            f"got {seed}..{seed + episodes - 1}"
-        )
 
 
 def check_split(spec: TaskSpec, split: str) -> None:

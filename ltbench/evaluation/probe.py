@@ -85,7 +85,8 @@ distance (``never``). Accuracy is binned by this distance in
 powers of two (1, 2-3, 4-7, 8-15, ...), which line up with the context
 lengths sweeps use (``by_distance``; ``by_exact_distance`` counts each
 distance, and the plot shows each one where a panel has at most
-:data:`EXACT_DISTANCES`). The last change of ``hidden`` would be the natural
+:data:`ltbench.reporting.probe_plots.EXACT_DISTANCES`). The last change of
+``hidden`` would be the natural
 *event*, but it does not say what a policy can see: in Relay the last
 change before both aliased decisions is a tap on pad A, the same-looking
 event on both branches.
@@ -110,9 +111,9 @@ control rate, probe kind, evaluation seed and timestep,
 one run are appended in one atomic write (``O_APPEND`` under ``flock``, as
 :mod:`ltbench.core.results`). One row per decision keeps everything needed to
 regroup (by distance, stage, training seed) without rerunning.
-:func:`plot_probe` draws accuracy against context length per policy, with
-chance and the expert as reference lines, and the distance-binned view;
-``ltbench probe-plot`` does it from CSVs.
+:func:`ltbench.reporting.probe_plots.plot_probe` draws accuracy against
+context length per policy, with chance and the expert as reference lines,
+and the distance-binned view; ``ltbench probe-plot`` does it from CSVs.
 """
 
 from __future__ import annotations
@@ -133,12 +134,10 @@ import numpy.typing as npt
 from ltbench.core.errors import ConfigError, UnknownNameError
 from ltbench.core.policy import Policy, batch_obs
 from ltbench.core.results import append_rows, read_rows
-from ltbench.core.stats import Interval, proportion_interval
+from ltbench.core.stats import proportion_interval
 from ltbench.core.types import CAMERAS, OBS_MODES
-from ltbench.reporting.report import REFERENCE_LINES
 
 if TYPE_CHECKING:
-    from matplotlib.figure import Figure
 
     from ltbench.evaluation import aliasing  # imported where used: it pulls in scipy
 
@@ -967,7 +966,7 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
     :data:`~ltbench.data.collect.EVAL_SEED_START`) is the first evaluation seed.
     """
     from ltbench.core.registry import policy_entry_points, task_id, task_spec
-    from ltbench.data.collect import EVAL_SEED_START, check_eval_seeds
+    from ltbench.core.seeds import EVAL_SEED_START, check_eval_seeds
     from ltbench.learning.learned import read_spec
 
     start = time.perf_counter()
@@ -1048,159 +1047,12 @@ def append_probe_rows(path: str | os.PathLike[str], rows: Iterable[Mapping[str, 
     return append_rows(path, rows, PROBE_COLUMNS, key_columns=PROBE_KEY_COLUMNS)
 
 
-# ---------------------------------------------------------------------- plot
-@dataclass(frozen=True)
-class ProbeGroup:
-    """The teacher-forced rows of one (task, mode, policy, context length)."""
-
-    task: str
-    mode: str
-    policy: str
-    context_length: int
-    outcomes: tuple[tuple[int | None, bool], ...]
-    """``(distance, correct)`` of each decision."""
-
-    @property
-    def accuracy(self) -> Interval:
-        return proportion_interval(sum(c for _, c in self.outcomes), len(self.outcomes))
-
-    def by_distance(self, exact: bool = False) -> list[tuple[int, str, Interval]]:
-        """``(order, label, accuracy)`` per distance bin (:func:`distance_bin`),
-        or per distance with ``exact``."""
-        bins: dict[tuple[int, str], list[bool]] = defaultdict(list)
-        for distance, correct in self.outcomes:
-            key = (distance, str(distance)) if exact and distance is not None \
-                else distance_bin(distance)
-            bins[key].append(correct)
-        return [(order, label, proportion_interval(sum(v), len(v)))
-                for (order, label), v in sorted(bins.items())]
-
-
-def group_rows(rows: Iterable[Mapping[str, Any]]) -> list[ProbeGroup]:
-    """The teacher-forced rows per task, mode, policy and context length,
-    pooled over training seeds and checkpoints."""
-    cells: dict[tuple[str, str, str, int], list[tuple[int | None, bool]]] = defaultdict(list)
-    for r in rows:
-        if str(r.get("probe")) != "teacher_forced":
-            continue
-        text = str(r.get("distance") or "")
-        correct = str(r.get("correct")) in ("1", "True", "true")
-        cells[(str(r["task"]), str(r["mode"]), str(r["policy"]), int(r["context_length"]))
-              ].append((int(text) if text else None, correct))
-    return [ProbeGroup(task, mode, policy, context, tuple(items))
-            for (task, mode, policy, context), items in sorted(cells.items())]
-
-
-EXACT_DISTANCES = 12
-"""The distance view shows each distance when a panel has at most this many
-distinct ones, else power-of-two bins."""
-
-
-def _is_reference(policy: str, groups: Sequence[ProbeGroup]) -> bool:
-    return policy in REFERENCE_LINES and len({g.context_length for g in groups}) == 1
-
-
-def _scaling_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
-    ax.axhline(CHANCE, color="black", linestyle=":", linewidth=1.0, label="chance (0.5)")
-    if "expert" not in policies:
-        ax.axhline(1.0, color="dimgray", linestyle="-", linewidth=1.2,
-                   label="expert (1.0 by construction)")
-    ticks: set[int] = set()
-    for policy, groups in sorted(policies.items()):
-        groups = sorted(groups, key=lambda g: g.context_length)
-        if _is_reference(policy, groups):
-            label, color, style = REFERENCE_LINES[policy]
-            acc = groups[0].accuracy
-            ax.axhline(acc.mean, color=color, linestyle=style, linewidth=1.2,
-                       label=f"{label} ({acc.mean:.2f})")
-            ax.axhspan(acc.low, acc.high, color=color, alpha=0.1, linewidth=0)
-            continue
-        ivs = [g.accuracy for g in groups]
-        ticks |= {g.context_length for g in groups}
-        ax.errorbar([g.context_length for g in groups], [i.mean for i in ivs],
-                    yerr=_yerr(ivs), marker="o", capsize=3, label=policy)
-    ax.set_xscale("log", base=2)
-    shown = sorted(ticks) or [1]
-    ax.set_xticks(shown, labels=[str(t) for t in shown])
-    ax.minorticks_off()
-    if len(shown) == 1:
-        ax.set_xlim(shown[0] / 2, shown[0] * 2)
-    ax.set_xlabel("context length (timesteps, log2 axis)")
-    ax.set_ylabel("aliased-decision accuracy (95% Wilson)")
-    ax.set_ylim(-0.05, 1.05)
-    ax.legend(fontsize="small")
-
-
-def _distance_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
-    shown = [g for p, groups in sorted(policies.items()) if p != "expert"  # expert: the line
-             for g in sorted(groups, key=lambda g: g.context_length)]
-    exact = len({d for g in shown for d, _ in g.outcomes}) <= EXACT_DISTANCES
-    labels = {order: label for g in shown for order, label, _ in g.by_distance(exact)}
-    position = {order: i for i, order in enumerate(sorted(labels))}
-    ax.axhline(CHANCE, color="black", linestyle=":", linewidth=1.0, label="chance (0.5)")
-    ax.axhline(1.0, color="dimgray", linestyle="-", linewidth=1.0, label="expert")
-    for i, g in enumerate(shown):
-        dodge = 0.3 * ((i + 0.5) / len(shown) - 0.5)  # side by side within a bin
-        binned = g.by_distance(exact)
-        ivs = [iv for _, _, iv in binned]
-        ax.errorbar([position[o] + dodge for o, _, _ in binned], [iv.mean for iv in ivs],
-                    yerr=_yerr(ivs), marker="o", capsize=3,
-                    label=f"{g.policy} (L={g.context_length})")
-    ax.set_xticks(range(len(position)), labels=[labels[o] for o in sorted(labels)])
-    ax.set_xlabel("distance back to the evidence (timesteps"
-                  + ("" if exact else ", power-of-two bins") + ")")
-    ax.set_ylabel("accuracy (95% Wilson)")
-    ax.set_ylim(-0.05, 1.05)
-    ax.legend(fontsize="small")
-
-
-def _yerr(intervals: Sequence[Interval]) -> list[list[float]]:
-    return [[max(0.0, i.mean - i.low) for i in intervals],
-            [max(0.0, i.high - i.mean) for i in intervals]]
-
-
-def probe_figure(rows: Iterable[Mapping[str, Any]]) -> Figure:
-    """One row of two panels per task and mode: accuracy against context
-    length (sequence policies as curves, reference policies, chance and the
-    expert as lines), and accuracy per distance bin."""
-    from matplotlib.figure import Figure
-
-    conditions: dict[tuple[str, str], dict[str, list[ProbeGroup]]] = defaultdict(
-        lambda: defaultdict(list))
-    for g in group_rows(rows):
-        conditions[(g.task, g.mode)][g.policy].append(g)
-    if not conditions:
-        raise ConfigError("no teacher-forced probe rows to plot")
-    fig = Figure(figsize=(12.0, 4.2 * len(conditions) + 0.6), layout="constrained")
-    axes = fig.subplots(len(conditions), 2, squeeze=False)
-    for (left, right), ((task, mode), policies) in zip(axes, sorted(conditions.items()),
-                                                       strict=True):
-        _scaling_panel(left, policies)
-        _distance_panel(right, policies)
-        left.set_title(f"{task} · {mode}: accuracy vs context length", fontsize="medium")
-        right.set_title(f"{task} · {mode}: by disambiguation distance", fontsize="medium")
-    fig.suptitle("Memory probe: aliased-decision accuracy (teacher forcing)")
-    return fig
-
-
-def plot_probe(rows: Iterable[Mapping[str, Any]], out: str | os.PathLike[str]
-               ) -> tuple[Path, Path]:
-    """Write ``out.png`` and ``out.svg`` (:func:`probe_figure`); returns both paths."""
-    from ltbench.reporting.report import save_figure
-
-    stem = Path(out)
-    if stem.suffix.lower() in (".png", ".svg"):
-        stem = stem.with_suffix("")
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    return save_figure(probe_figure(rows), stem)
-
-
 # ----------------------------------------------------------------------- CLI
 def register_probe(subparsers: Any) -> None:
-    """Add ``ltbench probe`` and ``ltbench probe-plot`` (the ``ltbench.commands``
+    """Add ``ltbench probe`` (the ``ltbench.commands``
     entry-point signature)."""
     from ltbench.cli.arguments import positive_int
-    from ltbench.data.collect import EVAL_SEED_START
+    from ltbench.core.seeds import EVAL_SEED_START
 
     p = subparsers.add_parser("probe", help="aliased-decision accuracy: teacher-forced "
                                             "memory probe at the audit's decision points")
@@ -1227,13 +1079,6 @@ def register_probe(subparsers: Any) -> None:
                    help="processes recording the held-out expert episodes (default: up to 2)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.set_defaults(func=cmd_probe)
-
-    p = subparsers.add_parser("probe-plot", help="plot probe CSVs: accuracy vs context "
-                                                 "length and vs disambiguation distance")
-    p.add_argument("results", nargs="+", metavar="PROBE.csv")
-    p.add_argument("--out", required=True, metavar="STEM", help="writes STEM.png and STEM.svg")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_probe_plot)
 
 
 def _fmt(doc: Mapping[str, Any], key: str = "accuracy") -> str:
@@ -1278,27 +1123,4 @@ def cmd_probe(args: argparse.Namespace) -> int:
     print(json.dumps(doc) if args.json else text)
     return 0
 
-
-def cmd_probe_plot(args: argparse.Namespace) -> int:
-    rows = [r for path in args.results for r in _existing_rows(path)]
-    png, svg = plot_probe(rows, args.out)
-    groups = [{"task": g.task, "mode": g.mode, "policy": g.policy,
-               "context_length": g.context_length, "decisions": g.accuracy.n,
-               "accuracy": g.accuracy.mean, "accuracy_low": g.accuracy.low,
-               "accuracy_high": g.accuracy.high} for g in group_rows(rows)]
-    if args.json:
-        print(json.dumps({"png": str(png), "svg": str(svg), "groups": groups}))
-    else:
-        for g in groups:
-            print(f"{g['task']:<22} {g['mode']:<9} {g['policy']:<14} L={g['context_length']:<5}"
-                  f" accuracy {g['accuracy']:.3f} [{g['accuracy_low']:.3f}, "
-                  f"{g['accuracy_high']:.3f}] n={g['decisions']}")
-        print(f"plots: {png}, {svg}")
-    return 0
-
-
-def _existing_rows(path: str) -> list[dict[str, str]]:
-    if not Path(path).exists():
-        raise ConfigError(f"no probe CSV at {path}")
-    return read_probe_rows(path)
 

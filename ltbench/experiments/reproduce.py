@@ -357,10 +357,11 @@ def _dagger(s: Setup) -> None:
 def dagger_pool(base: SweepSpec, task: str, episodes: int, cache: Path) -> Path:
     """The DAgger pool of ``task``: ``episodes`` driven by each of
     :data:`DAGGER_DRIVERS` (their checkpoints from ``base``), merged."""
+    from ltbench.core.policy import FIXED_CONTEXT
     from ltbench.core.presets import preset
     from ltbench.core.registry import task_id
     from ltbench.data.collect import CollectConfig, collect, merge_datasets
-    from ltbench.experiments.sweep import FIXED_CONTEXT, ensure_trained
+    from ltbench.experiments.sweep import ensure_trained
     from ltbench.learning.pipeline import DATA_OBS_MODE
 
     p = preset(base.preset)
@@ -524,93 +525,6 @@ def render_comparison(experiment: str, preset_name: str, rows: Sequence[Comparis
     return "\n".join(lines) + "\n"
 
 
-# ------------------------------------------------------------ the probes
-@dataclass(frozen=True)
-class ProbeRow:
-    """One checkpoint's memory probe: aliased-decision accuracy with its interval."""
-
-    policy: str
-    task: str
-    context_length: int
-    train_seed: str
-    accuracy: float
-    low: float
-    high: float
-    decisions: int
-    chance: float
-
-
-def probe_rows(out: Path) -> list[ProbeRow]:
-    """The probes of ``out`` (``probes/*.json``), labelled by the cells that ran them."""
-    path = out / "cells.jsonl"
-    if not path.exists():
-        return []
-    seen: dict[str, ProbeRow] = {}
-    for line in path.read_text().splitlines():
-        r = json.loads(line)
-        file = out / str(r.get("probe") or "")
-        if not r.get("probe") or r["probe"] in seen or not file.is_file():
-            continue
-        doc = json.loads(file.read_text())
-        if "accuracy" not in doc:
-            continue
-        seen[r["probe"]] = ProbeRow(
-            r["policy"], _short(r["task"]), int(r["context_length"]), str(r["train_seed"]),
-            float(doc["accuracy"]), float(doc.get("accuracy_low", math.nan)),
-            float(doc.get("accuracy_high", math.nan)), int(doc.get("decisions", 0)),
-            float(doc.get("chance", 0.5)))
-    return sorted(seen.values(), key=lambda p: (p.task, p.policy, p.context_length))
-
-
-def render_probes(rows: Sequence[ProbeRow]) -> str:
-    lines = ["## Memory probe: aliased-decision accuracy (teacher-forced)", "",
-             "| task | policy | context | train seed | accuracy [95% CI] | decisions | chance |",
-             "|---|---|---|---|---|---|---|"]
-    lines += [f"| {p.task} | {p.policy} | {p.context_length} | {p.train_seed} | "
-              f"{p.accuracy:.3f} [{p.low:.3f}, {p.high:.3f}] | {p.decisions} | {p.chance:g} |"
-              for p in rows]
-    return "\n".join(lines) + "\n"
-
-
-def plot_probes(rows: Sequence[ProbeRow], preset_name: str, stem: Path) -> tuple[Path, Path]:
-    """Probe accuracy against context length per policy and task, chance dotted."""
-    from matplotlib.figure import Figure
-
-    from ltbench.experiments.sweep import FIXED_CONTEXT
-    from ltbench.reporting.report import REFERENCE_LINES, curve_color, preset_label, save_figure
-
-    tasks = sorted({p.task for p in rows})
-    fig = Figure(figsize=(7.0 * len(tasks), 3.8), layout="constrained")
-    for ax, task in zip(fig.subplots(1, len(tasks), squeeze=False)[0], tasks, strict=True):
-        mine = [p for p in rows if p.task == task]
-        curves = 0
-        for policy in sorted({p.policy for p in mine}):
-            pts = sorted((p for p in mine if p.policy == policy), key=lambda p: p.context_length)
-            if policy in FIXED_CONTEXT:  # one context length: a reference line
-                _, color, style = REFERENCE_LINES.get(policy, (policy, "black", "--"))
-                ax.axhline(pts[0].accuracy, color=color, linestyle=style, linewidth=1.2,
-                           label=f"{policy} (L={pts[0].context_length})")
-                continue
-            ax.errorbar([p.context_length for p in pts], [p.accuracy for p in pts],
-                        yerr=[[max(0.0, p.accuracy - p.low) for p in pts],
-                              [max(0.0, p.high - p.accuracy) for p in pts]],
-                        marker="o", capsize=3, label=policy, color=curve_color(curves))
-            curves += 1
-        ax.axhline(mine[0].chance, color="tab:gray", linestyle=":", label="chance")
-        ticks = sorted({p.context_length for p in mine if p.policy not in FIXED_CONTEXT})
-        ax.set_xscale("log", base=2)
-        if ticks:
-            ax.set_xticks(ticks, labels=[str(t) for t in ticks])
-            ax.minorticks_off()
-        ax.set_ylim(-0.05, 1.05)
-        ax.set_xlabel("context length (timesteps, log2 axis)")
-        ax.set_ylabel("aliased-decision accuracy (95% CI)")
-        ax.set_title(task, fontsize="medium")
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
-    fig.suptitle(f"Memory probe{preset_label(preset_name)}")
-    return save_figure(fig, stem)
-
-
 # ------------------------------------------------------------------ driver
 @dataclass(frozen=True)
 class ReproduceResult:
@@ -660,6 +574,8 @@ def reproduce(experiment: str, preset_name: str, out: str | Path, *,
     report = make_report([results], folder / "report", preset=preset_name)
     rows = compare(experiment, report.summaries, preset_name)
     gaps = list(dict.fromkeys(setup.gaps))
+    from ltbench.reporting.probe_plots import plot_probes, probe_rows, render_probes
+
     probes = probe_rows(folder)
     text = render_comparison(experiment, preset_name, rows, gaps)
     files = {**report.files, "comparison": folder / "paper_comparison.md",

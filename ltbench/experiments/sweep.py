@@ -107,14 +107,11 @@ from pathlib import Path
 from typing import Any
 
 from ltbench.core.errors import ConfigError, UnknownNameError
+from ltbench.core.policy import FIXED_CONTEXT
 from ltbench.core.processes import WATCH_S, die_with_parent
 from ltbench.core.results import KEY_COLUMNS, append_rows, read_rows, row_key
-from ltbench.data.collect import EVAL_SEED_START
+from ltbench.core.seeds import EVAL_SEED_START
 
-FIXED_CONTEXT = {"random": 1, "expert": 1, "single_step": 1, "oracle_stage": 1, "history": 5}
-"""Policies with one context length, and the one their rows record (history:
-the current frame and one four steps back, ``ltbench.baselines.history.DEFAULT_GAP``
-= 4). Every other policy is a sequence policy, swept over context lengths."""
 UNTRAINED = ("random", "expert")
 PRIVILEGED = ("oracle_stage",)
 """Policies that read the privileged observation (the stage index)."""
@@ -363,7 +360,7 @@ class SweepSpec:
 
     def __post_init__(self) -> None:
         from ltbench.core.presets import preset
-        from ltbench.data.collect import check_eval_seeds
+        from ltbench.core.seeds import check_eval_seeds
 
         preset(self.preset)
         if not self.policies:

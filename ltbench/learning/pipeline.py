@@ -144,7 +144,7 @@ def train_policy(policy: str, task: str, *, context_length: int, preset_name: st
     import ltbench
     from ltbench.core.policy import make_policy
     from ltbench.core.registry import task_id
-    from ltbench.experiments import distributed
+    from ltbench.learning import distributed
     from ltbench.learning.loader import SequenceLoader, read_episodes
 
     p = preset(preset_name)

@@ -14,7 +14,7 @@ Data parallel under ``torchrun`` (DDP). Started as ::
     torchrun --nproc_per_node 2 -m ltbench.cli.main train --policy single_step \
         --task Relay-v0 --preset tiny --out runs/relay
 
-each process is one rank of a gloo process group (:mod:`ltbench.experiments.distributed`
+each process is one rank of a gloo process group (:mod:`ltbench.learning.distributed`
 joins it from torchrun's ``RANK``/``WORLD_SIZE``/``MASTER_*`` variables;
 :func:`train` does so itself when the caller has not). :func:`train` then
 wraps the model in :class:`~torch.nn.parallel.DistributedDataParallel`
@@ -51,7 +51,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from ltbench.core.errors import ConfigError
-from ltbench.experiments import distributed
+from ltbench.learning import distributed
 from ltbench.learning.learned import PolicySpec, save_checkpoint
 from ltbench.learning.model import PolicyModel, to_tensors
 

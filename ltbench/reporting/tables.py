@@ -226,7 +226,7 @@ def _policy_order(folder: Path) -> list[str]:
 def scaling_table(folder: Path) -> str:
     """Per policy and context length of the run in ``folder``: mean score
     (bootstrap 95%), completions, and the probe's accuracy (Wilson 95%)."""
-    from ltbench.experiments.reproduce import probe_rows
+    from ltbench.reporting.probe_plots import probe_rows
     from ltbench.reporting.report import load_episodes, summarise
 
     if not (folder / "results.csv").is_file():
@@ -256,7 +256,7 @@ PLOTTED = {"tiny_scaling": "tiny", "demo": "demo"}
 def draw_plots(root: Path, docs: Path) -> list[Path]:
     """Redraw ``docs/STEM_context_scaling.png`` and ``docs/STEM_probe_scaling.png``
     from each :data:`PLOTTED` run that is in ``root``."""
-    from ltbench.experiments.reproduce import plot_probes, probe_rows
+    from ltbench.reporting.probe_plots import plot_probes, probe_rows
     from ltbench.reporting.report import load_episodes, plot_context_scaling, save_figure, summarise
 
     written: list[Path] = []
