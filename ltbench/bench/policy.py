@@ -52,14 +52,12 @@ def temporal_layer(name: str, max_context: int) -> tuple[Any, int, int]:
 
     learned = make_policy(name, None, seed=0, model=model_overrides(preset("tiny"), name),
                           max_context=max_context)
-    layers = ([b.temporal for b in learned.model.blocks if b.temporal is not None]
-              if isinstance(learned, LearnedPolicy) else [])
-    if not layers:
+    model = learned.model if isinstance(learned, LearnedPolicy) else None
+    layers: list[Any] = ([b.temporal for b in model.blocks if b.temporal is not None]
+                         if model is not None else [])
+    if model is None or not layers:
         raise ConfigError(f"policy {name!r} has no temporal layer to time")
-    assert isinstance(learned, LearnedPolicy)
-    cfg = learned.model.cfg
-    layer: Any = layers[0]
-    return layer.eval(), cfg.tokens_per_timestep, cfg.d_model
+    return layers[0].eval(), model.cfg.tokens_per_timestep, model.cfg.d_model
 
 
 def state_numel(state: Any) -> int:

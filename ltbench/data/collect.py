@@ -934,11 +934,10 @@ def upgrade_entry_points(root: str | os.PathLike[str]) -> list[Path]:
     changed = []
     for meta_path in sorted(Path(root).rglob("data/metadata.json")):
         doc = json.loads(meta_path.read_text())
-        spec = json.loads(doc["env_spec"]) if isinstance(doc.get("env_spec"), str) else None
-        entry = str((spec or {}).get("entry_point") or "")
+        spec = json.loads(doc["env_spec"]) if isinstance(doc.get("env_spec"), str) else {}
+        entry = str(spec.get("entry_point") or "")
         if entry.split(".")[0] not in OLD_ROOTS:
             continue
-        assert spec is not None
         spec["entry_point"] = f"ltbench.{entry}"
         doc["env_spec"] = json.dumps(spec)
         tmp = meta_path.with_name(meta_path.name + ".tmp")

@@ -948,9 +948,8 @@ def ensure_data(training: Training, root: Path) -> Path:
     if spec.kind == "expert":
         return expert
     if spec.kind == "dagger":
-        assert driver is not None and training.driver is not None
-        return _dagger_pool(root, training, training.driver, driver, expert, n,
-                            spec.rollouts or n, obs)
+        assert driver is not None
+        return _dagger_pool(root, training, driver, expert, n, spec.rollouts or n, obs)
     return _perturbation_pool(root, training, spec, expert, n, obs)
 
 
@@ -1003,15 +1002,18 @@ def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: P
     return _merged(root / name, training.task, parts, "perturbation-pool")
 
 
-def _dagger_pool(root: Path, training: Training, driver: Training, checkpoint: Path,
-                 expert: Path, demos: int, rollouts: int, obs_mode: str) -> Path:
+def _dagger_pool(root: Path, training: Training, checkpoint: Path, expert: Path, demos: int,
+                 rollouts: int, obs_mode: str) -> Path:
     """The expert demonstrations pooled with ``rollouts`` DAgger episodes of
-    ``driver``'s checkpoint (seeds 500,000 above the demonstrations')."""
+    ``training.driver``'s ``checkpoint`` (seeds 500,000 above the demonstrations')."""
     from ltbench.core.presets import preset
     from ltbench.learning.pipeline import data_version
 
+    driver = training.driver
+    assert driver is not None
     p = preset(training.preset)
     name = f"dagger-{driver.dirname}-n{rollouts}-{data_version()}"
+
     def parts() -> list[Path]:
         return [expert, _collect(root / name, training.task, rollouts,
                                  training.train_seed + 500_000, 0.0, obs_mode, p.control_hz,
