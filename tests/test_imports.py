@@ -133,16 +133,6 @@ def test_the_core_imports_no_plugin() -> None:
 LAYERS = ("core", "data", "learning", "evaluation", "reporting", "experiments", "bench", "cli")
 """The core's subpackages from the bottom up: a module imports only from its
 own layer and the ones below it."""
-NOT_YET = {
-    ("ltbench.data.collect", "ltbench.cli.arguments"),
-    ("ltbench.evaluation.probe", "ltbench.cli.arguments"),
-    ("ltbench.experiments.reproduce", "ltbench.cli.arguments"),
-    ("ltbench.experiments.sweep", "ltbench.cli.arguments"),
-    ("ltbench.reporting.report", "ltbench.cli.arguments"),
-}
-"""Upward imports left, each from a subcommand's argument parser that still
-lives beside the code it runs (``register_*`` and ``cmd_*``); they go when
-the parsers move into ``ltbench/cli``. No other upward import may appear."""
 
 
 def _layer(module: str) -> int | None:
@@ -156,8 +146,16 @@ def test_the_core_layers_import_downwards_only() -> None:
     upward = {(a, b) for a, deps in import_graph().items() for b in deps
               if _layer(a) is not None and _layer(b) is not None
               and _layer(b) > _layer(a)}  # type: ignore[operator]
-    assert upward - NOT_YET == set(), "an import against the layers"
-    assert NOT_YET - upward == set(), "an upward import went: take it off NOT_YET"
+    assert upward == set(), "an import against the layers"
+
+
+def test_only_the_command_line_parses_arguments() -> None:
+    """argparse is ``ltbench/cli``'s: a library module takes typed arguments
+    and a subcommand's parser lives in the command line's package."""
+    parsing = sorted(name for name, path in _modules().items()
+                     if _layer(name) is not None and not name.startswith("ltbench.cli")
+                     and "argparse" in set(_imports(path)))
+    assert parsing == []
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["list"]])

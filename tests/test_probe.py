@@ -273,11 +273,12 @@ def test_one_shot_decisions_pair_targets_on_one_layout() -> None:
 
 # ------------------------------------------------------------------- the CLI
 def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
-    from ltbench.cli.main import ArgumentParser
+    from ltbench.cli.arguments import ArgumentParser
+    from ltbench.cli.probe import register_probe
 
     parser = ArgumentParser(prog="ltbench")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
-    probe.register_probe(sub)
+    register_probe(sub)
     args: argparse.Namespace = parser.parse_args(argv)
     code = int(args.func(args))
     return code, capsys.readouterr().out

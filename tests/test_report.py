@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from ltbench.cli.report import register_report
 from ltbench.core.results import COLUMNS, append_rows
 from ltbench.core.stats import bootstrap_interval, proportion_interval
 from ltbench.reporting.report import (
@@ -21,7 +22,6 @@ from ltbench.reporting.report import (
     detect_preset,
     load_episodes,
     make_report,
-    register_report,
 )
 
 TASK = "ltbench/Relay-v0"

@@ -17,6 +17,7 @@ from typing import Any
 
 import pytest
 
+from ltbench.cli.sweep import register_sweep, spec_from_args
 from ltbench.core.errors import ConfigError, UnknownNameError
 from ltbench.core.results import read_rows
 from ltbench.experiments.sweep import (
@@ -26,11 +27,9 @@ from ltbench.experiments.sweep import (
     ensure_data,
     ensure_trained,
     load_config,
-    register_sweep,
     resume_key,
     run_probe,
     run_sweep,
-    spec_from_args,
     spec_from_mapping,
 )
 
@@ -212,7 +211,7 @@ def test_sigkilled_sweep_leaves_no_orphan_and_resumes_exactly_once(tmp_path: Pat
     argv = ["--policies", "random,expert", "--episodes", "16", "--out", str(out),
             "--workers", "2", "--cache", str(cache), "--no-progress"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "ltbench.experiments.sweep", *argv], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "ltbench.cli", "sweep", *argv], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     while _rows_on_disk(results) < 6 and time.monotonic() < deadline and proc.poll() is None:

@@ -1,15 +1,17 @@
 """Argument types and the parser class every ``ltbench`` subcommand uses.
 
 A leaf module (it imports nothing of ltbench), so that the modules that add
-their own subcommands (collect, probe, report, reproduce, sweep, the
-leaderboard) take these from here, not from :mod:`ltbench.cli.main`, which imports
-them all.
+their own subcommands (the ``ltbench.cli`` modules and the leaderboard's) take
+these from here, not from :mod:`ltbench.cli.main`, which imports them all.
 """
 
 from __future__ import annotations
 
 import argparse
-from typing import NoReturn
+from collections.abc import Callable
+from typing import NoReturn, TypeVar
+
+T = TypeVar("T")
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -33,3 +35,16 @@ def nonnegative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
+
+
+def csv_list(cast: Callable[[str], T]) -> Callable[[str], tuple[T, ...]]:
+    """An argparse type: comma-separated values, each through ``cast``
+    (empty entries dropped): ``csv_list(int)`` reads ``4,16,64``."""
+
+    def parse(text: str) -> tuple[T, ...]:
+        try:
+            return tuple(cast(v.strip()) for v in text.split(",") if v.strip())
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from err
+
+    return parse

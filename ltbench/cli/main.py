@@ -23,22 +23,17 @@ from pathlib import Path
 from typing import Any
 
 from ltbench.cli.arguments import ArgumentParser, nonnegative_int, positive_int
+from ltbench.cli.data import register_collect, register_merge, register_upgrade
+from ltbench.cli.probe import register_probe
 from ltbench.cli.probe_plot import register_probe_plot
+from ltbench.cli.report import register_report, register_tables
+from ltbench.cli.reproduce import register_reproduce
+from ltbench.cli.sweep import register_sweep
 from ltbench.core.errors import LtbenchError
 from ltbench.core.seeds import EVAL_SEED_START
 from ltbench.core.types import COMMITS, OBS_MODES
-from ltbench.data.collect import (
-    register_collect,
-    register_merge,
-    register_upgrade,
-)
-from ltbench.evaluation.probe import register_probe
 from ltbench.experiments.demo import DEMO_EPISODES, DEMO_STEPS
-from ltbench.experiments.reproduce import register_reproduce
-from ltbench.experiments.sweep import register_sweep
 from ltbench.learning.loader import MODES
-from ltbench.reporting.report import register_report
-from ltbench.reporting.tables import register_tables
 
 
 def _emit(args: argparse.Namespace, doc: Any, human: str) -> None:

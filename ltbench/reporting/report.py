@@ -40,11 +40,9 @@ no global backend switch); SVG text stays text, so titles can be searched.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
-import sys
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -532,51 +530,3 @@ def make_report(paths: Sequence[str | Path], out: str | Path, *, preset: str | N
         summaries, preset=found, sources=[str(p) for p in paths], notes=notes,
         confidence=confidence, n_resamples=n_resamples, seed=seed))
     return Report(summaries, found, files, notes, figures)
-
-
-def _confidence(text: str) -> float:
-    value = float(text)
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {value}")
-    return value
-
-
-def register_report(subparsers: Any) -> None:
-    """Add ``ltbench report`` (the ``ltbench.commands`` entry-point signature)."""
-    from ltbench.cli.arguments import positive_int as _positive
-    from ltbench.core.presets import PRESETS
-
-    p = subparsers.add_parser("report", help="tables and plots (with bootstrap intervals) "
-                                             "from results CSVs")
-    p.add_argument("results", nargs="+", metavar="RESULTS.csv", help="results CSVs")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="writes report.md, summary.csv and PNG/SVG plots here")
-    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
-                   help="the preset the rows come from, where the CSV does not say")
-    p.add_argument("--confidence", type=_confidence, default=0.95)
-    p.add_argument("--resamples", type=_positive, default=DEFAULT_RESAMPLES,
-                   help=f"bootstrap resamples (default {DEFAULT_RESAMPLES})")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
-    p.add_argument("--json", action="store_true", help="print the summary as one JSON document")
-    p.set_defaults(func=cmd_report)
-
-
-def cmd_report(args: argparse.Namespace) -> int:
-    report = make_report(args.results, args.out, preset=args.preset,
-                         confidence=args.confidence, n_resamples=args.resamples, seed=args.seed)
-    if args.json:
-        print(json.dumps({
-            "preset": report.preset, "notes": report.notes,
-            "files": {k: str(v) for k, v in report.files.items()},
-            "groups": [s.as_row() for s in report.summaries],
-        }))
-        return 0
-    for s in report.summaries:
-        k = s.key
-        print(f"{k.task:<20} {k.mode:<9} {k.perturbation or '-':<10} {k.setting or '-':<24} "
-              f"{k.policy:<14} L={k.context_length:<6} score {s.score.format(3)}  "
-              f"success {s.successes}/{s.episodes}  (n={s.episodes}, seeds={s.train_seeds})")
-    for note in report.notes:
-        print(f"note: {note}")
-    print(f"report: {report.files['report']}", file=sys.stdout)
-    return 0

@@ -26,11 +26,9 @@ test suite runs the check, so the README cannot drift from its data).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import re
-import sys
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -297,30 +295,3 @@ def render(text: str, root: Path) -> tuple[str, list[str]]:
         return m.group(1) + body + m.group(4)
 
     return MARKER.sub(one, text), changed
-
-
-def register_tables(subparsers: Any) -> None:
-    """Add ``ltbench tables``."""
-    p = subparsers.add_parser("tables", help="render the README's results tables from "
-                                             "results/ (--check: say which differ)")
-    p.add_argument("--readme", default="README.md")
-    p.add_argument("--results", default="results")
-    p.add_argument("--check", action="store_true",
-                   help="exit 1 if a table differs from its data; write nothing")
-    p.add_argument("--docs", default="docs", help="where the plots are redrawn")
-    p.set_defaults(func=cmd_tables)
-
-
-def cmd_tables(args: argparse.Namespace) -> int:
-    readme = Path(args.readme)
-    new, changed = render(readme.read_text(), Path(args.results))
-    if args.check:
-        for name in changed:
-            print(f"README table {name!r} differs from what {args.results}/ renders",
-                  file=sys.stderr)
-        return 1 if changed else 0
-    readme.write_text(new)
-    print(f"rendered {', '.join(changed) or 'nothing new'}")
-    for path in draw_plots(Path(args.results), Path(args.docs)):
-        print(f"drew {path}")
-    return 0
