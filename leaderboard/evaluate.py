@@ -320,7 +320,7 @@ def run_probe(staged: Submission, task: str, plan: EvalPlan, ident: str,
 def _probe_set(task: str, seeds: tuple[int, ...], control_hz: float, images: bool) -> Any:
     """The probe's held-out expert episodes, recorded once for every submission
     evaluated in this process at the same settings (a ``ProbeSet`` is immutable)."""
-    from ltbench.evaluation.probe import ProbeSet
+    from ltbench.evaluation.decisions import ProbeSet
 
     return ProbeSet.collect(task, seeds, control_hz=control_hz, images=images)
 

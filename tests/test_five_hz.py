@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ltbench.evaluation import probe
+from ltbench.evaluation import decisions
 from ltbench.evaluation.rollout import run_episodes
 
 HZ = 5
@@ -28,12 +28,12 @@ def test_expert_completes_a_whole_episode_at_5_hz(task: str, mode: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def gear_bot() -> probe.ProbeSet:
-    return probe.ProbeSet.collect("GearBot-v1", [1_000_000], control_hz=HZ)
+def gear_bot() -> decisions.ProbeSet:
+    return decisions.ProbeSet.collect("GearBot-v1", [1_000_000], control_hz=HZ)
 
 
 def test_gear_bot_side_decisions_lie_hundreds_of_steps_after_the_flip(
-        gear_bot: probe.ProbeSet) -> None:
+        gear_bot: decisions.ProbeSet) -> None:
     """The decision after the last wheel of a side (flip 2 after A2, the head
     after B2) is told apart only by what happened since the most recent
     flip: its distance is in the hundreds of steps, back into the stage

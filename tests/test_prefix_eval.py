@@ -28,7 +28,7 @@ from ltbench.core.policy import Policy
 from ltbench.core.results import COLUMNS, append_rows, read_rows
 from ltbench.core.types import BoolMask, ObsBatch, PolicyMetadata
 from ltbench.envs.relay import EVENTS
-from ltbench.evaluation import probe
+from ltbench.evaluation import decisions, takeover
 from ltbench.evaluation.rollout import episode_row
 from ltbench.evaluation.vector import run_prefix_episodes
 
@@ -84,27 +84,27 @@ def belief(kind: str) -> Any:
 
 
 @pytest.fixture(scope="module")
-def probe_set() -> probe.ProbeSet:
-    return probe.ProbeSet.collect(TASK, SEEDS, control_hz=HZ)
+def probe_set() -> decisions.ProbeSet:
+    return decisions.ProbeSet.collect(TASK, SEEDS, control_hz=HZ)
 
 
 @pytest.fixture(scope="module")
-def plan(probe_set: probe.ProbeSet) -> list[probe.Takeover]:
-    return probe.takeover_plan(probe_set)
+def plan(probe_set: decisions.ProbeSet) -> list[takeover.Takeover]:
+    return takeover.takeover_plan(probe_set)
 
 
-def _run(policy: Any, plan: Sequence[probe.Takeover], **kwargs: Any) -> list[Any]:
+def _run(policy: Any, plan: Sequence[takeover.Takeover], **kwargs: Any) -> list[Any]:
     kwargs.setdefault("num_envs", 3)
     return list(run_prefix_episodes(TASK, policy, plan, obs_mode="privileged",
                                     env_kwargs=ENV, **kwargs))
 
 
 def test_the_policy_takes_over_after_the_event_and_before_the_decision(
-        probe_set: probe.ProbeSet, plan: list[probe.Takeover]) -> None:
+        probe_set: decisions.ProbeSet, plan: list[takeover.Takeover]) -> None:
     assert [(t.seed, t.stage_name) for t in plan] == [
         (s, stage) for s in SEEDS for stage in ("tap_b", "press_button")]
     assert [(t.seed, t.stage) for t in plan] == [
-        (probe_set.episodes[ep].seed, stage) for ep, stage in probe.decision_stages(probe_set)]
+        (probe_set.episodes[ep].seed, stage) for ep, stage in takeover.decision_stages(probe_set)]
     for t in plan:
         assert t.decision is not None and t.distance is not None
         # the tap on A that starts the stage is after the first observation that
@@ -112,7 +112,7 @@ def test_the_policy_takes_over_after_the_event_and_before_the_decision(
         assert t.decision - t.distance < t.step <= t.decision
 
 
-def test_the_expert_completes_every_prefix_episode(plan: list[probe.Takeover]) -> None:
+def test_the_expert_completes_every_prefix_episode(plan: list[takeover.Takeover]) -> None:
     results = _run("expert", plan)
     assert [(r.seed, r.extra["takeover_stage"]) for r in results] == [
         (t.seed, t.stage_name) for t in plan]
@@ -127,7 +127,7 @@ def test_the_expert_completes_every_prefix_episode(plan: list[probe.Takeover]) -
 
 
 @pytest.mark.parametrize("kind", ["stage", "memory"])
-def test_a_policy_that_knows_the_stage_completes_them(plan: list[probe.Takeover],
+def test_a_policy_that_knows_the_stage_completes_them(plan: list[takeover.Takeover],
                                                       kind: str) -> None:
     results = _run(belief(kind), plan)
     assert all(r.extra["takeover_completed"] and r.extra["broken"] is None for r in results)
@@ -135,7 +135,7 @@ def test_a_policy_that_knows_the_stage_completes_them(plan: list[probe.Takeover]
     assert all(r.policy == f"belief_{kind}" for r in results)
 
 
-def test_the_wrong_branch_fails_the_stage_it_took_over(plan: list[probe.Takeover]) -> None:
+def test_the_wrong_branch_fails_the_stage_it_took_over(plan: list[takeover.Takeover]) -> None:
     results = _run(belief("other_branch"), plan)
     for r, t in zip(results, plan, strict=True):
         assert not r.extra["takeover_completed"]
@@ -157,14 +157,14 @@ class StillPolicy(Policy):
         return np.zeros((self.num_envs, 16), np.float32)
 
 
-def test_a_policy_that_never_moves_is_a_motor_failure(plan: list[probe.Takeover]) -> None:
+def test_a_policy_that_never_moves_is_a_motor_failure(plan: list[takeover.Takeover]) -> None:
     results = _run(lambda envs, n: StillPolicy(n), plan[:2])
     assert [r.extra["takeover_outcome"] for r in results] == ["motor_failure"] * 2
     assert all(r.extra["broken"] is None for r in results)
 
 
 def test_the_policy_observed_the_prefix_the_reset_option_plays(
-        plan: list[probe.Takeover]) -> None:
+        plan: list[takeover.Takeover]) -> None:
     """The history the policy saw is DESIGN 3.4's ``until_stage`` prefix, step for step."""
     takeover = plan[1]  # press_button: a prefix of 75 steps
     built: list[BeliefPolicy] = []
@@ -189,36 +189,36 @@ def test_the_policy_observed_the_prefix_the_reset_option_plays(
             np.testing.assert_array_equal(value, theirs[key])
 
 
-def test_the_whole_episode_horizon_scores_the_rest(plan: list[probe.Takeover]) -> None:
+def test_the_whole_episode_horizon_scores_the_rest(plan: list[takeover.Takeover]) -> None:
     good = _run(belief("memory"), plan[:2], horizon="episode")
     assert all(r.success and r.score == 1.0 and r.extra["takeover_completed"] for r in good)
     bad = _run(belief("other_branch"), plan[:2], horizon="episode")
     assert not any(r.success or r.extra["takeover_completed"] for r in bad)
 
 
-def test_the_plan_recorded_in_worker_processes_is_the_same(plan: list[probe.Takeover],
+def test_the_plan_recorded_in_worker_processes_is_the_same(plan: list[takeover.Takeover],
                                                           monkeypatch: pytest.MonkeyPatch,
                                                           ) -> None:
     asked: list[int] = []
-    real = probe.collect_episodes
+    real = decisions.collect_episodes
 
     def recording(*args: Any, **kwargs: Any) -> Any:
         asked.append(kwargs["workers"])
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(probe, "collect_episodes", recording)
-    assert probe.prefix_plan(TASK, SEEDS, control_hz=HZ, workers=2) == plan
+    monkeypatch.setattr(takeover, "collect_episodes", recording)
+    assert takeover.prefix_plan(TASK, SEEDS, control_hz=HZ, workers=2) == plan
     assert asked == [2]  # the episodes were recorded in the worker pool
 
 
-def test_rules_choose_the_takeovers(probe_set: probe.ProbeSet) -> None:
-    assert {t.stage_name for t in probe.takeover_plan(probe_set, "first")} == {"tap_b"}
-    assert {t.stage_name for t in probe.takeover_plan(probe_set, "last")} == {"press_button"}
-    named = probe.takeover_plan(probe_set, "tap_a_again")
+def test_rules_choose_the_takeovers(probe_set: decisions.ProbeSet) -> None:
+    assert {t.stage_name for t in takeover.takeover_plan(probe_set, "first")} == {"tap_b"}
+    assert {t.stage_name for t in takeover.takeover_plan(probe_set, "last")} == {"press_button"}
+    named = takeover.takeover_plan(probe_set, "tap_a_again")
     assert [t.seed for t in named] == list(SEEDS)
     assert all(t.decision is None and t.step > 0 for t in named)
     with pytest.raises(UnknownNameError, match="Did you mean 'tap_b'"):
-        probe.takeover_plan(probe_set, "tap_c")
+        takeover.takeover_plan(probe_set, "tap_c")
     with pytest.raises(ConfigError, match="horizon must be one of stage, episode"):
         _run("expert", named, horizon="stage_end")
 

@@ -25,7 +25,7 @@ from ltbench.core.errors import ConfigError, UnknownNameError
 from ltbench.core.policy import Policy
 from ltbench.core.stats import proportion_interval
 from ltbench.core.types import BoolMask, ObsBatch, PolicyMetadata
-from ltbench.evaluation import aliasing, probe
+from ltbench.evaluation import aliasing, decisions, probe, takeover
 from ltbench.reporting import probe_plots
 
 TASK = "ltbench/Relay-v0"
@@ -38,7 +38,7 @@ class LookupPolicy(Policy):
 
     metadata = PolicyMetadata(name="lookup")
 
-    def __init__(self, probe_set: probe.ProbeSet, *, window: int, with_hidden: bool = False,
+    def __init__(self, probe_set: decisions.ProbeSet, *, window: int, with_hidden: bool = False,
                  num_envs: int = 1) -> None:
         super().__init__(num_envs)
         trajectories = [e.trajectory for e in probe_set.episodes]
@@ -92,12 +92,12 @@ class LookupPolicy(Policy):
 
 
 @pytest.fixture(scope="module")
-def relay() -> probe.ProbeSet:
-    return probe.ProbeSet.collect(TASK, SEEDS, control_hz=HZ)
+def relay() -> decisions.ProbeSet:
+    return decisions.ProbeSet.collect(TASK, SEEDS, control_hz=HZ)
 
 
-def test_worker_processes_record_the_same_episodes_in_order(relay: probe.ProbeSet) -> None:
-    pooled = probe.ProbeSet.collect(TASK, SEEDS, control_hz=HZ, workers=2)
+def test_worker_processes_record_the_same_episodes_in_order(relay: decisions.ProbeSet) -> None:
+    pooled = decisions.ProbeSet.collect(TASK, SEEDS, control_hz=HZ, workers=2)
     assert [e.seed for e in pooled.episodes] == [e.seed for e in relay.episodes]
     for a, b in zip(pooled.episodes, relay.episodes, strict=True):
         assert np.array_equal(a.trajectory.features, b.trajectory.features)
@@ -106,10 +106,10 @@ def test_worker_processes_record_the_same_episodes_in_order(relay: probe.ProbeSe
         assert all(np.array_equal(a.obs[k], b.obs[k]) for k in a.obs)
     assert pooled.decisions == relay.decisions
     with pytest.raises(ConfigError, match="workers"):
-        probe.collect_episodes(TASK, [(1_000_000, None)], control_hz=HZ, workers=0)
+        decisions.collect_episodes(TASK, [(1_000_000, None)], control_hz=HZ, workers=0)
 
 
-def _score(ps: probe.ProbeSet, window: int, with_hidden: bool = False,
+def _score(ps: decisions.ProbeSet, window: int, with_hidden: bool = False,
            ) -> list[probe.DecisionScore]:
     policy = LookupPolicy(ps, window=window, with_hidden=with_hidden, num_envs=len(ps.episodes))
     chunks = probe.teacher_forced_chunks(policy, ps.episodes, "privileged")
@@ -117,7 +117,7 @@ def _score(ps: probe.ProbeSet, window: int, with_hidden: bool = False,
 
 
 def test_relay_decisions_are_the_rise_from_pad_a_seen_from_both_branches(
-        relay: probe.ProbeSet) -> None:
+        relay: decisions.ProbeSet) -> None:
     names = relay.stage_names
     stages = {(names[d.stage], names[d.alt_stage]) for d in relay.decisions}
     assert stages == {("tap_b", "press_button"), ("press_button", "tap_b")}
@@ -132,7 +132,7 @@ def test_relay_decisions_are_the_rise_from_pad_a_seen_from_both_branches(
     assert all(d.distance is not None and 8 <= d.distance <= 15 for d in relay.decisions)
 
 
-def test_trajectories_match_the_audits_own_collection(relay: probe.ProbeSet) -> None:
+def test_trajectories_match_the_audits_own_collection(relay: decisions.ProbeSet) -> None:
     ref = aliasing.collect_expert_trajectories(TASK, SEEDS[:1], control_hz=HZ)[0]
     mine = relay.episodes[0].trajectory
     np.testing.assert_array_equal(ref.features, mine.features)
@@ -140,7 +140,7 @@ def test_trajectories_match_the_audits_own_collection(relay: probe.ProbeSet) -> 
     np.testing.assert_array_equal(ref.hidden, mine.hidden)
 
 
-def test_a_policy_that_sees_the_privileged_state_scores_one(relay: probe.ProbeSet) -> None:
+def test_a_policy_that_sees_the_privileged_state_scores_one(relay: decisions.ProbeSet) -> None:
     scores = _score(relay, window=1, with_hidden=True)
     assert len(scores) == len(relay.decisions) and all(s.correct for s in scores)
     doc = probe.summarize(relay, scores)
@@ -148,7 +148,7 @@ def test_a_policy_that_sees_the_privileged_state_scores_one(relay: probe.ProbeSe
     assert doc["accuracy_low"] > probe.CHANCE
 
 
-def test_a_memoryless_policy_scores_chance_within_its_interval(relay: probe.ProbeSet) -> None:
+def test_a_memoryless_policy_scores_chance_within_its_interval(relay: decisions.ProbeSet) -> None:
     scores = _score(relay, window=1)
     doc = probe.summarize(relay, scores)
     assert doc["chance"] == 0.5
@@ -159,7 +159,7 @@ def test_a_memoryless_policy_scores_chance_within_its_interval(relay: probe.Prob
 
 
 def test_context_shorter_than_the_distance_is_at_chance_and_longer_is_not(
-        relay: probe.ProbeSet) -> None:
+        relay: decisions.ProbeSet) -> None:
     distances = [d.distance or 0 for d in relay.decisions]  # none is None on Relay
     window = min(distances) + 1  # sees the first difference of the nearest decisions only
     scores = _score(relay, window=window)
@@ -173,7 +173,7 @@ def test_context_shorter_than_the_distance_is_at_chance_and_longer_is_not(
 
 
 def test_distance_is_the_first_offset_where_the_histories_differ(
-        relay: probe.ProbeSet) -> None:
+        relay: decisions.ProbeSet) -> None:
     d = relay.decisions[0]
     a = relay.episodes[d.episode].trajectory
     b = relay.episodes[d.alt_episode].trajectory
@@ -184,11 +184,11 @@ def test_distance_is_the_first_offset_where_the_histories_differ(
                                        layout).match
     assert not aliasing.match_features(a.features[d.timestep - d.distance],
                                        b.features[d.alt_timestep - d.distance], layout).match
-    assert probe.disambiguation_distance(a, 3, a, 3) is None  # one history: never
+    assert decisions.disambiguation_distance(a, 3, a, 3) is None  # one history: never
 
 
 def test_distance_is_robust_to_timing_and_points_at_the_evidence(
-        relay: probe.ProbeSet) -> None:
+        relay: decisions.ProbeSet) -> None:
     """``b`` is ``a`` with one frame shown twice late in the history (it waited
     a step) and its first frames moved 5 cm: lockstep comparison sees a
     difference right after the repeated frame, the alignment only at the
@@ -214,15 +214,15 @@ def test_distance_is_robust_to_timing_and_points_at_the_evidence(
     lockstep = next(m for m in range(1, ta + 1) if not aliasing.match_features(
         a.features[ta - m], b.features[ta + 1 - m], layout).match)
     assert lockstep == ta - w + 1  # just before the repeated frame: a timing difference
-    assert probe.disambiguation_distance(a, ta, b, ta + 1) == ta - moved
+    assert decisions.disambiguation_distance(a, ta, b, ta + 1) == ta - moved
     # the same history waited on, no moved frames: it never differs
     same = replace(b, features=warped(a.features))
-    assert probe.disambiguation_distance(a, ta, same, ta + 1) is None
+    assert decisions.disambiguation_distance(a, ta, same, ta + 1) is None
     assert [probe.distance_bin(x)[1] for x in (1, 2, 3, 4, 7, 8, None)] == \
         ["1", "2-3", "2-3", "4-7", "4-7", "8-15", "never"]
 
 
-def test_the_expert_reference_is_one_and_a_short_chunk_is_held(relay: probe.ProbeSet) -> None:
+def test_the_expert_reference_is_one_and_a_short_chunk_is_held(relay: decisions.ProbeSet) -> None:
     scores = probe.score_decisions(relay, probe.expert_chunks(relay))
     assert all(s.correct and s.dist_expert == 0.0 for s in scores)
     chunk = np.arange(32, dtype=np.float64).reshape(2, 16)
@@ -238,16 +238,16 @@ def test_state_view_hides_the_privileged_keys() -> None:
         probe.policy_keys(keys, "lidar")
 
 
-def test_closed_loop_takes_the_branch_the_policy_remembers(relay: probe.ProbeSet) -> None:
-    small = probe.ProbeSet.from_episodes(TASK, "language", HZ, relay.episodes[:2])
+def test_closed_loop_takes_the_branch_the_policy_remembers(relay: decisions.ProbeSet) -> None:
+    small = decisions.ProbeSet.from_episodes(TASK, "language", HZ, relay.episodes[:2])
 
-    def build(window: int, with_hidden: bool) -> probe.PolicyBuilder:
+    def build(window: int, with_hidden: bool) -> takeover.PolicyBuilder:
         return lambda env, n: LookupPolicy(small, window=window, with_hidden=with_hidden,
                                            num_envs=n)
 
-    oracle = probe.closed_loop(small, build(1, True), obs_mode="privileged")
+    oracle = takeover.closed_loop(small, build(1, True), obs_mode="privileged")
     assert len(oracle) == 4 and all(t.outcome == "right" for t in oracle)
-    memoryless = probe.closed_loop(small, build(1, False), obs_mode="privileged")
+    memoryless = takeover.closed_loop(small, build(1, False), obs_mode="privileged")
     outcome = {(small.stage_names[t.stage], t.outcome) for t in memoryless}
     # it always takes the later branch: the button, pressed too early after the first tap
     assert outcome == {("tap_b", "wrong"), ("press_button", "right")}
@@ -256,7 +256,7 @@ def test_closed_loop_takes_the_branch_the_policy_remembers(relay: probe.ProbeSet
 def test_one_shot_decisions_pair_targets_on_one_layout() -> None:
     from ltbench.envs.circuit_configs import split_ids
 
-    ps = probe.ProbeSet.collect("Circuit-v0", [1_000_000], control_hz=HZ, mode="one_shot",
+    ps = decisions.ProbeSet.collect("Circuit-v0", [1_000_000], control_hz=HZ, mode="one_shot",
                                 configs=2)
     configs = [e.config for e in ps.episodes]
     assert len(set(configs)) == 2 and set(configs) <= set(split_ids("test"))
@@ -304,7 +304,7 @@ def test_cli_random_policy_json_and_csv_rows(tmp_path: Path,
     assert len(probe.read_probe_rows(csv_path)) == len(rows)
 
 
-def test_plot_draws_context_scaling_with_reference_lines(relay: probe.ProbeSet,
+def test_plot_draws_context_scaling_with_reference_lines(relay: decisions.ProbeSet,
                                                          tmp_path: Path) -> None:
     rows: list[dict[str, Any]] = []
     scores = {window: _score(relay, window=window) for window in (1, 16)}

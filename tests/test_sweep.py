@@ -323,16 +323,16 @@ def test_small_contexts_are_capped_at_the_episode_length() -> None:
 
 def test_prefix_cells_play_every_takeover_once_and_share_one_cached_plan(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from ltbench.evaluation import probe
+    from ltbench.evaluation import takeover
 
     recorded: list[str] = []
-    real = probe.prefix_plan
+    real = takeover.prefix_plan
 
-    def counting(task: str, *args: object, **kwargs: object) -> list[probe.Takeover]:
+    def counting(task: str, *args: object, **kwargs: object) -> list[takeover.Takeover]:
         recorded.append(task)
         return real(task, *args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(probe, "prefix_plan", counting)
+    monkeypatch.setattr(takeover, "prefix_plan", counting)
     spec = SweepSpec(policies=("expert", "random"), episodes=2, prefix="all")
     cache = tmp_path / "cache"
     first = run_sweep(spec, tmp_path / "out", workers=1, cache=str(cache), progress=False)

@@ -144,9 +144,9 @@ def _videos(video: Path, episodes: int) -> list[Path]:
 def _prefix_plan(args: argparse.Namespace, task: str, episodes: int,
                  configs: list[int] | None) -> list[Any]:
     """The takeovers of ``--expert-prefix``: the probe's closed-loop trials over
-    the expert's episodes of the evaluation seeds (``ltbench.evaluation.probe.prefix_plan``)."""
+    the expert's episodes of the evaluation seeds (``ltbench.evaluation.takeover.prefix_plan``)."""
     from ltbench.core.registry import task_spec
-    from ltbench.evaluation.probe import prefix_plan
+    from ltbench.evaluation.takeover import prefix_plan
 
     hz = float(args.control_hz or task_spec(task).default_control_hz)
     return prefix_plan(task, range(args.seed, args.seed + episodes), control_hz=hz,

@@ -11,7 +11,8 @@ from typing import Any
 
 from ltbench.cli.arguments import positive_int
 from ltbench.core.seeds import EVAL_SEED_START
-from ltbench.evaluation.probe import DEFAULT_CONFIGS, append_probe_rows, run_probe
+from ltbench.evaluation.decisions import DEFAULT_CONFIGS
+from ltbench.evaluation.probe import append_probe_rows, run_probe
 
 
 def register_probe(subparsers: Any) -> None:

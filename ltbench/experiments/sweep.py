@@ -353,7 +353,7 @@ class SweepSpec:
     probe_episodes: int | None = None
     prefix: str | None = None
     """Play expert-prefix takeovers instead of full episodes: ``all``,
-    ``first``, ``last`` or a stage name (:func:`ltbench.evaluation.probe.takeover_plan`)
+    ``first``, ``last`` or a stage name (:func:`ltbench.evaluation.takeover.takeover_plan`)
     over the expert's episodes of the cell's evaluation seeds."""
     variants: Mapping[str, Variant] = field(default_factory=dict)
 
@@ -617,11 +617,12 @@ def code_version() -> str:
 @cache
 def plan_code_version() -> str:
     """A hash of the source that decides an expert-prefix plan: the envs
-    (their experts) and the probe's decision finding."""
+    (their experts), the decision finding and the plan itself."""
     from ltbench.core.source import source_hash
 
     return source_hash(("ltbench.envs", "ltbench.evaluation"),
-                       names={"ltbench.evaluation": ("probe.py", "aliasing.py")})[:12]
+                       names={"ltbench.evaluation": ("aliasing.py", "decisions.py",
+                                                     "takeover.py")})[:12]
 
 
 @cache
@@ -652,7 +653,7 @@ class Job:
     probe: bool = False
     probe_episodes: int | None = None
     takeovers: tuple[tuple[Any, ...] | None, ...] = ()
-    """Per prefix cell, the takeovers (:class:`ltbench.evaluation.probe.Takeover`) still
+    """Per prefix cell, the takeovers (:class:`ltbench.evaluation.takeover.Takeover`) still
     to play, one per ``todo`` entry; ``None`` for a cell of full episodes."""
 
     @property
@@ -1117,7 +1118,7 @@ def takeover_plans(cells: Sequence[Cell], root: Path, workers: int = 1,
     that asks for it and cached under ``root/plans`` (keyed by those and the
     code of the envs and of the plan), so no rerun records its expert
     episodes again."""
-    from ltbench.evaluation.probe import prefix_plan
+    from ltbench.evaluation.takeover import prefix_plan
 
     out: dict[str, list[Any]] = {}
     for cell in cells:
@@ -1487,7 +1488,7 @@ def _plan_path(cell: Cell, root: Path) -> Path:
 
 
 def _cached_plan(cell: Cell, root: Path) -> list[Any] | None:
-    from ltbench.evaluation.probe import Takeover
+    from ltbench.evaluation.takeover import Takeover
 
     path = _plan_path(cell, root)
     if not path.exists():
