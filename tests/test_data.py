@@ -18,21 +18,15 @@ import pytest
 
 import ltbench
 from ltbench.cli.main import main as cli_main
-from ltbench.core.errors import ConfigError
+from ltbench.core.errors import ConfigError, DatasetError
 from ltbench.core.policy import ExpertPolicy, batch_obs
 from ltbench.core.registry import task_specs
 from ltbench.core.seeds import EVAL_SEED_START, check_eval_seeds
 from ltbench.core.types import TaskSpec
-from ltbench.data import collect as data
-from ltbench.data.collect import (
-    CollectConfig,
-    DatasetError,
-    Intervention,
-    InterventionRule,
-    collect,
-    merge_datasets,
-    read_metadata,
-)
+from ltbench.data.collect import CollectConfig, CollectReport, collect
+from ltbench.data.dagger import Intervention, InterventionRule
+from ltbench.data.datasets import STAGING, iterate_raw, read_metadata, upgrade_entry_points
+from ltbench.data.merge import merge_datasets
 from ltbench.envs.relay import RelayEnv
 from ltbench.learning.loader import SequenceLoader, read_episodes
 
@@ -40,7 +34,7 @@ HZ = 10
 RELAY_ID = "ltbench/Relay-v0"
 
 
-def _collect(out: Path, **kw: Any) -> data.CollectReport:
+def _collect(out: Path, **kw: Any) -> CollectReport:
     args: dict[str, Any] = {"task": "Relay-v0", "episodes": 2, "out": str(out), "control_hz": HZ}
     return collect(CollectConfig(**{**args, **kw}))
 
@@ -118,7 +112,7 @@ def test_a_dataset_naming_the_old_top_level_entry_point_recovers_after_the_upgra
     env = minari.load_dataset("ltbench/Relay-v0/expert-train-v0").recover_environment()
     assert type(env.unwrapped).__module__ == "ltbench.envs.relay"
     env.close()
-    assert data.upgrade_entry_points(tmp_path) == []  # once is enough
+    assert upgrade_entry_points(tmp_path) == []  # once is enough
 
 
 def test_the_recovered_environment_truncates_at_the_time_limit_at_5_hz(
@@ -296,7 +290,7 @@ def test_dagger_with_a_noisy_expert_records_robot_and_correction_steps(
     assert 0 < report.correction_fraction < 1 and report.interventions > 0
     assert report.robot_fraction + report.correction_fraction == pytest.approx(1.0)
     assert report.robot_steps + report.correction_steps == report.steps
-    for episode, meta in data.iterate_raw(report.path):
+    for episode, meta in iterate_raw(report.path):
         n = len(episode.actions)
         corr = episode.infos["is_correction"][:n]
         labels = episode.infos["expert_action"][:n]
@@ -341,7 +335,7 @@ def test_a_killed_collection_leaves_no_complete_looking_dataset_and_resumes(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out = tmp_path / "out"
-    staging = out / data.STAGING / "ltbench__Relay-v0__expert-train-v0"
+    staging = out / STAGING / "ltbench__Relay-v0__expert-train-v0"
     proc = _run_collect(out)
     deadline = time.monotonic() + 60
     while len(list((staging / "episodes").glob("*.npz"))) < 3:
@@ -368,7 +362,7 @@ def test_a_killed_collection_leaves_no_complete_looking_dataset_and_resumes(
     reference = _collect(tmp_path / "ref", episodes=16, seed=40)
     assert (read_metadata(report["path"])["content_sha256"]
             == read_metadata(reference.path)["content_sha256"])
-    assert not (out / data.STAGING).exists()
+    assert not (out / STAGING).exists()
 
     proc = _run_collect(out)
     _, stderr = proc.communicate(timeout=120)
@@ -376,7 +370,7 @@ def test_a_killed_collection_leaves_no_complete_looking_dataset_and_resumes(
 
 
 def test_a_rerun_with_other_settings_starts_clean_and_says_so(tmp_path: Path) -> None:
-    staging = tmp_path / data.STAGING / "ltbench__Relay-v0__expert-train-v0"
+    staging = tmp_path / STAGING / "ltbench__Relay-v0__expert-train-v0"
     (staging / "episodes").mkdir(parents=True)
     (staging / "manifest.json").write_text(json.dumps({"noise": 0.5}))
     (staging / "episodes" / "0000000.npz").write_bytes(b"stale")

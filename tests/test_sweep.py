@@ -142,7 +142,7 @@ def test_cache_key_changes_with_every_input_and_reuses_otherwise(cache: Path) ->
 
 def test_dagger_data_is_driven_by_the_named_variant_and_keyed_by_its_training(
         cache: Path) -> None:
-    from ltbench.data.collect import iterate_raw, read_metadata
+    from ltbench.data.datasets import iterate_raw, read_metadata
 
     data = DataSpec(kind="dagger", driver="single_step", episodes=3, rollouts=2)
     spec = SweepSpec(policies=("single_step", "pooled"), steps=2, data=DataSpec(episodes=3),

@@ -11,14 +11,10 @@ from typing import Any
 
 from ltbench.cli.arguments import positive_int
 from ltbench.core.seeds import COLLECTION_SEED_STOP
-from ltbench.data.collect import (
-    CollectConfig,
-    InterventionRule,
-    collect,
-    merge_datasets,
-    read_metadata,
-    upgrade_entry_points,
-)
+from ltbench.data.collect import CollectConfig, collect
+from ltbench.data.dagger import InterventionRule
+from ltbench.data.datasets import read_metadata, upgrade_entry_points
+from ltbench.data.merge import merge_datasets
 
 
 def register_collect(subparsers: Any) -> None:
@@ -70,7 +66,7 @@ def register_merge(subparsers: Any) -> None:
 
 def register_upgrade(subparsers: Any) -> None:
     """Add ``ltbench upgrade-datasets`` (old env entry points,
-    :func:`ltbench.data.collect.upgrade_entry_points`)."""
+    :func:`ltbench.data.datasets.upgrade_entry_points`)."""
     p = subparsers.add_parser(
         "upgrade-datasets", help="make datasets collected before 0.1.1 recover their env again")
     p.add_argument("root", metavar="DIR", help="a Minari datasets root (MINARI_DATASETS_PATH)")

@@ -33,3 +33,7 @@ class ConfigError(LtbenchError, ValueError):
 
 class ActionError(LtbenchError, ValueError):
     """An action with the wrong shape or non-finite values."""
+
+
+class DatasetError(LtbenchError):
+    """A dataset that is missing, incomplete, or does not match what was asked."""

@@ -17,8 +17,8 @@ Kinds:
   actions are zeros and the loader masks their loss. Collection stops at
   the first robot-phase observation, which is not stored.
 - ``dagger`` (``--dagger POLICY``): the policy drives and the expert takes
-  over by :class:`InterventionRule`; each step records whether its action
-  was the robot's or the correction.
+  over by :class:`~ltbench.data.dagger.InterventionRule`; each step
+  records whether its action was the robot's or the correction.
 
 Per episode (Minari's layout): ``observations`` has one more entry than
 ``actions`` (the final observation); ``infos`` is aligned with the
@@ -59,6 +59,10 @@ a dataset under ``OUT`` is complete by construction. A rerun after a kill
 resumes when the manifest matches (episodes depend only on their seed, so
 the result is identical to an uninterrupted run) and starts clean
 otherwise, and says which.
+
+Beside this module: the DAgger intervention rule (:mod:`ltbench.data.dagger`),
+the episode shards (:mod:`ltbench.data.shards`), the Minari datasets on disk
+(:mod:`ltbench.data.datasets`) and pooling them (:mod:`ltbench.data.merge`).
 """
 
 from __future__ import annotations
@@ -72,15 +76,14 @@ import re
 import shutil
 import sys
 import time
-import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
-from ltbench.core.errors import ConfigError, LtbenchError, UnknownNameError
+from ltbench.core.errors import ConfigError, DatasetError, UnknownNameError
 from ltbench.core.processes import die_with_parent
 from ltbench.core.seeds import (
     COLLECTION_SEED_START,
@@ -89,20 +92,30 @@ from ltbench.core.seeds import (
     check_collection_seeds,
 )
 from ltbench.core.types import ACTION_DIM, TaskSpec
+from ltbench.data.dagger import Intervention, InterventionRule
+from ltbench.data.datasets import (
+    DATASET_VERSION,
+    NAMESPACE,
+    STAGING,
+    dataset_path,
+    dataset_provenance,
+    episode_metadata,
+    publish,
+    read_metadata,
+)
+from ltbench.data.shards import (
+    done_shards,
+    hash_arrays,
+    read_shard,
+    read_shard_meta,
+    shard_path,
+    write_shard,
+)
 
-NAMESPACE = "ltbench"
-STAGING = ".ltbench-partial"
 KINDS = ("expert", "video", "dagger")
 INFO_KEYS = ("stage", "phase", "score", "is_correction")
-DATASET_VERSION = 0
-_SHARD_CHUNK = 16
-"""Episodes added to the Minari storage per write while a dataset is built."""
 
 Log = Callable[[str], None]
-
-
-class DatasetError(LtbenchError):
-    """A dataset that is missing, incomplete, or does not match what was asked."""
 
 
 def check_split(spec: TaskSpec, split: str) -> None:
@@ -115,79 +128,6 @@ def _split_configs(env: Any, split: str) -> tuple[int, ...] | None:
     """The configuration ids of a split, if the task says (``split_configs(split)``)."""
     hook = getattr(env.unwrapped, "split_configs", None)
     return None if hook is None else tuple(int(c) for c in hook(split))
-
-
-# ------------------------------------------------------- intervention rule
-@dataclass(frozen=True)
-class InterventionRule:
-    """When the expert takes over from the driven policy, and when it hands back.
-
-    While the policy drives, the expert takes over at a step when either
-
-    - the policy's action has differed from the expert's by more than
-      ``deviation`` (root mean square over the 16 action components, in
-      action units) for ``patience_s`` seconds of consecutive steps, or
-    - the stage (``info["stage"]``) has not advanced for ``stall_s`` seconds
-      since it last changed or since the policy last got control back.
-
-    The expert then drives for ``takeover_s`` seconds (that step included)
-    and hands back; both counters restart. Seconds become steps at the
-    task's control rate (``max(1, round(seconds * control_hz))``).
-    """
-
-    deviation: float = 0.3
-    patience_s: float = 0.5
-    stall_s: float = 8.0
-    takeover_s: float = 1.0
-
-    def __post_init__(self) -> None:
-        for name in ("deviation", "patience_s", "stall_s", "takeover_s"):
-            value = getattr(self, name)
-            if not value > 0:
-                raise ConfigError(f"intervention rule {name} must be > 0, got {value}")
-
-    def steps(self, control_hz: float) -> tuple[int, int, int]:
-        """``(patience, stall, takeover)`` in control steps."""
-        patience, stall, takeover = (max(1, round(s * control_hz))
-                                     for s in (self.patience_s, self.stall_s, self.takeover_s))
-        return patience, stall, takeover
-
-
-class Intervention:
-    """:class:`InterventionRule` applied step by step in one episode."""
-
-    def __init__(self, rule: InterventionRule, control_hz: float) -> None:
-        self.rule = rule
-        self.patience, self.stall, self.takeover = rule.steps(control_hz)
-        self.reset(0)
-
-    def reset(self, stage: int) -> None:
-        self.streak = 0
-        self.since_progress = 0
-        self.stage = stage
-        self.left = 0
-        """Steps of expert control left (0 while the policy drives)."""
-        self.interventions = 0
-
-    def step(self, robot: np.ndarray, expert: np.ndarray, stage: int) -> bool:
-        """Whether this step's action is the expert's correction."""
-        if stage != self.stage:
-            self.stage, self.since_progress = stage, 0
-        if self.left > 0:
-            self.left -= 1
-            if self.left == 0:
-                self.streak = self.since_progress = 0
-            return True
-        rms = float(np.sqrt(np.mean((np.asarray(robot, np.float64) - expert) ** 2)))
-        self.streak = self.streak + 1 if rms > self.rule.deviation else 0
-        self.since_progress += 1
-        if self.streak >= self.patience or self.since_progress >= self.stall:
-            self.interventions += 1
-            self.left = self.takeover - 1
-            if self.left == 0:
-                self.streak = self.since_progress = 0
-            return True
-        return False
 
 
 # ------------------------------------------------------------ configuration
@@ -369,8 +309,8 @@ class _Worker:
         arrays = rec.arrays()
         meta = {"index": index, "seed": seed, "config": config, "kind": s["kind"],
                 "policy": s["policy"] or ("expert" if s["kind"] == "expert" else ""),
-                "sha256": _hash_arrays(arrays), **summary}
-        _write_shard(self.staging / "episodes", index, arrays, meta)
+                "sha256": hash_arrays(arrays), **summary}
+        write_shard(self.staging / "episodes", index, arrays, meta)
         return meta
 
     def _drive(self, rec: _Recorder, obs: dict[str, Any], info: dict[str, Any],
@@ -493,204 +433,6 @@ def _spec(task: str) -> TaskSpec:
     return task_spec(task)
 
 
-def _hash_arrays(arrays: dict[str, np.ndarray]) -> str:
-    h = hashlib.sha256()
-    for key in sorted(arrays):
-        a = np.ascontiguousarray(arrays[key])
-        h.update(key.encode())
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-# ------------------------------------------------------------------ shards
-def _shard_path(folder: Path, index: int) -> Path:
-    return folder / f"{index:07d}.npz"
-
-
-def _write_shard(folder: Path, index: int, arrays: dict[str, np.ndarray],
-                 meta: dict[str, Any]) -> None:
-    """Write one episode atomically: a temporary file, flushed, then renamed."""
-    folder.mkdir(parents=True, exist_ok=True)
-    final = _shard_path(folder, index)
-    tmp = folder / f".{final.name}.{os.getpid()}.tmp"
-    with open(tmp, "wb") as f:
-        members: dict[str, Any] = {"__meta__": np.array(json.dumps(meta)), **arrays}
-        np.savez(f, **members)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-
-
-def _read_shard(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads(str(arrays.pop("__meta__")))
-    return arrays, meta
-
-
-def _read_shard_meta(path: Path) -> dict[str, Any]:
-    with np.load(path, allow_pickle=False) as z:
-        meta: dict[str, Any] = json.loads(str(z["__meta__"]))
-    return meta
-
-
-def _done_shards(folder: Path, episodes: int) -> list[int]:
-    """Indices with a readable shard (an unreadable one is deleted)."""
-    done = []
-    for i in range(episodes):
-        path = _shard_path(folder, i)
-        if not path.exists():
-            continue
-        try:
-            _read_shard_meta(path)
-        except (OSError, ValueError, KeyError):
-            path.unlink()
-            continue
-        done.append(i)
-    return done
-
-
-def _buffer(arrays: dict[str, np.ndarray], meta: dict[str, Any], episode_id: int) -> Any:
-    from minari.data_collector import EpisodeBuffer
-
-    observations: dict[str, Any] = {}
-    infos: dict[str, np.ndarray] = {}
-    for key, value in arrays.items():
-        group, _, name = key.partition("/")
-        if group == "observations":
-            observations[name] = [str(v) for v in value] if value.dtype.kind == "U" else value
-        elif group == "infos":
-            infos[name] = value
-    options = {"config": int(meta["config"])}
-    return EpisodeBuffer(
-        id=episode_id, seed=int(meta["seed"]), options=options, observations=observations,
-        actions=arrays["actions"], rewards=list(arrays["rewards"]),
-        terminations=list(arrays["terminations"]), truncations=list(arrays["truncations"]),
-        infos=infos,
-    )
-
-
-# ------------------------------------------------------------- publishing
-def dataset_path(out: str | os.PathLike[str], dataset_id: str) -> Path:
-    """Where a dataset lives under a Minari datasets root (``data/`` inside)."""
-    return Path(out) / dataset_id
-
-
-def find_datasets(root: str | os.PathLike[str]) -> list[Path]:
-    """Every dataset folder (holding ``data/metadata.json``) under ``root``."""
-    root = Path(root)
-    if (root / "data" / "metadata.json").exists():
-        return [root]
-    return sorted(p.parent.parent for p in root.glob("**/data/metadata.json")
-                  if STAGING not in p.parts)
-
-
-def resolve_dataset(path: str | os.PathLike[str]) -> Path:
-    """A dataset folder from itself, its ``data/`` folder, or a root holding one."""
-    p = Path(path)
-    if p.name == "data" and (p / "metadata.json").exists():
-        p = p.parent
-    found = find_datasets(p) if p.exists() else []
-    if len(found) != 1:
-        listed = ", ".join(map(str, found))
-        what = "no dataset" if not found else f"{len(found)} datasets ({listed})"
-        raise DatasetError(f"{path}: {what}; give one dataset's folder")
-    return found[0]
-
-
-def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The ``ltbench`` metadata of a complete dataset (raises if incomplete)."""
-    folder = resolve_dataset(path)
-    doc = json.loads((folder / "data" / "metadata.json").read_text())
-    meta = doc.get("ltbench")
-    if not isinstance(meta, dict) or not meta.get("complete"):
-        raise DatasetError(f"{folder} is not a complete ltbench dataset")
-    if int(doc.get("total_episodes", -1)) != int(meta["episodes"]):
-        raise DatasetError(f"{folder} holds {doc.get('total_episodes')} episodes, its metadata "
-                           f"says {meta['episodes']}: incomplete")
-    return dict(meta)
-
-
-@contextlib.contextmanager
-def _datasets_root(root: Path) -> Iterator[None]:
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
-
-
-def _publish(
-    dataset_id: str, out: Path, build: Path, env: Any,
-    episodes: Iterator[tuple[dict[str, np.ndarray], dict[str, Any]]], ltbench_meta: dict[str, Any],
-) -> Path:
-    """Build a Minari dataset in ``build`` and move it to ``out`` in one rename."""
-    import minari
-
-    if build.exists():
-        shutil.rmtree(build)
-    build.mkdir(parents=True)
-    dataset: Any = None
-    metas: list[dict[str, Any]] = []
-    pending: list[Any] = []
-
-    def flush() -> None:
-        nonlocal dataset
-        if not pending:
-            return
-        if dataset is None:
-            with _datasets_root(build), warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message=".*(author_email|eval_env).*")
-                dataset = minari.create_dataset_from_buffers(
-                    dataset_id, list(pending), env=env, algorithm_name=ltbench_meta["algorithm"],
-                    author="ltbench collect", author_email="",
-                    code_permalink=f"ltbench {ltbench_meta['ltbench_version']} "
-                                   f"({ltbench_meta['code_revision']})",
-                    description=ltbench_meta["description"], jpeg_encoding=False,
-                )
-        else:
-            dataset.storage.update_episodes(list(pending))
-        pending.clear()
-
-    for arrays, meta in episodes:
-        pending.append(_buffer(arrays, meta, len(metas)))
-        metas.append(_episode_attrs(meta))
-        if len(pending) >= _SHARD_CHUNK:
-            flush()
-    flush()
-    assert dataset is not None, "no episodes to publish"
-    dataset.storage.update_episode_metadata(metas, range(len(metas)))
-    dataset.storage.update_metadata({"ltbench": {**ltbench_meta, "episodes": len(metas),
-                                                 "complete": True}})
-    built = build / dataset_id
-    final = dataset_path(out, dataset_id)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    _copy_namespace_metadata(build, out, dataset_id)
-    os.replace(built, final)
-    return final
-
-
-def _episode_attrs(meta: dict[str, Any]) -> dict[str, Any]:
-    keep = ("config", "kind", "policy", "score", "success", "steps", "stages", "corrections",
-            "interventions", "sha256", "source")
-    return {k: meta[k] for k in keep if k in meta}
-
-
-def _copy_namespace_metadata(build: Path, out: Path, dataset_id: str) -> None:
-    parts = dataset_id.split("/")[:-1]
-    for depth in range(1, len(parts) + 1):
-        src = build.joinpath(*parts[:depth], "namespace_metadata.json")
-        dst = out.joinpath(*parts[:depth], "namespace_metadata.json")
-        if src.exists() and not dst.exists():
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
-
-
 # ---------------------------------------------------------------- collect
 def collect(config: CollectConfig, *, progress: bool = False,
             log: Log | None = None) -> CollectReport:
@@ -716,14 +458,14 @@ def collect(config: CollectConfig, *, progress: bool = False,
     start = time.perf_counter()
     collected_steps = _run_jobs(job, todo, config, progress)
     wall = time.perf_counter() - start
-    metas = [_read_shard_meta(_shard_path(shards, i)) for i in range(config.episodes)]
+    metas = [read_shard_meta(shard_path(shards, i)) for i in range(config.episodes)]
     ltbench_meta = _dataset_metadata(config, metas)
     import ltbench
 
     env = ltbench.make(config.task, **config.env_kwargs())
     try:
-        path = _publish(config.dataset_id, out, staging / "build", env,
-                        (_read_shard(_shard_path(shards, i)) for i in range(config.episodes)),
+        path = publish(config.dataset_id, out, staging / "build", env,
+                        (read_shard(shard_path(shards, i)) for i in range(config.episodes)),
                         ltbench_meta)
     finally:
         env.close()
@@ -747,7 +489,7 @@ def _already_there(config: CollectConfig, final: Path, settings: dict[str, Any],
         {"steps": int(m["steps"]), "score": float(m["score"]), "success": bool(m["success"]),
          "corrections": int(m.get("corrections", 0)),
          "interventions": int(m.get("interventions", 0))}
-        for m in _episode_metadata(final)
+        for m in episode_metadata(final)
     ]
     return _report(config, final, "complete", len(episodes), episodes, 0, 0.0)
 
@@ -761,7 +503,7 @@ def _prepare_staging(staging: Path, settings: dict[str, Any], episodes: int,
         except (OSError, ValueError):
             previous = None
         if previous == settings:
-            done = _done_shards(staging / "episodes", episodes)
+            done = done_shards(staging / "episodes", episodes)
             say(f"resuming: {len(done)} of {episodes} episodes already collected in {staging}")
             return "resumed", done
         why = "other settings" if previous is not None else "no readable manifest"
@@ -843,16 +585,8 @@ def _dataset_metadata(config: CollectConfig, metas: list[dict[str, Any]]) -> dic
         "content_sha256": content, "settings": config.settings(),
         "algorithm": f"ltbench-{config.kind}" + (f"-{config.policy}" if config.policy else ""),
         "description": f"{config.task} {config.split}: {descriptions[config.kind]}",
-        **_dataset_provenance(),
+        **dataset_provenance(),
     }
-
-
-def _dataset_provenance() -> dict[str, str]:
-    """:func:`ltbench.core.results.provenance` without the host's name: a dataset is
-    shared, and where it was collected is nobody's business."""
-    from ltbench.core.results import provenance
-
-    return {k: v for k, v in provenance().items() if k != "hostname"}
 
 
 def _report(config: CollectConfig, path: Path, status: str, resumed: int,
@@ -872,145 +606,3 @@ def _report(config: CollectConfig, path: Path, status: str, resumed: int,
         robot_fraction=robot / max(steps, 1) if config.kind == "dagger" else 0.0,
         interventions=sum(int(m.get("interventions", 0)) for m in metas),
     )
-
-
-# ------------------------------------------------------------------ reading
-def _episode_metadata(folder: Path) -> list[dict[str, Any]]:
-    from minari.dataset.minari_storage import MinariStorage
-
-    storage = MinariStorage.read(folder / "data")
-    return [dict(m) for m in storage.get_episode_metadata(range(storage.total_episodes))]
-
-
-def iterate_raw(path: str | os.PathLike[str]) -> Iterator[tuple[Any, dict[str, Any]]]:
-    """``(minari EpisodeData, episode metadata)`` for each episode of a complete dataset."""
-    import minari
-
-    folder = resolve_dataset(path)
-    read_metadata(folder)
-    dataset = minari.MinariDataset(folder / "data")
-    metas = list(dataset.storage.get_episode_metadata(dataset.episode_indices))
-    for episode, meta in zip(dataset.iterate_episodes(), metas, strict=True):
-        yield episode, _plain(meta)
-
-
-def _plain(value: Any) -> Any:
-    """numpy scalars (as h5py returns attributes) as Python values, recursively."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    return value.item() if isinstance(value, np.generic) else value
-
-
-def _raw_to_shard(episode: Any, meta: dict[str, Any], source: str) -> tuple[
-        dict[str, np.ndarray], dict[str, Any]]:
-    arrays: dict[str, np.ndarray] = {}
-    for key, value in episode.observations.items():
-        arrays[f"observations/{key}"] = (np.array(value) if isinstance(value, list)
-                                         else np.asarray(value))
-    for key, value in (episode.infos or {}).items():
-        arrays[f"infos/{key}"] = np.asarray(value)
-    arrays["actions"] = np.asarray(episode.actions)
-    arrays["rewards"] = np.asarray(episode.rewards)
-    arrays["terminations"] = np.asarray(episode.terminations)
-    arrays["truncations"] = np.asarray(episode.truncations)
-    config = meta.get("options", {}).get("config", meta.get("config", 0))
-    return arrays, {**meta, "config": int(config), "seed": int(meta["seed"]),
-                    "source": meta.get("source", source)}
-
-
-# ----------------------------------------------------------------- upgrade
-OLD_ROOTS = ("envs", "baselines", "robottt", "leaderboard")
-"""The top-level names ltbench's plugins were installed under before 0.1.1,
-when they moved under ``ltbench`` (``envs.relay:RelayEnv`` is now
-``ltbench.envs.relay:RelayEnv``)."""
-
-
-def upgrade_entry_points(root: str | os.PathLike[str]) -> list[Path]:
-    """Rewrite the env entry point that Minari recorded in every dataset under
-    ``root`` from a pre-0.1.1 top-level name to its name under ``ltbench``, so
-    that ``recover_environment()`` builds the task again. Returns the
-    datasets it changed (a dataset already upgraded is left alone)."""
-    changed = []
-    for meta_path in sorted(Path(root).rglob("data/metadata.json")):
-        doc = json.loads(meta_path.read_text())
-        spec = json.loads(doc["env_spec"]) if isinstance(doc.get("env_spec"), str) else {}
-        entry = str(spec.get("entry_point") or "")
-        if entry.split(".")[0] not in OLD_ROOTS:
-            continue
-        spec["entry_point"] = f"ltbench.{entry}"
-        doc["env_spec"] = json.dumps(spec)
-        tmp = meta_path.with_name(meta_path.name + ".tmp")
-        tmp.write_text(json.dumps(doc))
-        os.replace(tmp, meta_path)
-        changed.append(meta_path.parent.parent)
-    return changed
-
-
-# ------------------------------------------------------------------- merge
-def merge_datasets(sources: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str],
-                   name: str = "dagger-pool", log: Log | None = None) -> Path:
-    """Pool complete datasets of one task, split and observation layout into one.
-
-    The paper's DAgger pool is two collections (one per base policy) merged:
-    episodes keep their metadata (``policy`` names the base policy) and gain
-    ``source`` (their dataset id). Written as ``ltbench/<task>/<name>-<split>-v0``.
-    """
-    import ltbench
-
-    if len(sources) < 2:
-        raise ConfigError(f"merge needs at least two datasets, got {len(sources)}")
-    if not re.fullmatch(r"[-\w]+", name):
-        raise ConfigError(f"a dataset name may hold letters, digits, '-' and '_'; got {name!r}")
-    folders = [resolve_dataset(s) for s in sources]
-    metas = [read_metadata(f) for f in folders]
-    first = metas[0]
-    for folder, meta in zip(folders[1:], metas[1:], strict=True):
-        for key in ("env_id", "env_kwargs", "split"):
-            if meta[key] != first[key]:
-                raise DatasetError(f"cannot merge {folder}: its {key} {meta[key]!r} differs from "
-                                   f"{first[key]!r} of {folders[0]}")
-    ids = [str(m["settings"]["dataset_id"]) for m in metas]
-    dataset_id = (f"{NAMESPACE}/{first['env_id'].removeprefix(NAMESPACE + '/')}/"
-                  f"{name}-{first['split']}-v{DATASET_VERSION}")
-    out = Path(out)
-    if (dataset_path(out, dataset_id) / "data").exists():
-        raise DatasetError(f"{dataset_path(out, dataset_id)} exists; delete it or choose another "
-                           "--out or --name")
-
-    def episodes() -> Iterator[tuple[dict[str, np.ndarray], dict[str, Any]]]:
-        for folder, source in zip(folders, ids, strict=True):
-            for episode, meta in iterate_raw(folder):
-                yield _raw_to_shard(episode, meta, source)
-
-
-    steps = sum(int(m["steps"]) for m in metas)
-    corrections = sum(int(m["correction_steps"]) for m in metas)
-    kinds = {m["kind"] for m in metas}
-    merged = {
-        "kind": kinds.pop() if len(kinds) == 1 else "mixed", "env_id": first["env_id"],
-        "env_kwargs": first["env_kwargs"], "split": first["split"],
-        "seed_range": None, "collection_seed_range": [COLLECTION_SEED_START, COLLECTION_SEED_STOP],
-        "eval_seed_start": EVAL_SEED_START,
-        "configs": sorted({c for m in metas for c in m["configs"]}),
-        "policy": sorted({str(m["policy"]) for m in metas}), "sources": metas,
-        "steps": steps, "correction_steps": corrections,
-        "correction_fraction": corrections / max(steps, 1),
-        "content_sha256": hashlib.sha256("".join(m["content_sha256"] for m in metas).encode())
-        .hexdigest(),
-        "settings": {"dataset_id": dataset_id, "merged": ids},
-        "algorithm": "ltbench-merge", "description": f"merge of {', '.join(ids)}",
-        **_dataset_provenance(),
-    }
-    env = ltbench.make(first["env_id"], **first["env_kwargs"])
-    staging = out / STAGING / (dataset_id.replace("/", "__") + ".merge")
-    try:
-        path = _publish(dataset_id, out, staging, env, episodes(), merged)
-    finally:
-        env.close()
-        shutil.rmtree(staging, ignore_errors=True)
-        with contextlib.suppress(OSError):
-            (out / STAGING).rmdir()
-    if log is not None:
-        log(f"merged {len(folders)} datasets ({steps} steps, correction fraction "
-            f"{merged['correction_fraction']:.3f}) into {path}")
-    return path

@@ -379,7 +379,7 @@ def run_probe(task: str, *, policy: str | None = None, checkpoint: str | None = 
     Exactly one of ``policy`` (a registered name) and ``checkpoint`` (a
     directory; its record gives the policy, obs mode, control rate and
     context length). ``seed`` (default
-    :data:`~ltbench.data.collect.EVAL_SEED_START`) is the first evaluation seed.
+    :data:`~ltbench.core.seeds.EVAL_SEED_START`) is the first evaluation seed.
     """
     from ltbench.core.registry import policy_entry_points, task_id, task_spec
     from ltbench.core.seeds import EVAL_SEED_START, check_eval_seeds

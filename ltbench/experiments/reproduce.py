@@ -357,7 +357,8 @@ def dagger_pool(base: SweepSpec, task: str, episodes: int, cache: Path) -> Path:
     from ltbench.core.policy import FIXED_CONTEXT
     from ltbench.core.presets import preset
     from ltbench.core.registry import task_id
-    from ltbench.data.collect import CollectConfig, collect, merge_datasets
+    from ltbench.data.collect import CollectConfig, collect
+    from ltbench.data.merge import merge_datasets
     from ltbench.experiments.sweep import ensure_trained
     from ltbench.learning.pipeline import DATA_OBS_MODE
 

@@ -154,7 +154,7 @@ class DataSpec:
     hash; ``dagger``: those expert demonstrations pooled with ``rollouts``
     DAgger episodes (as many as the demonstrations by default) that the
     ``driver`` variant's checkpoint of the same task and training seed
-    drives and the scripted expert corrects (:class:`ltbench.data.collect.InterventionRule`'s
+    drives and the scripted expert corrects (:class:`ltbench.data.dagger.InterventionRule`'s
     defaults), collected on seeds 500,000 above the demonstrations'. The
     pool is keyed by the driver's training, so a retrained driver makes a
     new pool.
@@ -192,7 +192,7 @@ class DataSpec:
         d: dict[str, Any] = {k: v for k, v in asdict(self).items() if k != "path"
                              and (v is not None or k not in ("driver", "rollouts"))}
         if self.path is not None:
-            from ltbench.data.collect import read_metadata
+            from ltbench.data.datasets import read_metadata
 
             d["content_sha256"] = read_metadata(self.path).get("content_sha256")
         return d
@@ -969,7 +969,7 @@ def _collect(out: Path, task: str, episodes: int, seed: int, noise: float, obs_m
 
 def _merged(pool_root: Path, task: str, parts: Callable[[], list[Path]], name: str) -> Path:
     """The pool under ``pool_root``: found, else merged from ``parts()`` (under a lock)."""
-    from ltbench.data.collect import merge_datasets
+    from ltbench.data.merge import merge_datasets
 
     with _locked(pool_root.parent / f".{task.removeprefix('ltbench/')}-{pool_root.name}.lock"):
         existing = sorted(pool_root.glob(f"ltbench/*/{name}-*"))

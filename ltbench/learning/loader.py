@@ -151,7 +151,7 @@ class SequenceBatch:
 # ----------------------------------------------------------------- reading
 def read_episodes(path: str | os.PathLike[str]) -> list[Episode]:
     """Every episode of a complete dataset written by ``ltbench collect`` or ``merge``."""
-    from ltbench.data.collect import iterate_raw, read_metadata, resolve_dataset
+    from ltbench.data.datasets import iterate_raw, read_metadata, resolve_dataset
 
     folder = resolve_dataset(path)
     source = str(read_metadata(folder)["settings"]["dataset_id"])

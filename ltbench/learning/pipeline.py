@@ -207,7 +207,7 @@ def data_control_hz(paths: Sequence[Path], p: Preset, obs_mode: str) -> float:
     records the rate it was trained at and ``eval`` runs it there."""
     import sys
 
-    from ltbench.data.collect import read_metadata
+    from ltbench.data.datasets import read_metadata
 
     rates: dict[float, list[str]] = {}
     for path in paths:
