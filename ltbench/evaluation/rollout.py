@@ -3,10 +3,16 @@
 Episode ``i`` of a run with seed ``S`` uses seed ``S + i`` for the
 environment and the policy alike. Each episode's ``sha256`` hashes its whole
 observation and action stream, so two runs can be compared bit for bit.
-Expert-prefix episodes run in the batched loop only
-(:func:`ltbench.evaluation.vector.run_prefix_episodes`, on one environment or
-several); this runner formats their JSON records and results rows
-(:data:`ltbench.core.results.PREFIX_COLUMNS`).
+
+What every runner shares is here: the record of one episode as it runs
+(:class:`Rollout`: steps, latencies, stream hash), each episode's reset
+options (:func:`episode_options`), the :class:`EpisodeResult` of a finished
+episode (:func:`episode_result`) and its JSON record and results row. This
+module's :func:`run_episodes` plays one environment;
+:mod:`ltbench.evaluation.vector` plays several side by side, and the
+expert-prefix episodes (:func:`ltbench.evaluation.vector.run_prefix_episodes`,
+on one environment or several), whose JSON records and results rows carry
+:data:`ltbench.core.results.PREFIX_COLUMNS`.
 """
 
 from __future__ import annotations
@@ -51,16 +57,21 @@ class StreamHash:
 
 
 class Rollout:
-    """One closed-loop episode as it runs: its steps, per-step policy
-    latencies, stream hash and last ``info``. If the policy raises, the
-    exception passes through and the record holds the episode as far as it
-    got (the leaderboard records a sandboxed policy's failure that way)."""
+    """One episode as it runs: its steps, per-step policy latencies, stream
+    hash, last ``info`` and start time. :meth:`play` runs a closed-loop
+    episode on one environment; the batched loop
+    (:mod:`ltbench.evaluation.vector`) keeps one record per environment and
+    fills it through :meth:`acted` and :meth:`stepped`. If the policy
+    raises, the exception passes through and the record holds the episode as
+    far as it got (the leaderboard records a sandboxed policy's failure that
+    way)."""
 
     def __init__(self) -> None:
         self.steps = 0
         self.latencies: list[float] = []
         self.hash = StreamHash()
         self.info: dict[str, Any] = {}
+        self.start = time.perf_counter()
 
     def play(self, env: Any, pol: Any, seed: int, options: dict[str, Any] | None) -> None:
         """Reset ``env`` and ``pol`` to ``seed`` and step until the episode ends."""
@@ -70,16 +81,27 @@ class Rollout:
         while True:
             t0 = time.perf_counter()
             action = pol.act(batch_obs(obs))[0]
-            self.latencies.append(time.perf_counter() - t0)
-            self.hash.action(action)
+            self.acted(action, time.perf_counter() - t0)
             obs, _, terminated, truncated, self.info = env.step(action)
-            self.hash.obs(obs)
-            self.steps += 1
+            self.stepped(obs)
             if terminated or truncated:
                 return
 
+    def acted(self, action: np.ndarray, latency_s: float | None) -> None:
+        """The action about to be stepped, and the seconds the policy took to
+        choose it (``None``: the policy did not drive this step)."""
+        if latency_s is not None:
+            self.latencies.append(latency_s)
+        self.hash.action(action)
+
+    def stepped(self, obs: dict[str, Any]) -> None:
+        """The observation a step returned."""
+        self.hash.obs(obs)
+        self.steps += 1
+
     def latency_ms(self) -> tuple[float, float]:
-        """Mean and 95th percentile of the policy's step latency in ms (0 before a step)."""
+        """Mean and 95th percentile of the policy's step latency in ms (0
+        when the policy drove no step)."""
         lat = np.asarray(self.latencies or [0.0]) * 1e3
         return float(lat.mean()), float(np.percentile(lat, 95))
 
@@ -114,8 +136,8 @@ def run_episodes(
     choose the configurations of a task with several; ``configs`` must have
     ``episodes`` entries.
     """
-    if configs is not None and len(configs) != episodes:
-        raise ConfigError(f"configs has {len(configs)} entries for {episodes} episodes")
+    per_episode = episode_options(episodes, perturb=perturb, options=options,
+                                  configs=configs, split=split)
     env = make_env(task, mode=mode, obs_mode=obs_mode, render=video is not None,
                    **(env_kwargs or {}))
     folder, target = _video_paths(video)
@@ -126,20 +148,39 @@ def run_episodes(
                           name_prefix=policy, disable_logger=True)
     try:
         pol = make_policy(policy, env, seed=seed, **(policy_kwargs or {}))
-        reset_options = dict(options or {})
-        if perturb is not None:
-            reset_options["perturbations"] = [perturb]
-        for i in range(episodes):
-            episode_options = dict(reset_options)
-            if configs is not None:
-                episode_options["config"] = int(configs[i])
-            elif split is not None:
-                episode_options["split"] = split
-            yield _episode(env, pol, task, policy, seed + i, mode, episode_options)
+        for i, episode in enumerate(per_episode):
+            run = Rollout()
+            run.play(env, pol, seed + i, episode)
+            yield episode_result(env.unwrapped, run, seed + i, policy, mode)
     finally:
         env.close()
         if folder is not None and target is not None:
             _move_videos(folder, target)
+
+
+def reset_options(perturb: str | None, options: dict[str, Any] | None) -> dict[str, Any]:
+    """The reset options every episode of a run shares: ``options``, with
+    the perturbation ``perturb`` when given."""
+    base = dict(options or {})
+    if perturb is not None:
+        base["perturbations"] = [perturb]
+    return base
+
+
+def episode_options(episodes: int, *, perturb: str | None, options: dict[str, Any] | None,
+                    configs: Sequence[int] | None, split: str | None,
+                    ) -> list[dict[str, Any]]:
+    """Each episode's reset options: :func:`reset_options`, and the
+    episode's configuration (``configs``, one id per episode) or else the
+    ``split`` its reset draws one from."""
+    if configs is not None and len(configs) != episodes:
+        raise ConfigError(f"configs has {len(configs)} entries for {episodes} episodes")
+    base = reset_options(perturb, options)
+    if configs is not None:
+        return [{**base, "config": int(c)} for c in configs]
+    if split is not None:
+        return [{**base, "split": split} for _ in range(episodes)]
+    return [dict(base) for _ in range(episodes)]
 
 
 def _video_paths(video: str | Path | None) -> tuple[Path | None, Path | None]:
@@ -163,28 +204,26 @@ def _move_videos(folder: Path, target: Path) -> None:
     shutil.rmtree(folder, ignore_errors=True)
 
 
-def _episode(env: Any, pol: Any, task: str, policy: str, seed: int, mode: str,
-             options: dict[str, Any]) -> EpisodeResult:
-    start = time.perf_counter()
-    run = Rollout()
-    run.play(env, pol, seed, options)
+def episode_result(base: Any, run: Rollout, seed: int, policy: str, mode: str) -> EpisodeResult:
+    """The :class:`EpisodeResult` of a finished episode: ``run``'s record
+    (its last ``info`` the episode's end) on ``base``, the unwrapped env it
+    ran on, which gives the task, configuration, split, control rate and
+    observation mode."""
     info = run.info
-    fired = info.get("fired", [])
+    fired = list(info.get("fired", []))
     mean_ms, p95_ms = run.latency_ms()
     return EpisodeResult(
-        task=env.unwrapped.task_id, config=int(getattr(env.unwrapped, "config", 0) or 0),
+        task=base.task_id, config=int(getattr(base, "config", 0) or 0),
         seed=seed, score=float(info["score"]), success=bool(info["success"]),
         stages=list(info.get("stages", [])), fired=fired,
         recovered=[bool(f["recovered"]) for f in fired], steps=run.steps,
         sha256=run.hash.hexdigest(), mode=mode,
-        split=str(getattr(env.unwrapped, "split", "test")), policy=policy,
-        wall_s=time.perf_counter() - start, latency_ms_mean=mean_ms, latency_ms_p95=p95_ms,
+        split=str(getattr(base, "split", "test")), policy=policy,
+        wall_s=time.perf_counter() - run.start, latency_ms_mean=mean_ms, latency_ms_p95=p95_ms,
         extra={"broken": info.get("broken")},
-        control_hz=getattr(env.unwrapped, "control_hz", None),
-        obs_mode=str(getattr(env.unwrapped, "obs_mode", "")),
+        control_hz=getattr(base, "control_hz", None),
+        obs_mode=str(getattr(base, "obs_mode", "")),
     )
-
-
 
 
 def episode_json(r: EpisodeResult) -> dict[str, Any]:

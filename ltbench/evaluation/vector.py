@@ -79,7 +79,13 @@ import numpy as np
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import Policy, make_policy
 from ltbench.core.types import EpisodeResult
-from ltbench.evaluation.rollout import StreamHash, make_env
+from ltbench.evaluation.rollout import (
+    Rollout,
+    episode_options,
+    episode_result,
+    make_env,
+    reset_options,
+)
 
 if TYPE_CHECKING:
     from ltbench.evaluation.probe import Takeover
@@ -106,10 +112,8 @@ class _Slot:
 
     index: int | None
     plan: _Planned
-    hash: StreamHash = field(default_factory=StreamHash)
-    latencies: list[float] = field(default_factory=list)
-    steps: int = 0
-    start: float = field(default_factory=time.perf_counter)
+    run: Rollout = field(default_factory=Rollout)
+    """The episode's record (steps, latencies, stream hash)."""
     takeover_step: int | None = None
     """The step at which the policy took over (``None``: not yet)."""
     completed: bool = False
@@ -155,19 +159,10 @@ def run_episodes_vector(
     :func:`ltbench.evaluation.rollout.run_episodes`; no video). ``policy`` may also be a
     builder, ``build(vector_env, num_envs)``, of a policy that is not
     registered (``policy_kwargs`` are then not used)."""
-    if configs is not None and len(configs) != episodes:
-        raise ConfigError(f"configs has {len(configs)} entries for {episodes} episodes")
-    base = _base_options(perturb, options)
-
-    def planned(i: int) -> _Planned:
-        opts = dict(base)
-        if configs is not None:
-            opts["config"] = int(configs[i])
-        elif split is not None:
-            opts["split"] = split
-        return _Planned(seed + i, opts)
-
-    yield from _play(task, policy, [planned(i) for i in range(episodes)], seed=seed,
+    per_episode = episode_options(episodes, perturb=perturb, options=options,
+                                  configs=configs, split=split)
+    planned = [_Planned(seed + i, opts) for i, opts in enumerate(per_episode)]
+    yield from _play(task, policy, planned, seed=seed,
                      num_envs=num_envs, mode=mode, obs_mode=obs_mode, env_kwargs=env_kwargs,
                      policy_kwargs=policy_kwargs)
 
@@ -201,19 +196,12 @@ def run_prefix_episodes(
     if not plan:
         raise ConfigError("the expert-prefix plan is empty: no aliased decision points "
                           "in the expert's episodes of these seeds")
-    base = _base_options(perturb, options)
+    base = reset_options(perturb, options)
     planned = [_Planned(t.seed, base if t.config is None else {**base, "config": t.config}, t)
                for t in plan]
     yield from _play(task, policy, planned, seed=plan[0].seed, num_envs=num_envs, mode=mode,
                      obs_mode=obs_mode, env_kwargs=env_kwargs, policy_kwargs=policy_kwargs,
                      horizon=horizon)
-
-
-def _base_options(perturb: str | None, options: dict[str, Any] | None) -> dict[str, Any]:
-    base = dict(options or {})
-    if perturb is not None:
-        base["perturbations"] = [perturb]
-    return base
 
 
 def _play(task: str, policy: PolicyArg, plan: list[_Planned], *, seed: int, num_envs: int,
@@ -258,14 +246,13 @@ class _Loop:
             for i, slot in enumerate(slots):
                 if slot.in_prefix:  # the policy observed; the expert drives
                     actions[i] = _base_env(envs, i).expert_action()
+                    slot.run.acted(actions[i], None)
                 else:
-                    slot.latencies.append(latency)
-                slot.hash.action(actions[i])
+                    slot.run.acted(actions[i], latency)
             obs, _, terminated, truncated, infos = envs.step(actions)
             done = np.logical_or(terminated, truncated)
             for i, slot in enumerate(slots):
-                slot.hash.obs(_row(obs, i))
-                slot.steps += 1
+                slot.run.stepped(_row(obs, i))
                 if slot.plan.takeover is not None:
                     done[i] |= self._track(i, slot, bool(done[i]))
                 if done[i] and slot.index is not None:
@@ -288,16 +275,17 @@ class _Loop:
         result = _base_env(self.envs, i).result
         if slot.takeover_step is None:
             if result.stage >= takeover.stage:
-                slot.takeover_step = slot.steps
+                slot.takeover_step = slot.run.steps
                 _base_env(self.envs, i).begin_takeover()
             elif done and slot.index is not None:
                 raise RuntimeError(
                     f"the expert did not reach stage {takeover.stage_name!r} on seed "
-                    f"{slot.seed} (stopped at {result.stage_name!r} after {slot.steps} steps)")
+                    f"{slot.seed} (stopped at {result.stage_name!r} after {slot.run.steps} "
+                    "steps)")
             return False
         slot.completed |= result.stage > takeover.stage
         return self.horizon == "stage" and (
-            slot.completed or slot.steps - slot.takeover_step >= takeover.budget)
+            slot.completed or slot.run.steps - slot.takeover_step >= takeover.budget)
 
     def _reset(self, slots: list[_Slot], mask: np.ndarray, first: bool = False) -> Any:
         """Reset the masked environments, each with its slot's seed and options,
@@ -317,7 +305,7 @@ class _Loop:
         self.pol.reset(np.array([s is not None for s in seeds]), seeds)
         for i, (slot, seed) in enumerate(zip(slots, seeds, strict=True)):
             if seed is not None:
-                slot.hash.obs(_row(obs, i))
+                slot.run.hash.obs(_row(obs, i))
                 takeover = slot.plan.takeover
                 if takeover is not None and _base_env(envs, i).result.stage >= takeover.stage:
                     slot.takeover_step = 0  # a takeover at the start: no prefix
@@ -325,7 +313,10 @@ class _Loop:
         return obs
 
     def _result(self, i: int, slot: _Slot, info: dict[str, Any]) -> EpisodeResult:
-        result = _result(self.envs, i, slot, info, self.policy, self.mode)
+        assert slot.index is not None
+        slot.run.info = info
+        result = episode_result(_base_env(self.envs, i), slot.run, slot.seed, self.policy,
+                                self.mode)
         takeover = slot.plan.takeover
         if takeover is not None:
             outcome = _base_env(self.envs, i).takeover_outcome(takeover.stage_name,
@@ -354,30 +345,3 @@ def _info_row(infos: dict[str, Any], i: int) -> dict[str, Any]:
             continue
         out[key] = _info_row(value, i) if isinstance(value, dict) else value[i]
     return out
-
-
-def _attr(envs: Any, name: str, i: int, default: Any) -> Any:
-    try:
-        return envs.get_attr(name)[i]
-    except AttributeError:
-        return default
-
-
-def _result(envs: Any, i: int, slot: _Slot, info: dict[str, Any], policy: str,
-            mode: str) -> EpisodeResult:
-    assert slot.index is not None
-    fired = list(info.get("fired", []))
-    lat = np.array(slot.latencies or [0.0]) * 1e3  # none: the episode ended at the takeover
-    return EpisodeResult(
-        task=str(_attr(envs, "task_id", i, "")), config=int(_attr(envs, "config", i, 0) or 0),
-        seed=slot.seed, score=float(info["score"]), success=bool(info["success"]),
-        stages=list(info.get("stages", [])), fired=fired,
-        recovered=[bool(f["recovered"]) for f in fired], steps=slot.steps,
-        sha256=slot.hash.hexdigest(), mode=mode,
-        split=str(_attr(envs, "split", i, "test")), policy=policy,
-        wall_s=time.perf_counter() - slot.start,
-        latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
-        extra={"broken": info.get("broken")},
-        control_hz=_attr(envs, "control_hz", i, None),
-        obs_mode=str(_attr(envs, "obs_mode", i, "")),
-    )
