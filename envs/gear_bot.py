@@ -25,7 +25,6 @@ from ltbench.envs.scene import (
     PALM_HALF,
     TABLE_Z,
     GripperModel,
-    add_grippers,
     axis_quat,
     build_arena,
     compile_model,
@@ -430,11 +429,7 @@ class GearBotEnv(ScriptedArmsEnv):
             _add_part(root, part, k)
         _add_head(root)
         _add_remote(root)
-        home = {side: (*PARK[side], CRUISE_Z) for side in ARM_NAMES}
-        grippers = add_grippers(root, home)
-        for side in ARM_NAMES:
-            for part in self.graspable:
-                add_weld(root, grasp_weld(side, part), f"{side}/palm", part)
+        grippers = self._add_hands(root, PARK)
         for part in PARTS:
             add_weld(root, f"{part}_stored", "feeder", part)
             for socket in SOCKETS:
@@ -559,10 +554,6 @@ class GearBotEnv(ScriptedArmsEnv):
         if part == "head" and self.head_installed():
             return False
         return super()._grasp_allowed(side, part)
-
-    def _apply_action(self, a: np.ndarray) -> None:
-        self.task_state.last_action = a.copy()
-        super()._apply_action(a)
 
     def _after_control_step(self) -> None:
         self._snap_parts()
@@ -726,14 +717,10 @@ class GearBotEnv(ScriptedArmsEnv):
         the arms' velocities), so it takes over from anywhere. The right hand
         flips the chassis, mounts the head and picks up the remote; the left
         mounts the gears and wheels and pushes the joystick."""
-        action = np.zeros(16, dtype=np.float32)
         n = self.task_state.reached
         if n >= len(EVENTS):
-            return action
-        for k, (side, plan) in enumerate((("left", self._left_plan(n)),
-                                          ("right", self._right_plan(n)))):
-            action[8 * k: 8 * k + 8] = self._plan_action(side, plan)
-        return action
+            return np.zeros(16, dtype=np.float32)
+        return self._arms_action(self._left_plan(n), self._right_plan(n))
 
     def _turned(self, side: str, quat: np.ndarray) -> bool:
         return quat_angle(self.mocap_quat(side), quat) < ANGLE_READY

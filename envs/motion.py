@@ -3,21 +3,26 @@
 :func:`braking_step` is one step along a braking curve; :class:`ScriptedArmsEnv`
 turns a plan per arm (:class:`ArmPlan`: a goal, a grip, an orientation) into
 the arm's action, routed up, across and down (:class:`Routing`). Pup Go Car
-and Gear Bot share the motion; each task has its own speeds and routing.
+and Gear Bot share the motion, and the hands it moves (parked at cruise
+height, a grasp weld to each graspable part); each task has its own speeds
+and routing.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import ClassVar
 
 import mujoco
 import numpy as np
+from dm_control import mjcf
 
 from ltbench.core.types import ARM_NAMES
-from ltbench.envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv
-from ltbench.envs.scene import quat_angle, quat_mul
+from ltbench.envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv, grasp_weld
+from ltbench.envs.mechanics import add_weld
+from ltbench.envs.scene import GripperModel, add_grippers, quat_angle, quat_mul
 
 ANGLE_READY = math.radians(2.0)
 """A hand this close to its target orientation counts as turned."""
@@ -109,8 +114,10 @@ class ScriptedArmsEnv(LtbenchEnv):
     A task sets :attr:`speeds`, :attr:`routing` and :attr:`turn_limit`, and
     says when a hand may leave its route (:meth:`route_ready`); the arms'
     velocities are read back from ``task_state.last_action`` (the last action
-    applied, whoever chose it), so the expert speeds up and slows down
-    smoothly and takes over from anywhere."""
+    applied, whoever chose it: :meth:`_apply_action` keeps it), so the
+    expert speeds up and slows down smoothly and takes over from anywhere.
+    Its ``expert_action`` turns the two arms' plans into one action
+    (:meth:`_arms_action`); its model adds the hands with :meth:`_add_hands`."""
 
     speeds: ClassVar[Speeds]
     routing: ClassVar[Routing]
@@ -123,6 +130,29 @@ class ScriptedArmsEnv(LtbenchEnv):
     def route_ready(self, side: str, target: np.ndarray) -> bool:
         """Whether the hand may descend to its goal (turned to ``target``)."""
         return quat_angle(self.mocap_quat(side), target) < ANGLE_READY
+
+    def _add_hands(self, root: mjcf.RootElement, park: Mapping[str, tuple[float, float]],
+                   ) -> dict[str, GripperModel]:
+        """Add the two grippers, parked over ``park`` (x, y per arm) at cruise
+        height, and an inactive grasp weld from each palm to each
+        :attr:`graspable` part (a grasp activates it)."""
+        home = {side: (*park[side], self.routing.cruise) for side in ARM_NAMES}
+        grippers = add_grippers(root, home)
+        for side in ARM_NAMES:
+            for part in self.graspable:
+                add_weld(root, grasp_weld(side, part), f"{side}/palm", part)
+        return grippers
+
+    def _apply_action(self, a: np.ndarray) -> None:
+        self.task_state.last_action = a.copy()
+        super()._apply_action(a)
+
+    def _arms_action(self, left: ArmPlan, right: ArmPlan) -> np.ndarray:
+        """The 16-component action of one plan per arm."""
+        action = np.zeros(16, dtype=np.float32)
+        action[0:8] = self._plan_action("left", left)
+        action[8:16] = self._plan_action("right", right)
+        return action
 
     def _plan_action(self, side: str, plan: ArmPlan) -> np.ndarray:
         out = np.zeros(8)

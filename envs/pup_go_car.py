@@ -34,7 +34,6 @@ from ltbench.envs.scene import (
     PALM_HALF,
     TABLE_Z,
     GripperModel,
-    add_grippers,
     axis_quat,
     build_arena,
     compile_model,
@@ -343,11 +342,7 @@ class PupGoCarEnv(ScriptedArmsEnv):
         self.wheel_screw_model = add_screw(root, "wheel_screw", (0, 0, TIRE_HALF_HEIGHT),
                                            boss=False, turns_to_tighten=SCREW_TURNS, parent=tire)
         _add_drill(root)
-        home = {side: (*PARK[side], CRUISE_Z) for side in ARM_NAMES}
-        grippers = add_grippers(root, home)
-        for side in ARM_NAMES:
-            for part in self.graspable:
-                add_weld(root, grasp_weld(side, part), f"{side}/palm", part)
+        grippers = self._add_hands(root, PARK)
         add_weld(root, "roof_in_car", "car_body", "roof")
         add_weld(root, "tire_on_car", "car_body", "tire")
         self.roof_snap = SnapFit("roof_site", "roof_seat", "roof_in_car")
@@ -451,10 +446,6 @@ class PupGoCarEnv(ScriptedArmsEnv):
             part == "tire" and self.tire_installed())
         return super()._grasp_allowed(side, part) and not installed
 
-    def _apply_action(self, a: np.ndarray) -> None:
-        self.task_state.last_action = a.copy()
-        super()._apply_action(a)
-
     def _after_control_step(self) -> None:
         self.roof_snap.update(self)
         self.tire_snap.update(self)
@@ -552,14 +543,10 @@ class PupGoCarEnv(ScriptedArmsEnv):
         plan (a mocap goal, grip, trigger, orientation) from the next
         milestone and what it holds; the plans become actions here, with
         the speed changing gradually (:meth:`_velocity`)."""
-        action = np.zeros(16, dtype=np.float32)
         if self.task_state.broken is not None or self.task_state.reached >= len(MILESTONES):
-            return action
+            return np.zeros(16, dtype=np.float32)
         n = self.task_state.reached
-        for k, (side, plan) in enumerate((("left", self._left_plan(n)),
-                                          ("right", self._right_plan(n)))):
-            action[8 * k: 8 * k + 8] = self._plan_action(side, plan)
-        return action
+        return self._arms_action(self._left_plan(n), self._right_plan(n))
 
     def _upright(self, side: str) -> bool:
         return quat_angle(self.mocap_quat(side), NOMINAL_QUAT) < ANGLE_READY
