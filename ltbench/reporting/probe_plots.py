@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 from ltbench.core.errors import ConfigError
 from ltbench.core.stats import Interval, proportion_interval
 from ltbench.evaluation.probe import CHANCE, distance_bin
-from ltbench.reporting.report import REFERENCE_LINES
+from ltbench.reporting.report import context_axis, error_bars, is_reference, reference_line
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -70,10 +70,6 @@ EXACT_DISTANCES = 12
 distinct ones, else power-of-two bins."""
 
 
-def _is_reference(policy: str, groups: Sequence[ProbeGroup]) -> bool:
-    return policy in REFERENCE_LINES and len({g.context_length for g in groups}) == 1
-
-
 def _scaling_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
     ax.axhline(CHANCE, color="black", linestyle=":", linewidth=1.0, label="chance (0.5)")
     if "expert" not in policies:
@@ -82,24 +78,15 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
     ticks: set[int] = set()
     for policy, groups in sorted(policies.items()):
         groups = sorted(groups, key=lambda g: g.context_length)
-        if _is_reference(policy, groups):
-            label, color, style = REFERENCE_LINES[policy]
+        if is_reference(policy, {g.context_length for g in groups}):
             acc = groups[0].accuracy
-            ax.axhline(acc.mean, color=color, linestyle=style, linewidth=1.2,
-                       label=f"{label} ({acc.mean:.2f})")
-            ax.axhspan(acc.low, acc.high, color=color, alpha=0.1, linewidth=0)
+            reference_line(ax, policy, acc, f" ({acc.mean:.2f})")
             continue
         ivs = [g.accuracy for g in groups]
         ticks |= {g.context_length for g in groups}
         ax.errorbar([g.context_length for g in groups], [i.mean for i in ivs],
-                    yerr=_yerr(ivs), marker="o", capsize=3, label=policy)
-    ax.set_xscale("log", base=2)
-    shown = sorted(ticks) or [1]
-    ax.set_xticks(shown, labels=[str(t) for t in shown])
-    ax.minorticks_off()
-    if len(shown) == 1:
-        ax.set_xlim(shown[0] / 2, shown[0] * 2)
-    ax.set_xlabel("context length (timesteps, log2 axis)")
+                    yerr=error_bars(ivs), marker="o", capsize=3, label=policy)
+    context_axis(ax, sorted(ticks) or [1])
     ax.set_ylabel("aliased-decision accuracy (95% Wilson)")
     ax.set_ylim(-0.05, 1.05)
     ax.legend(fontsize="small")
@@ -118,7 +105,7 @@ def _distance_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
         binned = g.by_distance(exact)
         ivs = [iv for _, _, iv in binned]
         ax.errorbar([position[o] + dodge for o, _, _ in binned], [iv.mean for iv in ivs],
-                    yerr=_yerr(ivs), marker="o", capsize=3,
+                    yerr=error_bars(ivs), marker="o", capsize=3,
                     label=f"{g.policy} (L={g.context_length})")
     ax.set_xticks(range(len(position)), labels=[labels[o] for o in sorted(labels)])
     ax.set_xlabel("distance back to the evidence (timesteps"
@@ -126,11 +113,6 @@ def _distance_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
     ax.set_ylabel("accuracy (95% Wilson)")
     ax.set_ylim(-0.05, 1.05)
     ax.legend(fontsize="small")
-
-
-def _yerr(intervals: Sequence[Interval]) -> list[list[float]]:
-    return [[max(0.0, i.mean - i.low) for i in intervals],
-            [max(0.0, i.high - i.mean) for i in intervals]]
 
 
 def probe_figure(rows: Iterable[Mapping[str, Any]]) -> Figure:

@@ -315,13 +315,36 @@ def _condition_label(condition: tuple[str, str, str, str, str]) -> str:
     return " · ".join(parts)
 
 
-def _is_reference(policy: str, context_lengths: set[int]) -> bool:
+def is_reference(policy: str, context_lengths: set[int]) -> bool:
+    """Whether a policy's rows are drawn as a reference line: one of
+    :data:`REFERENCE_LINES`, at one context length."""
     return policy in REFERENCE_LINES and len(context_lengths) == 1
 
 
-def _yerr(intervals: Sequence[Interval]) -> list[list[float]]:
+def error_bars(intervals: Sequence[Interval]) -> list[list[float]]:
+    """Matplotlib's ``yerr`` of ``intervals``: how far each reaches below and above its mean."""
     return [[max(0.0, i.mean - i.low) for i in intervals],
             [max(0.0, i.high - i.mean) for i in intervals]]
+
+
+def reference_line(ax: Any, policy: str, interval: Interval, note: str = "") -> None:
+    """A reference policy across a panel: its mean as a line in its
+    :data:`REFERENCE_LINES` style (labelled with its label and ``note``),
+    its interval shaded."""
+    label, color, style = REFERENCE_LINES[policy]
+    ax.axhline(interval.mean, color=color, linestyle=style, linewidth=1.2, label=label + note)
+    ax.axhspan(interval.low, interval.high, color=color, alpha=0.1, linewidth=0)
+
+
+def context_axis(ax: Any, ticks: Sequence[int]) -> None:
+    """A log2 context-length x axis, ticked at ``ticks`` (a single tick gets
+    an octave either side)."""
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(ticks, labels=[str(t) for t in ticks])
+    ax.minorticks_off()
+    if len(ticks) == 1:
+        ax.set_xlim(ticks[0] / 2, ticks[0] * 2)
+    ax.set_xlabel("context length (timesteps, log2 axis)")
 
 
 def _by_condition(summaries: Sequence[GroupSummary],
@@ -337,23 +360,15 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[GroupSummary]],
     curves = 0
     for policy, groups in sorted(policies.items()):
         groups = sorted(groups, key=lambda s: s.key.context_length)
-        if _is_reference(policy, {s.key.context_length for s in groups}):
-            label, color, style = REFERENCE_LINES[policy]
-            score = groups[0].score
-            ax.axhline(score.mean, color=color, linestyle=style, linewidth=1.2, label=label)
-            ax.axhspan(score.low, score.high, color=color, alpha=0.1, linewidth=0)
+        if is_reference(policy, {s.key.context_length for s in groups}):
+            reference_line(ax, policy, groups[0].score)
             continue
         intervals = [s.score for s in groups]
         ax.errorbar([s.key.context_length for s in groups], [i.mean for i in intervals],
-                    yerr=_yerr(intervals), marker="o", capsize=3, label=policy,
+                    yerr=error_bars(intervals), marker="o", capsize=3, label=policy,
                     color=curve_color(curves))
         curves += 1
-    ax.set_xscale("log", base=2)
-    ax.set_xticks(ticks, labels=[str(t) for t in ticks])
-    ax.minorticks_off()
-    if len(ticks) == 1:
-        ax.set_xlim(ticks[0] / 2, ticks[0] * 2)
-    ax.set_xlabel("context length (timesteps, log2 axis)")
+    context_axis(ax, ticks)
     ax.set_ylabel("mean score (95% CI)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")  # off the data
     _unit_ylim(ax, [s for groups in policies.values() for s in groups])
@@ -362,7 +377,7 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[GroupSummary]],
 def _curve_lengths(policies: Mapping[str, list[GroupSummary]]) -> set[int]:
     """The context lengths of a panel's curves (policies not drawn as references)."""
     return {s.key.context_length for p, groups in policies.items()
-            if not _is_reference(p, {g.key.context_length for g in groups}) for s in groups}
+            if not is_reference(p, {g.key.context_length for g in groups}) for s in groups}
 
 
 def plot_context_scaling(summaries: Sequence[GroupSummary], preset: str | None = None) -> Figure:
@@ -392,7 +407,7 @@ def plot_context_scaling(summaries: Sequence[GroupSummary], preset: str | None =
 def _bar_label(policy: str, groups: Sequence[GroupSummary]) -> tuple[str, GroupSummary]:
     """A policy's bar: its group at the longest context length it was run at."""
     longest = max(groups, key=lambda s: s.key.context_length)
-    if _is_reference(policy, {s.key.context_length for s in groups}):
+    if is_reference(policy, {s.key.context_length for s in groups}):
         return REFERENCE_LINES[policy][0], longest
     return f"{policy} (L={longest.key.context_length})", longest
 
@@ -419,7 +434,7 @@ def plot_task_bars(summaries: Sequence[GroupSummary], preset: str | None = None)
     ax = fig.subplots()
     for label, (color, xs, groups) in bars.items():
         intervals = [g.score for g in groups]
-        ax.bar(xs, [i.mean for i in intervals], width * 0.95, yerr=_yerr(intervals),
+        ax.bar(xs, [i.mean for i in intervals], width * 0.95, yerr=error_bars(intervals),
                capsize=3, label=label, color=color, edgecolor="black", linewidth=0.5)
     ax.set_xticks(range(len(panels)),
                   labels=[_condition_label(c).replace(" · ", "\n") for c, _ in panels])
