@@ -92,7 +92,7 @@ def _scaling_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
     ax.legend(fontsize="small")
 
 
-def _distance_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
+def distance_panel(ax: Any, policies: Mapping[str, list[ProbeGroup]]) -> None:
     shown = [g for p, groups in sorted(policies.items()) if p != "expert"  # expert: the line
              for g in sorted(groups, key=lambda g: g.context_length)]
     exact = len({d for g in shown for d, _ in g.outcomes}) <= EXACT_DISTANCES
@@ -132,7 +132,7 @@ def probe_figure(rows: Iterable[Mapping[str, Any]]) -> Figure:
     for (left, right), ((task, mode), policies) in zip(axes, sorted(conditions.items()),
                                                        strict=True):
         _scaling_panel(left, policies)
-        _distance_panel(right, policies)
+        distance_panel(right, policies)
         left.set_title(f"{task} · {mode}: accuracy vs context length", fontsize="medium")
         right.set_title(f"{task} · {mode}: by disambiguation distance", fontsize="medium")
     fig.suptitle("Memory probe: aliased-decision accuracy (teacher forcing)")
