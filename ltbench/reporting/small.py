@@ -31,7 +31,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ltbench.core.stats import Interval, bootstrap_interval, difference_interval, proportion_interval
+from ltbench.core.stats import (
+    Interval,
+    bootstrap_interval,
+    difference_interval,
+    proportion_interval,
+)
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
