@@ -92,7 +92,7 @@ def test_reproduce_scaling_at_a_shrunk_tiny_writes_results_report_and_plot(
 
 def test_robottt_starts_from_a_single_step_base_and_is_still_post_trained() -> None:
     from ltbench.core.presets import preset
-    from ltbench.experiments.sweep import SweepSpec
+    from ltbench.experiments.sweep.spec import SweepSpec
 
     for name in ("tiny", "small"):
         p = preset(name)
@@ -134,7 +134,7 @@ def test_tiny_experiments_train_the_reproduce_plan_unless_steps_are_given(
 
 def test_the_shipped_tiny_scaling_sweep_is_the_reproduce_experiment(tmp_path: Path) -> None:
     from ltbench.experiments.reproduce import BUILDERS, Setup
-    from ltbench.experiments.sweep import load_config, spec_from_mapping
+    from ltbench.experiments.sweep.spec import load_config, spec_from_mapping
 
     shipped, _ = spec_from_mapping(load_config(ROOT / "sweeps" / "tiny_scaling.toml"))
     specs: list[Any] = []

@@ -20,16 +20,15 @@ import pytest
 from ltbench.cli.sweep import register_sweep, spec_from_args
 from ltbench.core.errors import ConfigError, UnknownNameError
 from ltbench.core.results import read_rows
-from ltbench.experiments.sweep import (
+from ltbench.experiments.sweep.cache import ensure_data, ensure_trained
+from ltbench.experiments.sweep.jobs import run_probe
+from ltbench.experiments.sweep.run import run_sweep
+from ltbench.experiments.sweep.spec import (
     DataSpec,
     SweepSpec,
     Variant,
-    ensure_data,
-    ensure_trained,
     load_config,
     resume_key,
-    run_probe,
-    run_sweep,
     spec_from_mapping,
 )
 
@@ -360,7 +359,7 @@ def test_prefix_cells_play_every_takeover_once_and_share_one_cached_plan(
 
 
 def test_dry_run_predicts_from_measured_costs_and_plays_nothing(tmp_path: Path) -> None:
-    from ltbench.experiments.sweep import dry_run, render_dry_run
+    from ltbench.experiments.sweep.costs import dry_run, render_dry_run
 
     spec = SweepSpec(policies=("single_step", "expert"), episodes=4)
     cells = {c.label: c for c in spec.cells()}
@@ -397,7 +396,7 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
     import importlib.metadata
     import shutil
 
-    from ltbench.experiments import sweep
+    from ltbench.experiments.sweep import versions
 
     roots = {name: tmp_path / name for name in ("ltbench", "envs")}
     for name, root in roots.items():
@@ -415,8 +414,8 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
     monkeypatch.setattr(source, "package_folder", folder)
 
     def version() -> str:
-        sweep.code_version.cache_clear()
-        return sweep.code_version()
+        versions.code_version.cache_clear()
+        return versions.code_version()
 
     first = version()
     with (roots["ltbench"] / "bench" / "train.py").open("a") as f:
@@ -436,7 +435,7 @@ def test_the_code_version_follows_the_training_source_and_the_libraries(
     monkeypatch.setattr(importlib.metadata, "version",
                         lambda lib: "0.0" if lib == "torch" else real(lib))
     assert version() != expert
-    sweep.code_version.cache_clear()
+    versions.code_version.cache_clear()
 
 
 def test_cached_demonstrations_follow_the_env_and_expert_code(
@@ -485,7 +484,8 @@ def test_ray_rows_reach_the_folder_as_episodes_end_even_if_the_worker_dies(
         tmp_path: Path, local_ray: Any) -> None:
     from ray.util.queue import Queue
 
-    from ltbench.experiments.sweep import Sink, _drain
+    from ltbench.experiments.sweep.backends import _drain
+    from ltbench.experiments.sweep.jobs import Sink
 
     rows = Queue(actor_options={"num_cpus": 0})
     played = [{"task": "ltbench/Relay-v0", "policy": "random", "eval_seed": s, "score": 0.0,

@@ -1,6 +1,6 @@
 """``ltbench bench sweep``: sweep throughput and batched evaluation.
 
-- The local pool (:func:`ltbench.experiments.sweep.run_sweep`, backend ``local``) playing
+- The local pool (:func:`ltbench.experiments.sweep.run.run_sweep`, backend ``local``) playing
   the same sweep (the scripted expert on Relay under several labels, one
   job per label) with 1 worker and then 2: episodes per hour of wall time,
   start-up of the worker processes included, and their ratio.
@@ -23,7 +23,8 @@ POOL_LABELS = 4
 
 def pool_throughput(workers: int, episodes: int, task: str = "Relay-v0") -> dict[str, Any]:
     """Episodes per hour of a fresh local-pool sweep with ``workers``."""
-    from ltbench.experiments.sweep import run_sweep, spec_from_mapping
+    from ltbench.experiments.sweep.run import run_sweep
+    from ltbench.experiments.sweep.spec import spec_from_mapping
 
     labels = min(POOL_LABELS, episodes)
     spec, _ = spec_from_mapping({

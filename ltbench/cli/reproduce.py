@@ -19,7 +19,7 @@ from ltbench.experiments.reproduce import (
     reproduce,
     reproduce_dry_run,
 )
-from ltbench.experiments.sweep import render_dry_run
+from ltbench.experiments.sweep.costs import render_dry_run
 
 
 def register_reproduce(subparsers: Any) -> None:

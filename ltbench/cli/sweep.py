@@ -15,16 +15,15 @@ from ltbench.cli.arguments import csv_list, positive_int
 from ltbench.core.errors import ConfigError
 from ltbench.core.presets import PRESETS
 from ltbench.core.seeds import EVAL_SEED_START
-from ltbench.experiments.sweep import (
+from ltbench.experiments.sweep.costs import dry_run, render_dry_run
+from ltbench.experiments.sweep.run import run_sweep
+from ltbench.experiments.sweep.spec import (
     BACKENDS,
     DEFAULT_SPLIT,
     PROBE_ENTRY,
     RunOptions,
     SweepSpec,
-    dry_run,
     load_config,
-    render_dry_run,
-    run_sweep,
     spec_from_mapping,
 )
 

@@ -28,7 +28,7 @@ def source_files(packages: Sequence[str], top_only: Sequence[str] = (),
     """``(package/relative/path.py, file)`` for every ``.py`` file under each
     package's folder (only its own top level for ``top_only``; only ``names``
     of it where given), sorted: the files a cache key hashes
-    (:func:`ltbench.experiments.sweep.code_version`, ``plan_code_version``,
+    (:func:`ltbench.experiments.sweep.versions.code_version`, ``plan_code_version``,
     :func:`ltbench.learning.pipeline.data_version`)."""
     out = []
     for package in packages:

@@ -50,16 +50,15 @@ from pathlib import Path
 from typing import Any
 
 from ltbench.core.errors import ConfigError
-from ltbench.experiments.sweep import (
+from ltbench.experiments.sweep.run import SweepResult, run_sweep
+from ltbench.experiments.sweep.spec import (
     DataSpec,
-    SweepResult,
     SweepSpec,
     Variant,
-    code_version,
     probe_available,
-    run_sweep,
     train_policy_options,
 )
+from ltbench.experiments.sweep.versions import code_version
 
 EXPERIMENTS = ("main", "scaling", "one_shot", "perturbation", "dagger", "ablations")
 PAPER_NUMBERS = Path(__file__).with_name("paper_numbers.json")
@@ -359,7 +358,7 @@ def dagger_pool(base: SweepSpec, task: str, episodes: int, cache: Path) -> Path:
     from ltbench.core.registry import task_id
     from ltbench.data.collect import CollectConfig, collect
     from ltbench.data.merge import merge_datasets
-    from ltbench.experiments.sweep import ensure_trained
+    from ltbench.experiments.sweep.cache import ensure_trained
     from ltbench.learning.pipeline import DATA_OBS_MODE
 
     p = preset(base.preset)
@@ -618,9 +617,9 @@ def reproduce_dry_run(experiment: str, preset_name: str, out: str | Path, *,
                       cache: str | None = None,
                       costs: Sequence[str | Path] = ()) -> dict[str, Any]:
     """The cells ``experiment`` would play and their predicted CPU minutes
-    (:func:`ltbench.experiments.sweep.dry_run` of each of its sweeps); nothing runs."""
+    (:func:`ltbench.experiments.sweep.costs.dry_run` of each of its sweeps); nothing runs."""
     from ltbench.core.presets import preset
-    from ltbench.experiments.sweep import dry_run
+    from ltbench.experiments.sweep.costs import dry_run
     from ltbench.learning.pipeline import cache_root
 
     if experiment not in BUILDERS:
