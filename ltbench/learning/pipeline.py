@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -203,10 +204,8 @@ def data_control_hz(paths: Sequence[Path], p: Preset, obs_mode: str) -> float:
 
     Datasets of two control rates, or whose observation mode lacks what
     ``obs_mode`` reads, are refused (:class:`ConfigError`); a rate other
-    than the preset's is adopted and said on stderr, so the checkpoint
+    than the preset's is adopted with a warning, so the checkpoint
     records the rate it was trained at and ``eval`` runs it there."""
-    import sys
-
     from ltbench.data.datasets import read_metadata
 
     rates: dict[float, list[str]] = {}
@@ -226,8 +225,8 @@ def data_control_hz(paths: Sequence[Path], p: Preset, obs_mode: str) -> float:
         raise ConfigError(f"the datasets were collected at different control rates ({found})")
     (hz,) = rates
     if hz != p.control_hz:
-        print(f"ltbench train: the data was collected at {hz:g} Hz; training at {hz:g} Hz, "
-              f"not the {p.name} preset's {p.control_hz} Hz", file=sys.stderr)
+        warnings.warn(f"the data was collected at {hz:g} Hz; training at {hz:g} Hz, not the "
+                      f"{p.name} preset's {p.control_hz} Hz", stacklevel=2)
     return hz
 
 
