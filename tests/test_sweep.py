@@ -22,7 +22,7 @@ from ltbench.core.errors import ConfigError, UnknownNameError
 from ltbench.core.results import read_rows
 from ltbench.experiments.sweep.cache import ensure_data, ensure_trained
 from ltbench.experiments.sweep.jobs import run_probe
-from ltbench.experiments.sweep.run import run_sweep
+from ltbench.experiments.sweep.run import check_folder_spec, run_sweep
 from ltbench.experiments.sweep.spec import (
     DataSpec,
     SweepSpec,
@@ -478,6 +478,22 @@ def test_a_rerun_with_another_spec_is_refused_unless_it_only_adds_cells(tmp_path
     assert {r["policy"] for r in read_rows(out / "results.csv")} == {"random", "expert"}
     still = sweep("--policies", "random", "--preset", "small", "--add-cells")
     assert still.returncode == 2 and "preset" in still.stderr
+
+
+def test_a_folder_written_before_a_field_was_added_still_takes_its_sweep(tmp_path: Path) -> None:
+    spec = SweepSpec(policies=("oracle_stage",), tasks=("PupGoCar-v0",), preset="small")
+    doc = json.loads(json.dumps(spec.as_dict(), sort_keys=True, default=str))
+    for data in [doc["data"], *(v["data"] for v in doc["variants"].values())]:
+        del data["driver"], data["rollouts"]  # as a spec.json of before the DAgger pools
+    del doc["episodes"]  # and a field it lacks that this sweep sets
+    (tmp_path / "spec.json").write_text(json.dumps(doc))
+    check_folder_spec(tmp_path, spec)  # the added fields, unset, change nothing
+    with pytest.raises(ConfigError, match="episodes"):
+        check_folder_spec(tmp_path, replace(spec, episodes=10))  # set, an added field differs
+    doc["data"]["driver"] = "single_step"
+    (tmp_path / "spec.json").write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match="data"):
+        check_folder_spec(tmp_path, spec)  # and a field the folder has is compared
 
 
 def test_ray_rows_reach_the_folder_as_episodes_end_even_if_the_worker_dies(

@@ -122,6 +122,17 @@ already there mean, and is refused whatever is asked."""
 SPEC_FILE = "spec.json"
 
 
+def _without_added_fields(old: Any, new: Any) -> Any:
+    """``new`` less the fields that ``old`` (a folder's spec, written by an
+    earlier version) lacks and that ``new`` leaves unset (None): a field added
+    later, at the value that keeps the old spec's meaning (a data spec's
+    ``driver`` and ``rollouts``, say), is no difference."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return new
+    return {k: _without_added_fields(old.get(k), v) for k, v in new.items()
+            if k in old or v is not None}
+
+
 def check_folder_spec(folder: Path, spec: SweepSpec, add_cells: bool = False) -> None:
     """Refuse to run ``spec`` into a folder that holds another sweep's rows.
 
@@ -133,7 +144,8 @@ def check_folder_spec(folder: Path, spec: SweepSpec, add_cells: bool = False) ->
     if not path.exists():
         return
     old = json.loads(path.read_text())
-    new = json.loads(json.dumps(spec.as_dict(), sort_keys=True, default=str))
+    new = _without_added_fields(old, json.loads(json.dumps(spec.as_dict(), sort_keys=True,
+                                                             default=str)))
     differ = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     if add_cells:
         changed = [name for name, v in old.get("variants", {}).items()
