@@ -76,10 +76,6 @@ from ltbench.core.stats import proportion_interval
 from ltbench.core.types import OBS_MODES
 from ltbench.evaluation.decisions import DEFAULT_CONFIGS, Decision, ProbeEpisode, ProbeSet
 from ltbench.evaluation.takeover import ClosedLoopTrial, PolicyBuilder, closed_loop
-from ltbench.evaluation.takeover import Takeover as Takeover
-
-# ``Takeover`` is named here only for ltbench.evaluation.vector's type hint,
-# which still imports it from this module; it goes once that names takeover.
 
 CHANCE = 0.5
 """Chance accuracy of a two-way decision (module docstring)."""

@@ -32,7 +32,7 @@ each latency is that of one batched ``act`` call.
 
 Expert-prefix episodes (:func:`run_prefix_episodes`, ``ltbench eval
 --expert-prefix``; DESIGN 3.4 and 6). The takeover points are the memory
-probe's closed-loop trials (:func:`ltbench.evaluation.probe.takeover_plan`): the
+probe's closed-loop trials (:func:`ltbench.evaluation.takeover.takeover_plan`): the
 aliasing audit's decisions in the noise-free expert's episodes of the same
 seeds, and the start of each stage that holds one. The episode is reset
 plainly, with its seed, and the scripted expert drives it, live, until the
@@ -53,7 +53,7 @@ counted from its first step, as for a full episode.
 From the takeover the policy drives. With ``horizon="stage"`` (the
 default) the episode ends when the policy completes the stage it took over
 in (the rubric enters the next one), breaks a rule, runs out of the
-stage's budget (:func:`ltbench.evaluation.probe.stage_budget`: twice the expert's
+stage's budget (:func:`ltbench.evaluation.takeover.stage_budget`: twice the expert's
 steps in that stage, at least 5 s) or reaches the time limit: short
 episodes that isolate one aliased decision, as DESIGN 3.4 describes them,
 and the probe's closed-loop trial. With ``horizon="episode"`` the policy
@@ -88,7 +88,7 @@ from ltbench.evaluation.rollout import (
 )
 
 if TYPE_CHECKING:
-    from ltbench.evaluation.probe import Takeover
+    from ltbench.evaluation.takeover import Takeover
 
 HORIZONS = ("stage", "episode")
 """How long the policy drives an expert-prefix episode (module docstring)."""
@@ -182,7 +182,7 @@ def run_prefix_episodes(
     options: dict[str, Any] | None = None,
 ) -> Iterator[EpisodeResult]:
     """Yield one expert-prefix episode per takeover of ``plan``
-    (:func:`ltbench.evaluation.probe.takeover_plan`), in plan order (module docstring).
+    (:func:`ltbench.evaluation.takeover.takeover_plan`), in plan order (module docstring).
 
     Each runs on its takeover's seed and configuration; the policy's root
     seed is the first takeover's. ``horizon`` is ``stage`` (the episode ends

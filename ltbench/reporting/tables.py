@@ -15,12 +15,14 @@ test suite runs the check, so the README cannot drift from its data).
 - ``pilot``: the small pilot's takeovers and probes (``results/small_pilot*/``,
   ``ltbench sweep sweeps/small_pilot*.toml``), with the memory gap.
 - ``costs``: CPU minutes per cell of the ``small`` runs, from their ``cells.jsonl``.
+- ``small``, ``small_gaps`` and ``small_paper``: the context-scaling run on the
+  assembly tasks (``results/small/``, :mod:`ltbench.reporting.small`).
 - ``tiny_scaling`` and ``demo``: the tiny context-scaling run on Relay
   (``ltbench reproduce scaling --preset tiny --out results/tiny_scaling``)
   and the main job's (``ltbench demo --out results/demo``), per policy and
   context length: mean score, completions and the probe.
 
-``ltbench tables`` also redraws the README's plots of those two runs under
+``ltbench tables`` also redraws the README's plots of those runs under
 ``docs/`` (``--check`` compares the tables only: a picture is not text).
 """
 
@@ -35,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from ltbench.core.errors import ConfigError
+from ltbench.reporting import small
 
 RATES = (5, 10, 30)
 MARKER = re.compile(r"(<!-- table:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table -->)",
@@ -181,11 +184,12 @@ def pilot_table(root: Path, runs: str = "small_pilot*") -> str:
 
 
 def costs_table(root: Path) -> str:
-    """CPU minutes per cell of the ``small`` runs (``root/small*/cells.jsonl``; a
-    cell run again is shown by its latest run, the one whose rows are kept)."""
+    """CPU minutes per cell of the ``small`` runs (``root/small*/cells.jsonl`` and
+    ``root/small/*/cells.jsonl``; a cell run again is shown by its latest run,
+    the one whose rows are kept)."""
     lines = ["| run | cell | demonstrations | training | probe | evaluation (seeds) "
              "| cell total (training + probe + evaluation) |", "|---|---|---|---|---|---|---|"]
-    for path in sorted(root.glob("small*/cells.jsonl")):
+    for path in sorted([*root.glob("small*/cells.jsonl"), *root.glob("small/*/cells.jsonl")]):
         latest: dict[str, dict[str, Any]] = {}  # a rerun of a cell supersedes its earlier line
         for line in path.read_text().splitlines():
             try:
@@ -201,7 +205,7 @@ def costs_table(root: Path) -> str:
             seeds = len(set(r.get("eval_seeds") or []))
             plays = len(r.get("eval_seeds") or [])
             cell = r["cell"].replace("|", " ")  # a cell id's separators would split the row
-            lines.append(f"| {path.parent.name} | {cell} | {m['data']:.1f} | "
+            lines.append(f"| {path.parent.relative_to(root)} | {cell} | {m['data']:.1f} | "
                          f"{m['train']:.1f} | {m['probe']:.1f} | {m['eval']:.1f} ({seeds} seeds,"
                          f" {plays} episodes) | {m['train'] + m['probe'] + m['eval']:.1f} |")
     return "\n".join(lines) + "\n"
@@ -270,7 +274,7 @@ def draw_plots(root: Path, docs: Path) -> list[Path]:
             written.append(plot_probes(probes, "tiny", docs / f"{stem}_probe_scaling")[0])
     for png in written:  # the README shows the PNGs; no SVG copies to keep in step
         png.with_suffix(".svg").unlink(missing_ok=True)
-    return written
+    return written + small.draw_plots(root, docs)
 
 
 TABLES: dict[str, Callable[[Path], str]] = {
@@ -278,6 +282,8 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "remedy": lambda root: pilot_table(root, "small_remedy*"),
     "tiny_scaling": lambda root: scaling_table(root / "tiny_scaling"),
     "demo": lambda root: scaling_table(root / "demo"),
+    "small": small.takeover_table, "small_gaps": small.gap_table,
+    "small_paper": small.paper_table,
 }
 
 
