@@ -49,17 +49,25 @@ Two forms of the rule, which agree (tests: 1e-5 in float32, 1e-10 in float64):
   the next chunk with the chunk-end decay. Everything but the incoming
   state ``S0`` is solved for all chunks at once; the outputs and the next
   state are linear in ``S0``, so the loop over chunks is one
-  ``(d_k x d_k) @ (d_k x d_v)`` product each.
+  ``(d_k x d_k) @ (d_k x d_v)`` product each. With chunks of one timestep
+  (:func:`gated_delta_steps`; the default from 9 to 16 tokens a timestep)
+  each query reads the state at its own chunk's end, so only the state's
+  move ``S_t = T_t S_{t-1} + C_t`` is solved, by one triangular solve with
+  ``d_k`` right-hand sides (:class:`_StepCarry`).
 
 Chunk size: work within a chunk grows with its square, the loop with the
 number of chunks. One training step of the GDN policy at tiny (2 blocks,
 B 4 x T 64 timesteps of 9 tokens) took 218 ms with chunks of 7 timesteps
 (63 tokens) and the loop doing the products, 130 ms with the loop reduced
 as above, 3 timesteps (27 tokens) a chunk and the input projections as one
-product (53 ms without temporal layers; one run, interleaved). One layer's
-forward and backward there: 27 to 31 ms at 9 to 36 tokens a chunk, 40 at
-63, 98 at 126 (62 ms before, at 63). ``ltbench train`` at tiny (1,600
-steps) took 4.3 minutes.
+product (53 ms without temporal layers; one run, interleaved). Chunks of
+one timestep, each piece's backward written out where autograd spent most
+(the time convolution, q/k/v's SiLU, norms and layout, the state's move
+and its loop) and time-major tensors for the rule cut that step by a
+fifth: 148 ms against 181 ms, single_step with the same 4 registers 80 ms,
+so 0.55 of its throughput against 0.44 (one run, interleaved, CPU time,
+one thread; the machine loaded by a training sweep, which slows every
+figure here by up to half against the ones above).
 
 Parameter matching: :func:`ttt_layer_parameter_count` is the size of the
 RoboTTT layer of one block; :func:`gdn_layer`, the policy's factory, picks the
@@ -77,13 +85,14 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from ltbench.core.errors import ConfigError
 from ltbench.learning.learned import LearnedPolicy, build_policy
 from ltbench.learning.model import DEFAULT_COMMIT, ModelConfig
 
 CONV_SIZE = 4
-CHUNK_TOKENS = 32
+CHUNK_TOKENS = 16
 """Tokens per chunk of the chunked form, rounded down to whole timesteps."""
 FORMS = ("chunk", "recurrent")
 DEFAULT_REGISTERS = 16
@@ -179,6 +188,8 @@ def gated_delta_chunked(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor
     state, one ``(d_k x d_k) @ (d_k x d_v)`` product per chunk, and the
     outputs read it afterwards, all chunks at once.
     """
+    if chunk == 1:
+        return gated_delta_steps(q, k, v, g, beta, episode_start, s)
     b, t, tok, h, dk = q.shape
     dv = v.shape[-1]
     n = -(-t // chunk)
@@ -237,6 +248,126 @@ def gated_delta_chunked(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor
     return o[:, :t], flat_s.view(b, h, dk, dv)
 
 
+def gated_delta_steps(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor,
+                      episode_start: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`gated_delta_chunked` with chunks of one timestep (same arguments
+    and result): its queries read the state at its end, ``o_t = Q_t S_t``,
+    so only the state's update is solved (:class:`_StepCarry`), not each
+    write."""
+    q, k, v = (z.permute(1, 0, 3, 2, 4) for z in (q, k, v))  # (T, B, H, L, d)
+    return _steps(q, k, v, g, beta, episode_start, s)
+
+
+def _steps(q: Tensor, k: Tensor, v: Tensor, g: Tensor, beta: Tensor, episode_start: Tensor,
+           s: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`gated_delta_steps` with q, k, v time-major, (T, B, H, L, d):
+    the loop over timesteps (:class:`_StateScan`) reads contiguous blocks."""
+    t, b, h, tok, dk = q.shape
+    dv = v.shape[-1]
+    n = t * b * h
+    qc, kc, vc = (z.reshape(n, tok, -1) for z in (q, k, v))
+    big_g = g.permute(1, 0, 3, 2).cumsum(-1).reshape(n, tok)  # (T B H, L)
+    keep = (~episode_start).t().to(q.dtype)[:, :, None].expand(t, b, h).reshape(n)
+    trans, carry = _StepCarry.apply(kc, vc, big_g, beta.permute(1, 0, 3, 2).reshape(n, tok),
+                                    keep)
+    ends = _StateScan.apply(trans.view(t, b * h, dk, dk), carry.view(t, b * h, dk, dv),
+                            s.reshape(b * h, dk, dv))  # (T, B H, dk, dv): S_t
+    o = torch.bmm(qc, ends.view(n, dk, dv)).view(t, b, h, tok, dv)
+    return o.permute(1, 0, 3, 2, 4), ends[-1].view(b, h, dk, dv)  # o (B, T, L, H, dv), a view
+
+
+class _StepCarry(torch.autograd.Function):
+    """A timestep's move of the state, ``S_t = T_t S_{t-1} + C_t``, from its
+    keys k (N, L, dk), values v (N, L, dv), cumulative log-decays G and write
+    strengths beta (N, L) and ``keep`` (N; 0 where the timestep starts an
+    episode): trans (N, dk, dk), carry (N, dk, dv). Its backward is written
+    out (half of autograd's ops).
+
+    The writes ``[U | W]`` solve ``(I + A) [U | W] = [beta V | beta exp(G) K]``
+    with ``A_ij = beta_i exp(G_i - G_j) k_i.k_j`` for j < i (as in the chunked
+    form; an episode start resets at a timestep's first token, so ``A`` needs
+    no episode mask), and ``S_t = keep (exp(G_L) S_{t-1} - K_c^T W S_{t-1}) +
+    K_c^T U`` with ``K_c = exp(G_L - G) K``. Only ``K_c^T (I + A)^-1`` enters:
+    ``Y = beta (I + A)^-T K_c`` solves ``(I + A') Y = beta exp(G_L - G) K``
+    with the strictly upper ``A'_ij = beta_i exp(G_j - G_i) k_i.k_j`` (d_k
+    right-hand sides, not d_k + d_v); then ``C = Y^T V`` and ``K_c^T W =
+    Y^T (exp(G) K)``.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, k: Tensor, v: Tensor, big_g: Tensor, beta: Tensor, keep: Tensor,
+                ) -> tuple[Tensor, Tensor]:
+        tok, dk = k.shape[1], k.shape[2]
+        upper = torch.ones(tok, tok, dtype=torch.bool, device=k.device).triu(1)  # j > i
+        decay = (big_g[:, None, :] - big_g[:, :, None]).masked_fill_(~upper, -math.inf).exp_()
+        kd = torch.bmm(k, k.mT).mul_(decay)
+        a = beta[..., None] * kd
+        fade = (big_g[:, -1:] - big_g).exp_()  # exp(G_L - G)
+        y = torch.linalg.solve_triangular(a, (beta * fade)[..., None] * k, upper=True,
+                                          unitriangular=True)
+        grow = big_g.exp()
+        gk = grow[..., None] * k
+        carry = torch.bmm(y.mT, v)  # (N, dk, dv)
+        trans = torch.diag_embed((keep * grow[:, -1])[:, None].expand(-1, dk)) \
+            .sub_(torch.bmm(y.mT, gk).mul_(keep[:, None, None]))
+        ctx.save_for_backward(k, v, beta, keep, decay, kd, a, fade, y, grow, gk)
+        return trans, carry
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, d_trans: Tensor, d_carry: Tensor) -> tuple[Tensor | None, ...]:
+        k, v, beta, keep, decay, kd, a, fade, y, grow, gk = ctx.saved_tensors
+        d_cw = d_trans * keep[:, None, None].neg()  # d(Y^T gk)
+        d_last = keep * d_trans.diagonal(dim1=-2, dim2=-1).sum(-1)  # d exp(G_L)
+        d_y = torch.bmm(v, d_carry.mT).baddbmm_(gk, d_cw.mT)
+        d_gk = torch.bmm(y, d_cw)
+        d_grow = (d_gk * k).sum(-1)
+        d_k = d_gk.mul_(grow[..., None])
+        d_rhs = torch.linalg.solve_triangular(a.mT, d_y, upper=False, unitriangular=True)
+        d_a = torch.bmm(d_rhs, y.mT)  # -dA (only the strict upper part is read)
+        bf = beta * fade
+        d_k.addcmul_(bf[..., None], d_rhs)
+        d_bf = (d_rhs * k).sum(-1)
+        d_kd = beta[..., None] * d_a  # -dKD
+        d_beta = d_bf * fade - (d_a * kd).sum(-1)
+        m = d_kd * kd  # -d(decay) decay
+        d_kk = d_kd.mul_(decay)  # -dKK
+        d_k.baddbmm_(d_kk + d_kk.mT, k, alpha=-1)
+        fd = d_bf * bf  # d(fade) fade
+        d_g = m.sum(-1) - m.sum(-2) - fd + d_grow * grow
+        d_g[:, -1] += fd.sum(-1) + d_last * grow[:, -1]
+        return d_k, torch.bmm(y, d_carry), d_g, d_beta, None
+
+
+class _StateScan(torch.autograd.Function):
+    """``S_t = T_t S_{t-1} + C_t`` for t = 0 .. T-1 from ``S_{-1}``: trans
+    (T, R, d, d), carry (T, R, d, e), s (R, d, e) -> every S_t (T, R, d, e).
+    The backward is one product a timestep, ``L_t = dS_t + T_{t+1}^T
+    L_{t+1}`` (then ``dC = L``, ``dT_t = L_t S_{t-1}^T`` for all t at once),
+    where autograd through a loop of ``baddbmm`` spent three products, the
+    unbinding and the restacking on each."""
+
+    @staticmethod
+    def forward(ctx: Any, trans: Tensor, carry: Tensor, s: Tensor) -> Tensor:
+        states = carry.new_empty(carry.shape[0] + 1, *carry.shape[1:])  # S_{-1} .. S_{T-1}
+        states[0] = s
+        for i in range(carry.shape[0]):
+            torch.baddbmm(carry[i], trans[i], states[i], out=states[i + 1])
+        ctx.save_for_backward(trans, states)
+        return states[1:]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        trans, states = ctx.saved_tensors
+        lam = torch.empty_like(grad)
+        lam[-1] = grad[-1]
+        for i in range(grad.shape[0] - 2, -1, -1):
+            torch.baddbmm(grad[i], trans[i + 1].mT, lam[i + 1], out=lam[i])
+        d_trans = lam @ states[:-1].mT
+        return d_trans, lam, trans[0].mT @ lam[0]
+
+
 def causal_time_conv(x: Tensor, state: Tensor, weight: Tensor, episode_start: Tensor,
                      ) -> tuple[Tensor, Tensor]:
     """Depthwise causal convolution along time, per token position, reset-aware.
@@ -250,13 +381,9 @@ def causal_time_conv(x: Tensor, state: Tensor, weight: Tensor, episode_start: Te
     size = weight.shape[1]
     b, t = x.shape[:2]
     if not bool(episode_start[:, 1:].any()):
-        keep0 = (~episode_start[:, 0]).to(x.dtype)[:, None, None, None]
-        padded = torch.cat([state * keep0, x], 1)  # (B, K-1+T, L, C)
-        out = x * weight[:, -1]
-        for lag in range(1, size):
-            lo = size - 1 - lag
-            out = torch.addcmul(out, padded[:, lo:lo + t], weight[:, lo])
-        return out, padded[:, t:]
+        state = state * (~episode_start[:, 0]).to(x.dtype)[:, None, None, None]
+        tail = x[:, t - size + 1:].clone() if t >= size - 1 else torch.cat([state, x], 1)[:, t:]
+        return _TimeConv.apply(x, state, weight), tail
     padded = torch.cat([state, x], 1)
     ids = torch.cat([torch.zeros(b, size - 1, dtype=torch.long, device=x.device),
                      episode_start.long().cumsum(1)], 1)  # (B, K-1+T) episode index
@@ -267,6 +394,106 @@ def causal_time_conv(x: Tensor, state: Tensor, weight: Tensor, episode_start: Te
         out = out + padded[:, lo:lo + t] * same * weight[:, lo]
     keep = (ids[:, t:] == ids[:, -1:]).to(x.dtype)[..., None, None]
     return out, padded[:, t:] * keep
+
+
+class _TimeConv(torch.autograd.Function):
+    """The taps of :func:`causal_time_conv` without resets, its backward
+    written out: x (B, T, L, C), state (B, K-1, L, C), weight (C, K) ->
+    (B, T, L, C). Autograd through the taps of a padded copy spent a third
+    of the layer's time on the copy and the zero-filled gradients of its
+    slices; here every tap adds into one output in place, and the backward
+    is one pass a tap for the input and a product and sum a tap for the
+    weight."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, state: Tensor, weight: Tensor) -> Tensor:
+        size, t = weight.shape[1], x.shape[1]
+        taps = weight.t().contiguous()  # (K, C): a strided tap is 5 times slower to broadcast
+        out = x * taps[-1]
+        for lag in range(1, size):  # out[:, s] += w[lo] * input at s - lag, lo = K-1-lag
+            lo, n = size - 1 - lag, min(lag, t)
+            out[:, :n].addcmul_(state[:, lo:lo + n], taps[lo])
+            if t > lag:
+                out[:, lag:].addcmul_(x[:, :t - lag], taps[lo])
+        ctx.save_for_backward(x, state, taps)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        x, state, taps = ctx.saved_tensors
+        size, t = taps.shape[0], x.shape[1]
+        d_x = grad * taps[-1] if ctx.needs_input_grad[0] else None
+        d_state = torch.zeros_like(state) if ctx.needs_input_grad[1] else None
+        d_taps = [(grad * x).sum((0, 1, 2))]
+        for lag in range(1, size):
+            lo, n = size - 1 - lag, min(lag, t)
+            d_tap = (grad[:, :n] * state[:, lo:lo + n]).sum((0, 1, 2))
+            if t > lag:
+                d_tap += (grad[:, lag:] * x[:, :t - lag]).sum((0, 1, 2))
+                if d_x is not None:
+                    d_x[:, :t - lag].addcmul_(grad[:, lag:], taps[lo])
+            if d_state is not None:
+                d_state[:, lo:lo + n].addcmul_(grad[:, :n], taps[lo])
+            d_taps.append(d_tap)
+        d_weight = torch.stack(d_taps[::-1], 1) if ctx.needs_input_grad[2] else None
+        return d_x, d_state, d_weight
+
+
+class _QKV(torch.autograd.Function):
+    """SiLU of the convolved q, k, v (B, T, L, C), q and k L2-normalised per
+    head (q scaled by ``scale``), each written time-major, (T, B, H, L, d),
+    as the rule reads them; the backward written out. Autograd through
+    ``F.silu``, the split, :func:`l2_normalise` and the copies to the rule's
+    layout went over these tensors four times as often, and ``silu``'s
+    backward computes the sigmoid again (on a CPU an exp costs six
+    products): ``silu'(y) = s + silu(y) (1 - s)`` from the saved ``s``."""
+
+    @staticmethod
+    def forward(ctx: Any, y: Tensor, heads: int, dk: int, dv: int, scale: float,
+                eps: float = 1e-12) -> tuple[Tensor, Tensor, Tensor]:
+        b, t, tok, _ = y.shape
+        s = torch.sigmoid(y)
+        a = y * s
+        parts = a.split([heads * dk, heads * dk, heads * dv], -1)
+        outs, norms = [], []
+        for part, width, sc in zip(parts, (dk, dk, dv), (scale, 1.0, None), strict=True):
+            z = part.view(b, t, tok, heads, width)
+            out = y.new_empty(t, b, heads, tok, width)
+            if sc is None:
+                out.copy_(z.permute(1, 0, 3, 2, 4))
+            else:
+                sq = (z * z).sum(-1, keepdim=True)
+                r = sq.clamp_min(eps * eps).rsqrt_().mul_(sc)
+                torch.mul(z.permute(1, 0, 3, 2, 4), r.permute(1, 0, 3, 2, 4), out=out)
+                norms += [sq, r]
+            outs.append(out)
+        ctx.save_for_backward(s, a, *norms)
+        ctx.sizes, ctx.eps = (heads, dk, dv), eps
+        return outs[0], outs[1], outs[2]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, *grads: Tensor) -> tuple[Tensor | None, ...]:
+        s, a, sq_q, r_q, sq_k, r_k = ctx.saved_tensors
+        heads, dk, dv = ctx.sizes
+        b, t, tok, _ = a.shape
+        d_a = torch.empty_like(a)
+        parts = zip(a.split([heads * dk, heads * dk, heads * dv], -1),
+                    d_a.split([heads * dk, heads * dk, heads * dv], -1), grads,
+                    (dk, dk, dv), ((sq_q, r_q), (sq_k, r_k), None), strict=True)
+        for part, d_part, grad, width, norm in parts:
+            g = grad.permute(1, 0, 3, 2, 4)  # (B, T, L, H, width), strided
+            d_z = d_part.view(b, t, tok, heads, width)
+            if norm is None:
+                d_z.copy_(g)
+                continue
+            z, (sq, r) = part.view(b, t, tok, heads, width), norm
+            # out = z r, r = scale / |z| (constant where the clamp holds)
+            coef = ((g * z).sum(-1, keepdim=True) * r / sq).masked_fill_(
+                sq < ctx.eps * ctx.eps, 0.0)
+            torch.addcmul(g * r, z, coef, value=-1, out=d_z)
+        return d_a.mul_(torch.addcmul(s, a, 1.0 - s)), None, None, None, None, None
 
 
 def l2_normalise(x: Tensor, scale: float = 1.0, eps: float = 1e-12) -> Tensor:
@@ -347,17 +574,19 @@ class GatedDeltaNet(nn.Module):
         qkv, gate, a_in, b_in = F.linear(z, weight).split([2 * h * dk + h * dv, h * dv, h, h],
                                                           -1)
         qkv, conv = causal_time_conv(qkv, state["conv"], self.conv_weight, episode_start)
-        q, k, v = F.silu(qkv).split([h * dk, h * dk, h * dv], -1)
-        q = l2_normalise(q.reshape(b, t, tok, h, dk), 1.0 / math.sqrt(dk))
-        k = l2_normalise(k.reshape(b, t, tok, h, dk))
-        v = v.reshape(b, t, tok, h, dv)
+        # silu, q and k L2-normalised (q by 1 / sqrt(dk)), time-major: (T, B, H, L, d)
+        q, k, v = _QKV.apply(qkv, h, dk, dv, 1.0 / math.sqrt(dk))
         beta = torch.sigmoid(b_in)  # (B, T, L, H)
         g = -self.A_log.exp() * F.softplus(a_in + self.dt_bias)  # (B, T, L, H)
-        if self.form == "chunk":
-            o, s = gated_delta_chunked(q, k, v, g, beta, episode_start, state["S"],
-                                       min(self.chunk, t))
+        chunk = min(self.chunk, t)
+        if self.form == "chunk" and chunk == 1:
+            o, s = _steps(q, k, v, g, beta, episode_start, state["S"])
         else:
-            o, s = gated_delta_recurrent(q, k, v, g, beta, episode_start, state["S"])
+            q, k, v = (z.permute(1, 0, 3, 2, 4) for z in (q, k, v))  # (B, T, L, H, d)
+            if self.form == "chunk":
+                o, s = gated_delta_chunked(q, k, v, g, beta, episode_start, state["S"], chunk)
+            else:
+                o, s = gated_delta_recurrent(q, k, v, g, beta, episode_start, state["S"])
         o = o * torch.rsqrt(o.pow(2).mean(-1, keepdim=True) + NORM_EPS) * self.o_norm
         o = o * F.silu(gate.reshape(b, t, tok, h, dv))  # (B, T, L, H, dv)
         return self.o_proj(o.reshape(b, t, tok, h * dv)), {"S": s, "conv": conv}

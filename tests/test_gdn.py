@@ -61,9 +61,11 @@ def run(lay: GatedDeltaNet, x: torch.Tensor, start: torch.Tensor,
     return torch.cat(outs, 1), state
 
 
+@pytest.mark.parametrize("chunk_tokens", [12, 5])  # chunks of two timesteps, and of one
 @pytest.mark.parametrize(("dtype", "tol"), [(torch.float32, 1e-5), (torch.float64, 1e-10)])
-def test_chunked_form_equals_recurrent_form_with_resets(dtype: torch.dtype, tol: float) -> None:
-    lay = layer(dtype)
+def test_chunked_form_equals_recurrent_form_with_resets(dtype: torch.dtype, tol: float,
+                                                        chunk_tokens: int) -> None:
+    lay = layer(dtype, chunk_tokens)
     x, start = inputs(dtype=dtype)
     state = random_state(lay, 3)
     out_chunk, s_chunk = lay(x, state, start)
@@ -73,6 +75,48 @@ def test_chunked_form_equals_recurrent_form_with_resets(dtype: torch.dtype, tol:
     torch.testing.assert_close(out_chunk, out_rec, atol=tol, rtol=0)
     for key in s_rec:
         torch.testing.assert_close(s_chunk[key], s_rec[key], atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("chunk_tokens", [12, 5])
+@pytest.mark.parametrize("resets_inside", [True, False])
+def test_chunked_form_gradients_equal_the_recurrent_forms(chunk_tokens: int,
+                                                          resets_inside: bool) -> None:
+    """The written-out backwards (state scan, convolution taps, norms) against
+    autograd through the recurrent reference: every input and parameter."""
+    lay = layer(torch.float64, chunk_tokens)
+    x, start = inputs(dtype=torch.float64)
+    if not resets_inside:  # the convolution's unmasked taps
+        start[:, 1:] = False
+    state = random_state(lay, 3)
+    x.requires_grad_()
+    grads = []
+    for form in ("chunk", "recurrent"):
+        lay.form = form
+        out, new = lay(x, state, start)
+        loss = (out * torch.linspace(-1, 1, out.shape[-1], dtype=out.dtype)).sum() \
+            + new["S"].square().sum() + new["conv"].sum()
+        grads.append(torch.autograd.grad(loss, [x, *lay.parameters()]))
+    for chunk, recurrent in zip(*grads, strict=True):
+        torch.testing.assert_close(chunk, recurrent, atol=1e-10, rtol=1e-10)
+
+
+def test_the_written_out_backwards_pass_gradcheck() -> None:
+    torch.manual_seed(0)
+    x, state = (torch.randn(2, 5, 3, 6, dtype=torch.float64, requires_grad=True),
+                torch.randn(2, 3, 3, 6, dtype=torch.float64, requires_grad=True))
+    conv_w = torch.randn(6, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(gdn._TimeConv.apply, (x, state, conv_w))
+    y = torch.randn(2, 5, 3, 2 * (2 * 3 + 4), dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda z: gdn._QKV.apply(z, 2, 3, 4, 0.5), (y,))
+    k = torch.nn.functional.normalize(torch.randn(6, 4, 3, dtype=torch.float64), dim=-1)
+    g = -torch.rand(6, 4, dtype=torch.float64).cumsum(-1)
+    keep = torch.tensor([1.0, 0.0, 1.0, 1.0, 0.0, 1.0], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda *a: gdn._StepCarry.apply(*a, keep), (
+        k.requires_grad_(), torch.randn(6, 4, 2, dtype=torch.float64, requires_grad=True),
+        g.requires_grad_(), torch.rand(6, 4, dtype=torch.float64, requires_grad=True)))
+    trans = (0.5 * torch.randn(5, 2, 3, 3, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(gdn._StateScan.apply,
+                                    (trans, x[:, :, :3].transpose(0, 1), state[:, 0]))
 
 
 @pytest.mark.parametrize("form", ["chunk", "recurrent"])
