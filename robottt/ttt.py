@@ -40,7 +40,7 @@ Decisions fixed here (DESIGN 6 fixes the rest):
   through it (second order, so ``W0``, the projections and the inner
   learning rate all learn); at inference it runs under
   ``torch.inference_mode`` with no graph. That second-order backward is
-  written out too (:class:`_Reverse`), checked against autograd through
+  written out too (:func:`_scan_backward`), checked against autograd through
   the reference form (:func:`inner_loss`) by gradcheck.
 - The state is a dict of tensors, batch first: the fast weights
   ``w1, b1[, w2, b2]`` and ``pos`` (int64, the timestep index the next
@@ -88,6 +88,20 @@ tokens: loss, backward and AdamW) took 650 ms with autograd through the
 inner loop and checkpointed groups of 16, 178 ms with the written-out
 backward and shared passes, 53 ms without temporal layers (one run,
 interleaved); ``ltbench train`` at tiny (1,600 steps) took 5.5 minutes.
+With each layer of the fast model one product (its bias a last row), every
+pass the same list of ops on whole rows and what is off the recursion done
+for all passes at once, a step took 217 ms against 229 ms before,
+``single_step`` with the same 4 registers 75 ms: 0.34 of its throughput
+against 0.32 (one run, interleaved, CPU time; the machine loaded by a
+training sweep, which slows every figure here by up to half against the
+ones above), and an inference step of the layer 9 % more (0.93 against
+0.87 ms CPU, a third more setup at one timestep); the inner gradient 0.30 ms
+analytic against 0.76 ms autograd (CPU time). What bounds it: of the scan's
+56 ms a layer and step (forward 25, backward 31), 15 are the fixed cost of
+its ops (the same scan on rows of one channel), the rest their work on rows
+of 16 channels, a third of it GELU's erf and exp over 18 x 64 values a row
+and pass; 0.6 of ``single_step``'s throughput needs the pass fused into one
+kernel, not fewer PyTorch ops.
 On a toy recall task (a sign shown at t = 0 only, to be reproduced at
 every step of 8), two blocks at d 32 reached 100 % at t = 7 after 300
 steps with either fast model; the memoryless model, 48 %.
@@ -100,7 +114,7 @@ import math
 import statistics
 import time
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -186,31 +200,44 @@ def inner_grad(w: FastWeights, k: Tensor, v: Tensor, coef: Tensor, ln_w: Tensor,
     ``G_x = G_P * ln_w``; then per layer, last first, ``dW = A^T G_Z``,
     ``db = sum_n G_Z`` and ``G_Z <- (G_Z W^T) * GELU'(Z_prev)``.
 
-    The same code as the scan's inner step (:func:`_inner_step`, on rows
+    The formulas of the scan's inner step (:func:`_scan_forward`, on rows
     ``B * nh``); not differentiable by autograd (the scan writes out its own
-    backward, :class:`_Scan`).
+    backward).
     """
-    b, nh = k.shape[:2]
+    b, nh, n, hd = k.shape
     rows = b * nh
-
-    def row(z: Tensor) -> Tensor:  # (B, nh, ...) -> (R, ...), a vector -> (R, 1, d)
-        return z.reshape(rows, *z.shape[2:]) if z.dim() == 4 else z.reshape(rows, 1, -1)
-
     lw, lb = _rows(ln_w, b), _rows(ln_b, b)
-    kr, wr = row(k), tuple(row(f) for f in w)
-    grads, _ = _inner_step(wr, kr, _fast_pass(wr, kr, eps), kr - row(v) + lb,
-                           2.0 * row(coef[..., None]) * lw, lw)
-    return tuple(g.reshape(f.shape) for g, f in zip(grads, w, strict=True))
+    kr, vr = k.reshape(rows, n, hd), v.reshape(rows, n, hd)
+    layers = [(w[i].reshape(rows, *w[i].shape[2:]), w[i + 1].reshape(rows, 1, -1))
+              for i in range(0, len(w), 2)]
+    inputs, dphi = [kr], []
+    for weight, bias in layers[:-1]:  # the hidden layer (mlp): GELU and GELU'
+        z1 = torch.baddbmm(bias, kr, weight)
+        cdf = torch.erf(z1 * _INV_SQRT2).mul_(0.5).add_(0.5)
+        inputs.append(z1 * cdf)
+        dphi.append(torch.addcmul(cdf, z1, z1.square().mul_(-0.5).exp_(), value=_INV_SQRT_2PI))
+    z2 = torch.baddbmm(layers[-1][1], inputs[-1], layers[-1][0])
+    x, mu, rs = torch.native_layer_norm(z2, [hd], None, None, eps)
+    g = _ln_backward((kr - vr + lb + x * lw) * (2.0 * coef.reshape(rows, n, 1) * lw), z2, mu, rs)
+    grads = [torch.bmm(inputs[-1].mT, g), g.sum(1)]
+    if dphi:
+        g1 = torch.bmm(g, layers[1][0].mT).mul_(dphi[0])
+        grads[:0] = [torch.bmm(kr.mT, g1), g1.sum(1)]
+    return tuple(z.reshape(f.shape) for z, f in zip(grads, w, strict=True))
 
 
 # ------------------------------------------------------------- the scan
-# The scan works on rows r = b * nh + h (one head of one batch row): W1 (R,
-# d_in, d_out), biases (R, 1, d_out), a timestep's tokens (R, N, hd), so each
-# product is one ``bmm`` over all rows and heads. Its backward is written out
-# (:class:`_Scan`; the tests hold it to gradcheck and to autograd through
-# the reference form): at 9 tokens of 16 channels a row the tensors are tiny
-# and the cost is the number of ops, about 3 times as many with autograd
-# through the inner gradient (the module docstring's timings).
+# The scan works on rows r = b * nh + h (one head of one batch row): each
+# layer of the fast model as one matrix with its bias as the last row,
+# ``[W; b]`` (R, d_in + 1, d_out), and its inputs with a ones column last,
+# so a layer is one ``bmm`` over all rows and heads and its inner step
+# another. Its backward is written out (:func:`_scan_backward`; the tests
+# hold it to gradcheck and to autograd through the reference form): at 9
+# tokens of 16 channels a row the tensors are tiny and much of the cost is
+# the number of ops, so each pass is one fixed list of them on all its 2N
+# rows (a timestep's queries, then the next one's keys, zeros where a pass
+# has none), and everything off the recursion is done for all passes at
+# once, before the loop or after it.
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -227,6 +254,17 @@ def _unrows(g: Tensor, b: int, shape: torch.Size) -> Tensor:
     return g.reshape(b, *shape).sum(0)
 
 
+def augment(w: Sequence[Tensor]) -> tuple[Tensor, ...]:
+    """Fast weights ``(W1, b1[, W2, b2])`` (..., d_in, d_out) and (..., d_out)
+    as the scan's ``([W1; b1][, [W2; b2]])`` (..., d_in + 1, d_out)."""
+    return tuple(torch.cat([w[i], w[i + 1].unsqueeze(-2)], -2) for i in range(0, len(w), 2))
+
+
+def unaugment(wa: Sequence[Tensor]) -> FastWeights:
+    """The inverse of :func:`augment` (views)."""
+    return tuple(z for a in wa for z in (a[..., :-1, :], a[..., -1, :]))
+
+
 _CONSTANTS: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
 
 
@@ -241,102 +279,13 @@ def _constants(like: Tensor) -> tuple[Tensor, ...]:
     return _CONSTANTS[key]
 
 
-def _gelu_parts(z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``GELU(z)``, ``GELU'(z)`` and ``sqrt(2 pi) phi(z) = exp(-z^2 / 2)``
-    (GELU as ``F.gelu``: ``z Phi(z)``, ``Phi(z) = (1 + erf(z / sqrt 2)) / 2``)."""
-    inv_sqrt2, half, neg_half, _ = _constants(z)
-    cdf = torch.erf(z * inv_sqrt2).mul_(half).add_(half)
-    e = torch.mul(z, z).mul_(neg_half).exp_()
-    return z * cdf, torch.addcmul(cdf, z, e, value=_INV_SQRT_2PI), e
-
-
 def _ln_backward(g: Tensor, z: Tensor, mu: Tensor, rs: Tensor) -> Tensor:
     """``rs (g - mean(g) - xhat mean(g xhat))``: the gradient through an
-    affine-free LayerNorm of z (over the last axis), given its mean and rstd.
-    (The aten op reads mean and rstd as if contiguous: a view of some rows
-    must be copied.)"""
+    affine-free LayerNorm of z (over the last axis), given its mean and rstd
+    (contiguous: the aten op reads them as if they were)."""
     out: Tensor = torch.ops.aten.native_layer_norm_backward(
-        g, z, [z.shape[-1]], mu.contiguous(), rs.contiguous(), None, None,
-        [True, False, False])[0]
+        g, z, [z.shape[-1]], mu, rs, None, None, [True, False, False])[0]
     return out
-
-
-class _Pass(NamedTuple):
-    """``g_W`` and the inner LayerNorm on rows (R, M, hd): the first layer's
-    pre-activation z1, its GELU a, ``GELU'(z1)`` dphi and ``exp(-z1^2 / 2)``
-    e1 (None for the linear fast model), then the LayerNorm's input z2, mean
-    mu, rstd rs and output x."""
-
-    z1: Tensor | None
-    a: Tensor | None
-    dphi: Tensor | None
-    e1: Tensor | None
-    z2: Tensor
-    mu: Tensor
-    rs: Tensor
-    x: Tensor
-
-    def tail(self, n: int) -> _Pass:
-        """The last n rows (views)."""
-        def cut(z: Tensor | None) -> Tensor | None:
-            return None if z is None else z[:, -n:]
-
-        return _Pass(cut(self.z1), cut(self.a), cut(self.dphi), cut(self.e1), self.z2[:, -n:],
-                     self.mu[:, -n:], self.rs[:, -n:], self.x[:, -n:])
-
-
-class _Inner(NamedTuple):
-    """The inner gradient's intermediates on a timestep's keys (R, N, .):
-    ``e = P - V``, the gradients gx, gz at the inner LayerNorm's output and
-    input, and ga, gz1 at the hidden layer's output and input (gz again for
-    the linear fast model)."""
-
-    e: Tensor
-    gx: Tensor
-    gz: Tensor
-    ga: Tensor
-    gz1: Tensor
-
-
-def _fast_pass(w: FastWeights, rows: Tensor, eps: float) -> _Pass:
-    """:class:`_Pass` of rows (R, M, hd) through w, as :data:`FastWeights`
-    but (R, ...) with biases (R, 1, d_out)."""
-    z1 = a = dphi = e1 = None
-    if len(w) == 4:
-        z1 = torch.baddbmm(w[1], rows, w[0])
-        a, dphi, e1 = _gelu_parts(z1)
-        z2 = torch.baddbmm(w[3], a, w[2])
-    else:
-        z2 = torch.baddbmm(w[1], rows, w[0])
-    x, mu, rs = torch.native_layer_norm(z2, [rows.shape[-1]], None, None, eps)
-    return _Pass(z1, a, dphi, e1, z2, mu, rs, x)
-
-
-def _inner_step(w: FastWeights, k: Tensor, f: _Pass, kvb: Tensor, cl: Tensor, lw: Tensor,
-                ones: Tensor | None = None) -> tuple[FastWeights, _Inner]:
-    """The inner gradient on rows, given the keys' pass f (k (R, N, hd)
-    through w); ``kvb = k - v + ln_b``, ``cl = 2 coef ln_w`` (R, N, hd), lw
-    (R, 1, hd).
-
-    Returns the gradient, or with ``ones`` (R, 1, N) the updated weights
-    ``w - grad`` (fused), and the intermediates.
-    """
-    e = torch.addcmul(kvb, f.x, lw)  # P - V
-    gx = e * cl
-    gz = ga = gz1 = _ln_backward(gx, f.z2, f.mu, f.rs)
-    pairs = [(k, gz)]
-    if f.a is not None and f.dphi is not None:
-        ga = torch.bmm(gz, w[2].mT)
-        gz1 = ga * f.dphi
-        pairs = [(k, gz1), (f.a, gz)]
-    out: list[Tensor] = []
-    for (inp, g), (weight, bias) in zip(pairs, _layers(w), strict=True):
-        if ones is None:
-            out += [torch.bmm(inp.mT, g), g.sum(1, keepdim=True)]
-        else:
-            out += [torch.baddbmm(weight, inp.mT, g, alpha=-1),
-                    torch.baddbmm(bias, ones, g, alpha=-1)]
-    return tuple(out), _Inner(e, gx, gz, ga, gz1)
 
 
 def _plan(g: int, resets: Sequence[bool]) -> list[tuple[int | None, int | None]]:
@@ -356,64 +305,289 @@ def _plan(g: int, resets: Sequence[bool]) -> list[tuple[int | None, int | None]]
     return passes
 
 
-class _Saved(NamedTuple):
-    """What the reverse of a scan needs: per pass ``(iq, ik, W, rows, pass,
-    inner)``, and the keys, ``2 coef ln_w`` and the resets (G, ...)."""
+class _Tape:
+    """One scan's passes (:func:`_plan`) and their inputs (:meth:`inputs`);
+    with ``keep``, appended pass by pass, what the reverse reads: the
+    weights read, the hidden layer's pre-activation ``z1``, output ``aa``
+    (a ones column last), ``GELU'`` ``dphi`` and ``exp(-z1^2 / 2)`` ``e1``,
+    the inner LayerNorm's input ``z2``, mean, rstd and output ``xh``, and
+    the inner gradient's ``gz`` (at the LayerNorm's input), ``ga`` and
+    ``gz1`` (the hidden layer's output and input; None on a pass without
+    keys). Tensors of one pass each, not buffers over all of them: the
+    allocator reuses small blocks, and a buffer of megabytes returned at
+    each step faults its pages in again at the next."""
 
-    passes: list[tuple[int | None, int | None, FastWeights, Tensor, _Pass, _Inner | None]]
-    k: Tensor
-    cl: Tensor
-    starts: Tensor
-    resets: list[bool]
+    def __init__(self, q: Tensor, k: Tensor, v: Tensor, coef: Tensor, lw: Tensor, lb: Tensor,
+                 mlp: bool, resets: Sequence[bool], keep: bool) -> None:
+        g, rows, n, hd = q.shape
+        self.plan = _plan(g, resets)
+        self.qp = [p for p, (iq, _) in enumerate(self.plan) if iq is not None]
+        self.kp = [p for p, (_, ik) in enumerate(self.plan) if ik is not None]
+        npass, m = len(self.plan), 2 * n
+        self.n, self.mlp, self.keep = n, mlp, keep
+        self.kvb = k - v + lb  # (G, R, N, hd)
+        self.cl = 2.0 * coef * lw
+        kvbcl, lwcl = self.kvb * self.cl, lw * self.cl
+        self.ones = q.new_ones(rows, m, 1)
+        if keep:  # every pass's 2N rows at once, zeros where it has none
+            # the passes holding queries, keys: without resets 1 .. G and 0 .. G-1
+            qs: slice | list[int] = slice(1, None) if npass == g + 1 else self.qp
+            ks: slice | list[int] = slice(0, g) if npass == g + 1 else self.kp
+            self.xa = q.new_zeros(npass, rows, m, hd + 1)
+            self.xa[..., hd] = 1.0
+            self.xa[qs, :, :n, :hd] = q
+            self.xa[ks, :, n:, :hd] = k
+            self.kvbcl, self.lwcl = (q.new_zeros(npass, rows, m, hd) for _ in range(2))
+            self.kvbcl[ks, :, n:] = kvbcl
+            self.lwcl[ks, :, n:] = lwcl
+            # each pass's slices once (an index is an op; a list lookup is not)
+            self.xa_p, self.kvbcl_p, self.lwcl_p = (z.unbind(0) for z in (
+                self.xa, self.kvbcl, self.lwcl))
+        else:  # each pass's own rows when it comes
+            self.q, self.k, self.kvbcl_k, self.lwcl_k = (z.unbind(0) for z in (q, k, kvbcl,
+                                                                                lwcl))
+            self.none = q.new_zeros(rows, n, hd)
+        self.w2: list[Tensor] = []  # W2, its bias row left out, and its transpose
+        self.w2t: list[Tensor] = []
+        self.w: list[list[Tensor]] = []
+        self.z1: list[Tensor] = []
+        self.aa: list[Tensor] = []
+        self.dphi: list[Tensor] = []
+        self.e1: list[Tensor] = []
+        self.z2: list[Tensor] = []
+        self.xh: list[Tensor] = []
+        self.mu: list[Tensor] = []
+        self.rs: list[Tensor] = []
+        self.gz: list[Tensor | None] = []
+        self.ga: list[Tensor | None] = []
+        self.gz1: list[Tensor | None] = []
+
+    def inputs(self, p: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Pass p's rows, queries then keys, a ones column last (R, M, hd + 1);
+        the key rows' ``(k - v + ln_b) cl`` and ``ln_w cl`` (R, M, hd, zero on
+        the query rows); and a ones column (R, M, 1). With ``keep`` all 2N
+        rows (the reverse reads whole passes), else only those the pass has
+        (inference steps one timestep: two passes of N)."""
+        if self.keep:
+            return self.xa_p[p], self.kvbcl_p[p], self.lwcl_p[p], self.ones
+        iq, ik = self.plan[p]
+        ones = self.ones[:, :self.n]
+        if ik is None:
+            assert iq is not None
+            return torch.cat([self.q[iq], ones], -1), self.none, self.none, ones
+        if iq is None:
+            return torch.cat([self.k[ik], ones], -1), self.kvbcl_k[ik], self.lwcl_k[ik], ones
+        return (torch.cat([torch.cat([self.q[iq], self.k[ik]], 1), self.ones], -1),
+                torch.cat([self.none, self.kvbcl_k[ik]], 1),
+                torch.cat([self.none, self.lwcl_k[ik]], 1), self.ones)
 
 
 def _scan_forward(q: Tensor, k: Tensor, v: Tensor, coef: Tensor, lw: Tensor, lb: Tensor,
-                  fast: FastWeights, w0: FastWeights, starts: Tensor, resets: list[bool],
-                  eps: float, keep: bool) -> tuple[Tensor, FastWeights, _Saved | None]:
+                  fast: Sequence[Tensor], w0: Sequence[Tensor], starts: Tensor,
+                  resets: list[bool], eps: float, keep: bool,
+                  ) -> tuple[Tensor, tuple[Tensor, ...], _Tape]:
     """The layer's scan over G timesteps on rows: per timestep, the inner
     update then the apply, in the passes of :func:`_plan`.
 
     q, k, v (G, R, N, hd); coef (G, R, N, 1); lw, lb (R, 1, hd); fast and
-    w0 rows; starts (G, R, 1, 1) bool, ``resets[i] = starts[i].any()``.
-    Returns o (G, R, N, hd), the fast weights after G and (``keep``) what the
-    reverse needs.
+    w0 rows, as :func:`augment` gives them; starts (G, R, 1, 1) bool,
+    ``resets[i] = starts[i].any()``. Returns o (G, R, N, hd), the fast
+    weights after G and the tape (``keep``: every pass's, for the reverse).
     """
-    g, rows, n, _ = q.shape
-    kvb = k - v + lb
-    cl = 2.0 * coef * lw
-    qb = q + lb
-    qk = torch.cat([q[:-1], k[1:]], 2) if g > 1 else q  # timestep i's queries, i + 1's keys
-    ones = q.new_ones(rows, 1, n)
-    outs: list[Tensor] = [q] * g
-    passes: list[tuple[int | None, int | None, FastWeights, Tensor, _Pass, _Inner | None]] = []
-    w = fast
-    for iq, ik in _plan(g, resets):
+    n, hd = q.shape[2], q.shape[3]
+    mlp = len(fast) == 2
+    tape = _Tape(q, k, v, coef, lw, lb, mlp, resets, keep)
+    inv_sqrt2, half, neg_half, _ = _constants(q)
+    hidden = fast[0].shape[-1]
+    w = list(fast)
+    xq: list[Tensor] = []  # the queries' rows of the outputs
+    for p, (iq, ik) in enumerate(tape.plan):
         if ik is not None and resets[ik]:
-            w = tuple(torch.where(starts[ik], w0_, f) for w0_, f in zip(w0, w, strict=True))
-        inp = q[iq] if ik is None else k[ik] if iq is None else qk[iq]
-        f = _fast_pass(w, inp, eps)
+            w = [torch.where(starts[ik], a, c) for a, c in zip(w0, w, strict=True)]
+        xa, kvbcl, lwcl, ones = tape.inputs(p)
+        if mlp:
+            z1 = torch.bmm(xa, w[0])
+            cdf = torch.erf(z1 * inv_sqrt2).mul_(half).add_(half)
+            aa = torch.cat([z1 * cdf, ones], -1)
+            e1 = torch.mul(z1, z1).mul_(neg_half).exp_()
+            dphi = torch.addcmul(cdf, z1, e1, value=_INV_SQRT_2PI)
+            z2 = torch.bmm(aa, w[1])
+            w2 = w[1][:, :hidden]
+            w2t = w2.mT
+            if keep:
+                tape.w2.append(w2)
+                tape.w2t.append(w2t)
+        else:
+            z2 = torch.bmm(xa, w[0])
+        x, mu, rs = torch.native_layer_norm(z2, [hd], None, None, eps)
         if iq is not None:
-            outs[iq] = torch.addcmul(qb[iq], f.x if ik is None else f.x[:, :n], lw)
-        used, inner = w, None
-        if ik is not None:
-            w, inner = _inner_step(w, k[ik], f if iq is None else f.tail(n), kvb[ik], cl[ik], lw,
-                                   ones)
-        if keep:  # (the last pass reads the weights returned: ctx must not hold them)
-            last = ik is None and iq == g - 1
-            passes.append((iq, ik, tuple(z.detach() for z in used) if last else used, inp, f,
-                           inner))
-    saved = _Saved(passes, k, cl, starts, resets) if keep else None
-    return torch.stack(outs), w, saved
+            xq.append(x[:, :n])
+        if keep:
+            tape.xh.append(x)
+            tape.w.append(w)
+            tape.z2.append(z2)
+            tape.mu.append(mu)
+            tape.rs.append(rs)
+            if mlp:
+                tape.z1.append(z1)
+                tape.aa.append(aa)
+                tape.dphi.append(dphi)
+                tape.e1.append(e1)
+        gz = ga = gz1 = None
+        if ik is not None:  # the inner step, W <- W - grad
+            gz = _ln_backward(torch.addcmul(kvbcl, x, lwcl), z2, mu, rs)
+            if mlp:
+                ga = torch.bmm(gz, w2t)
+                gz1 = ga * dphi
+                w = [torch.baddbmm(w[0], xa.mT, gz1, alpha=-1),
+                     torch.baddbmm(w[1], aa.mT, gz, alpha=-1)]
+            else:
+                w = [torch.baddbmm(w[0], xa.mT, gz, alpha=-1)]
+        if keep:
+            tape.gz.append(gz)
+            tape.ga.append(ga)
+            tape.gz1.append(gz1)
+    o = torch.addcmul(q + lb, torch.stack(xq), lw)
+    # the last pass read the weights after G (its keys none): a copy, as ctx keeps the tape
+    return o, tuple(z.clone() if keep else z for z in w), tape
+
+
+class _Prep:
+    """What the reverse reads for every pass, made at once before its loop:
+    the stacked ``xh``, ``gz`` (zero on a pass without keys) and rstd, the
+    inner LayerNorm's reverse terms ``-m2r``, ``-nrgx``, ``-rxd`` and
+    ``-ln_w cl``, ``[xh, gz]`` per token row (for ``t1, t2``), and the
+    output's gradient times ``ln_w`` on the query rows (P, R, 2N, ...)."""
+
+    def __init__(self, tape: _Tape, lw: Tensor, d_out: Tensor) -> None:
+        n, rows, hd = tape.n, d_out.shape[1], d_out.shape[3]
+        self.xh = torch.stack(tape.xh)
+        self.zero = self.xh.new_zeros(rows, 2 * n, hd)
+        self.gz = torch.stack([self.zero if z is None else z for z in tape.gz])
+        self.rs = torch.stack(tape.rs)
+        gx = torch.addcmul(tape.kvbcl, self.xh, tape.lwcl)  # zero on the query rows
+        rs_n = self.rs * (1.0 / hd)
+        self.nm2r = (gx * self.xh).mean(-1, keepdim=True).mul_(self.rs)
+        self.nnrgx, self.nrxd = gx * rs_n, self.xh * rs_n
+        nlwcl = tape.lwcl.neg()
+        xg = torch.stack([self.xh, self.gz], -1).view(len(tape.plan), -1, hd, 2)
+        dolw = torch.zeros_like(self.xh)
+        dolw[tape.qp, :, :n] = d_out * lw
+        # per pass (an index is an op; a list lookup is not)
+        self.rs_p, self.nm2r_p, self.nnrgx_p, self.nrxd_p, self.nlwcl_p, self.xg_p, \
+            self.dolw_p = (z.unbind(0) for z in (self.rs, self.nm2r, self.nnrgx, self.nrxd,
+                                                  nlwcl, xg, dolw))
+        self.two = _constants(self.xh)[3]
+        if tape.mlp:  # -dGa, a zero column last
+            self.qa = d_out.new_zeros(rows, 2 * n, tape.z1[0].shape[-1] + 1)
+            self.qa_f = self.qa[..., :-1]
+
+
+def _reverse_pass(tape: _Tape, prep: _Prep, p: int, u: list[Tensor], ut: list[Tensor],
+                  ) -> tuple[Tensor, Tensor]:
+    """Reverse pass p: ``u``, the gradient of its output weights, becomes
+    that of the weights it read (in place; ``ut`` its weights' transposes,
+    bias rows left out); returns the gradient of its rows ``dx`` (R, 2N,
+    hd) and ``-dGx``."""
+    hd, mlp = prep.xh.shape[-1], tape.mlp
+    xa, w, z2, mu, rs, gz = (tape.xa_p[p], tape.w[p], tape.z2[p], tape.mu[p], prep.rs_p[p],
+                             tape.gz[p])
+    inner, ngx, t1, t2, p1 = prep.dolw_p[p], prep.zero, None, None, None
+    if gz is not None:  # the inner step's reverse, up to the LayerNorm's input
+        nz = torch.bmm(xa, u[0])
+        if mlp:
+            p1 = nz  # -dGz1
+            qa = torch.mul(p1, tape.dphi[p], out=prep.qa_f)
+            nz = torch.bmm(tape.aa[p], u[1]).baddbmm_(qa, tape.w2[p])
+        t1, t2 = torch.bmm(nz.view(-1, 1, hd), prep.xg_p[p]).view(*nz.shape[:2], 2).split(1, -1)
+        ngx = _ln_backward(nz, z2, mu, rs)
+        inner = torch.addcmul(inner, ngx, prep.nlwcl_p[p]).addcmul_(nz, prep.nm2r_p[p]) \
+            .addcmul_(prep.nnrgx_p[p], t1)
+    zb = _ln_backward(inner, z2, mu, rs)
+    if t2 is not None:
+        zb.addcmul_(prep.nrxd_p[p], t2)
+    y = zb
+    if mlp:  # back through the hidden layer
+        y = torch.bmm(zb, tape.w2t[p])
+        if gz is not None:
+            y.baddbmm_(gz, ut[1], alpha=-1)
+        y.mul_(tape.dphi[p])
+        ga = tape.ga[p]
+        if ga is not None and p1 is not None:  # dGz1 Ga GELU''(Z1), GELU'' = phi (2 - z^2)
+            z1 = tape.z1[p]
+            y.addcmul_(p1, torch.addcmul(prep.two, z1, z1, value=-1).mul_(tape.e1[p]).mul_(ga),
+                       value=-_INV_SQRT_2PI)
+    dx = torch.bmm(y, w[0][:, :hd].mT)  # (R, 2N, hd)
+    if gz is not None:
+        g_in = tape.gz1[p] if mlp else gz
+        assert g_in is not None
+        dx.baddbmm_(g_in, ut[0], alpha=-1)
+    u[0].baddbmm_(xa.mT, y)
+    if mlp:
+        u[1].baddbmm_(tape.aa[p].mT, zb)
+        if gz is not None:
+            u[1].baddbmm_(prep.qa.mT, gz, alpha=-1)
+    return dx, ngx
+
+
+def _scan_backward(tape: _Tape, lw: Tensor, coef: Tensor, starts: Tensor, resets: list[bool],
+                   d_out: Tensor, d_fast: Sequence[Tensor]) -> tuple[Any, ...]:
+    """The reverse of :func:`_scan_forward` (keep), pass by pass, last first
+    (:func:`_reverse_pass`), from ``U = dL/dW'`` (the gradient of a pass's
+    updated weights): the gradients of q, k, v, coef (G, R, ...), ln_w and
+    ln_b (R, 1, hd), the incoming fast weights and W0 (rows, augmented).
+
+    A pass is reversed at once: its queries' rows (the apply) and its keys'
+    rows (the inner step) share each product with W. Signs: ``nz = -dGz``
+    and ``qa = -dGa``, so that each product is one ``baddbmm``; the inner
+    LayerNorm's reverse ``dZ2 = LNb(dx + m2r dGz + nrgx t1 + cl ln_w LNb(dGz))
+    + rxd t2``, ``t1 = x . dGz``, ``t2 = gz . dGz`` (each token's row), from
+    its gradient ``Gz = LNb(gx)``. What is only hd wide and off the
+    recursion is done for every pass at once, before the loop (:class:`_Prep`)
+    or after it.
+    """
+    n = tape.n
+    prep = _Prep(tape, lw, d_out)
+    dx, ngx = [prep.zero] * len(tape.plan), [prep.zero] * len(tape.plan)
+    u = [d.clone() for d in d_fast]  # dL/d(the pass's output weights), updated in place
+    d_w0 = [torch.zeros_like(d) for d in d_fast]
+
+    def transposes(u: list[Tensor]) -> list[Tensor]:  # views: they follow u's updates
+        return [d[:, :-1].mT for d in u]
+
+    ut = transposes(u)
+    for p in range(len(tape.plan) - 1, -1, -1):
+        dx[p], ngx[p] = _reverse_pass(tape, prep, p, u, ut)
+        ik = tape.plan[p][1]
+        if ik is not None and resets[ik]:  # the weights this pass read were reset to W0
+            reset = starts[ik]
+            d_w0 = [acc + torch.where(reset, d, 0.0) for acc, d in zip(d_w0, u, strict=True)]
+            u = [torch.where(reset, 0.0, d) for d in u]
+            ut = transposes(u)
+    # the hd-wide rest for every timestep at once: gx = (k - v + ln_b + x ln_w) cl
+    n_gx = torch.stack([ngx[p][:, n:] for p in tape.kp]).neg_()  # dGx (G, R, N, hd)
+    x_k, x_q = prep.xh[tape.kp, :, n:], prep.xh[tape.qp, :, :n]
+    e = torch.addcmul(tape.kvb, x_k, lw)
+    n_e, n_gx_e = n_gx * tape.cl, n_gx * e
+    d_lb = d_out.sum((0, 2)) + n_e.sum((0, 2))
+    d_lw = ((d_out * x_q).sum((0, 2)) + (n_e * x_k).sum((0, 2))
+            + (n_gx_e * coef).sum((0, 2)).mul_(2.0))
+    d_coef = (n_gx_e * lw).sum(-1, keepdim=True).mul_(2.0)
+    d_q = torch.stack([dx[p][:, :n] for p in tape.qp]).add_(d_out)
+    d_k = torch.stack([dx[p][:, n:] for p in tape.kp]).add_(n_e)
+    return d_q, d_k, n_e.neg(), d_coef, d_lw[:, None], d_lb[:, None], u, d_w0
 
 
 class _Scan(torch.autograd.Function):
-    """:func:`_scan_forward`, differentiable, with its backward written out.
+    """:func:`_scan_forward`, differentiable, with its backward written out
+    (:func:`_scan_backward`).
 
     Inputs ``(meta, q, k, v, coef, ln_w, ln_b, *fast, *w0)`` with ln_w,
-    ln_b and w0 per head; ``meta = (starts, resets, eps, recompute)``.
-    Returns ``(o, *fast)``. With ``recompute`` the forward keeps only its
-    inputs and the backward runs it again (the checkpointed groups of long
-    contexts); else it keeps every pass's intermediates.
+    ln_b and w0 per head, fast and w0 as :func:`augment` gives them;
+    ``meta = (starts, resets, eps, recompute)``. Returns ``(o, *fast)``.
+    With ``recompute`` the forward keeps only its inputs and the backward
+    runs it again (the checkpointed groups of long contexts); else it keeps
+    every pass's tape.
     """
 
     @staticmethod
@@ -425,14 +599,14 @@ class _Scan(torch.autograd.Function):
         b = q.shape[1] // ln_w.shape[0]
         lw, lb = _rows(ln_w, b), _rows(ln_b, b)
         w0 = tuple(_rows(p, b) for p in tensors[nf:])
-        o, fast, saved = _scan_forward(q, k, v, coef, lw, lb, tensors[:nf], w0, starts, resets,
-                                       eps, keep=not recompute)
+        o, fast, tape = _scan_forward(q, k, v, coef, lw, lb, tensors[:nf], w0, starts, resets,
+                                      eps, keep=not recompute)
         ctx.meta, ctx.b = meta, b
         ctx.shapes = [p.shape for p in (ln_w, *tensors[nf:])]
         if recompute:
             ctx.save_for_backward(q, k, v, coef, ln_w, ln_b, *tensors)
         else:
-            ctx.saved, ctx.lw, ctx.coef = saved, lw, coef
+            ctx.tape, ctx.lw, ctx.coef = tape, lw, coef
         return (o, *fast)
 
     @staticmethod
@@ -445,132 +619,15 @@ class _Scan(torch.autograd.Function):
             nf = len(tensors) // 2
             lw, lb = _rows(ln_w, b), _rows(ln_b, b)
             w0 = tuple(_rows(p, b) for p in tensors[nf:])
-            saved = _scan_forward(q, k, v, coef, lw, lb, tuple(tensors[:nf]), w0, starts,
-                                  resets, eps, keep=True)[2]
+            tape = _scan_forward(q, k, v, coef, lw, lb, tensors[:nf], w0, starts, resets, eps,
+                                 keep=True)[2]
         else:
-            saved, lw, coef = ctx.saved, ctx.lw, ctx.coef
-        assert saved is not None
-        reverse = _Reverse(saved, lw, d_out, d_fast)
-        for p in reversed(saved.passes):
-            reverse.step(*p)
-        d_q, d_k, d_v, d_coef, d_lw, d_lb, d_fast_in, d_w0 = reverse.result(coef)
+            tape, lw, coef = ctx.tape, ctx.lw, ctx.coef
+        d_q, d_k, d_v, d_coef, d_lw, d_lb, d_fast_in, d_w0 = _scan_backward(
+            tape, lw, coef, starts, resets, d_out, d_fast)
         shape, *w0_shapes = ctx.shapes
         return (None, d_q, d_k, d_v, d_coef, _unrows(d_lw, b, shape), _unrows(d_lb, b, shape),
                 *d_fast_in, *(_unrows(g, b, s) for g, s in zip(d_w0, w0_shapes, strict=True)))
-
-
-class _Reverse:
-    """The reverse of :func:`_scan_forward`, pass by pass, last first
-    (:meth:`step`), then :meth:`result`: the gradients of q, k, v, coef
-    (G, R, ...), ln_w and ln_b (R, hd), the incoming fast weights and W0
-    (rows).
-
-    A pass is reversed at once: its queries' rows (the apply) and its keys'
-    rows (the inner step, reversed from ``U = dL/dW'``, the updated weights'
-    gradient) share each product with W. What does not carry the recursion
-    and is only hd wide is done for every timestep at once.
-    """
-
-    def __init__(self, saved: _Saved, lw: Tensor, d_out: Tensor, d_fast: Sequence[Tensor],
-                 ) -> None:
-        g, rows, n, hd = d_out.shape
-        self.saved, self.lw, self.d_out, self.n = saved, lw, d_out, n
-        with_k = sorted((p for p in saved.passes if p[1] is not None), key=lambda p: p[1] or 0)
-        with_q = sorted((p for p in saved.passes if p[0] is not None), key=lambda p: p[0] or 0)
-        k_side = [p[4] if p[0] is None else p[4].tail(n) for p in with_k]
-        inner = [p[5] for p in with_k]
-        assert all(i is not None for i in inner)
-        self.x_k = torch.stack([f.x for f in k_side])
-        self.x_q = torch.stack([p[4].x if p[1] is None else p[4].x[:, :n] for p in with_q])
-        self.e = torch.stack([i.e for i in inner if i is not None])
-        gx = torch.stack([i.gx for i in inner if i is not None])
-        gz = torch.stack([i.gz for i in inner if i is not None])
-        rs = torch.stack([f.rs for f in k_side])
-        self.mu = torch.stack([f.mu for f in k_side]).unbind(0)
-        self.rs = rs.unbind(0)
-        # the inner LayerNorm's reverse: dZ2 = LNb(m2r dGz + nrgx t1 + cl lw LNb(dGz)) + rxd t2,
-        # t1 = x . dGz, t2 = gz . dGz (each token's rows), from its gradient Gz = LNb(gx)
-        self.m2r = (gx * self.x_k).mean(-1, keepdim=True).mul_(rs).neg_().unbind(0)
-        nrs = rs * (-1.0 / hd)
-        self.nrgx, self.rxd = (gx * nrs).unbind(0), (self.x_k * nrs).unbind(0)
-        self.cll = (saved.cl * lw).unbind(0)
-        self.xg = torch.stack([self.x_k, gz], -1).view(g, rows * n, hd, 2).unbind(0)
-        self.do_lw = (d_out * lw).unbind(0)
-        self.ones = {m: d_out.new_ones(rows, 1, m) for m in (n, 2 * n)}
-        self.dw = [d.clone() for d in d_fast]  # then updated in place: each pass's own
-        self.d_w0: list[Tensor] = [torch.zeros_like(d) for d in d_fast]
-        self.d_q: list[Tensor] = [d_out] * g
-        self.d_k: list[Tensor] = [d_out] * g
-        self.n_gx: list[Tensor] = [d_out] * g
-
-    def step(self, iq: int | None, ik: int | None, w: FastWeights, inp: Tensor, f: _Pass,
-             inner: _Inner | None) -> None:
-        """Reverse one pass (``self.dw``, the gradient of its output weights,
-        becomes that of its input weights)."""
-        n = self.n
-        u1, v1 = self.dw[0], self.dw[1]
-        u2, v2 = (self.dw[2], self.dw[3]) if len(self.dw) == 4 else (u1, v1)
-        parts = [] if iq is None else [self.do_lw[iq]]
-        ks = f if iq is None else f.tail(n)
-        n_gz1 = n_ga = t12 = None
-        if ik is not None:  # the inner step's reverse, up to the LayerNorm's input
-            assert inner is not None
-            k = self.saved.k[ik]
-            if ks.a is not None and ks.dphi is not None:
-                n_gz1 = torch.baddbmm(v1, k, u1, beta=-1, alpha=-1)
-                n_ga = n_gz1 * ks.dphi
-                n_gz = torch.baddbmm(v2, ks.a, u2, beta=-1, alpha=-1).baddbmm_(n_ga, w[2])
-            else:
-                n_gz = torch.baddbmm(v1, k, u1, beta=-1, alpha=-1)
-            t12 = torch.bmm(n_gz.view(-1, 1, n_gz.shape[-1]), self.xg[ik]).view(*n_gz.shape[:2], 2)
-            self.n_gx[ik] = _ln_backward(n_gz, ks.z2, self.mu[ik], self.rs[ik])
-            parts.append((self.m2r[ik] * n_gz).addcmul_(self.nrgx[ik], t12[..., :1])
-                         .addcmul_(self.n_gx[ik], self.cll[ik]))
-        zb = _ln_backward(parts[0] if len(parts) == 1 else torch.cat(parts, 1), f.z2, f.mu, f.rs)
-        if ik is not None and t12 is not None:
-            zb[:, -n:].addcmul_(self.rxd[ik], t12[..., 1:])
-        y = zb
-        if f.dphi is not None:  # back through the hidden layer
-            y = torch.bmm(zb, w[2].mT)
-            if inner is not None:  # (an in-place bmm into a strided view loops over rows)
-                y[:, -n:].sub_(torch.bmm(inner.gz, u2.mT))
-            y.mul_(f.dphi)
-            if inner is not None and n_gz1 is not None and ks.z1 is not None \
-                    and ks.e1 is not None:
-                # Ga GELU''(Z1), with GELU''(z) = phi(z) (2 - z^2)
-                d2 = torch.addcmul(_constants(zb)[3], ks.z1, ks.z1, value=-1)
-                y[:, -n:].addcmul_(n_gz1, d2.mul_(inner.ga).mul_(ks.e1), value=_INV_SQRT_2PI)
-        back = torch.bmm(y, w[0].mT)  # (R, M, hd)
-        if iq is not None:
-            self.d_q[iq] = back[:, :n]
-        if ik is not None and inner is not None:
-            self.d_k[ik] = torch.baddbmm(back[:, -n:], inner.gz1, u1.mT, alpha=-1)
-        ones = self.ones[zb.shape[1]]
-        u1.baddbmm_(inp.mT, y)
-        v1.baddbmm_(ones, y)
-        if f.a is not None:
-            u2.baddbmm_(f.a.mT, zb)
-            v2.baddbmm_(ones, zb)
-            if inner is not None and n_ga is not None:
-                u2.baddbmm_(n_ga.mT, inner.gz)
-        if ik is not None and self.saved.resets[ik]:
-            m = self.saved.starts[ik]
-            self.d_w0 = [acc + torch.where(m, d, 0.0) for acc, d in zip(self.d_w0, self.dw,
-                                                                          strict=True)]
-            self.dw = [torch.where(m, 0.0, d) for d in self.dw]
-
-    def result(self, coef: Tensor) -> tuple[Any, ...]:
-        """The gradients, the hd-wide rest done for every timestep at once."""
-        d_out, cl = self.d_out, self.saved.cl
-        n_gx = torch.stack(self.n_gx)
-        n_e = n_gx * cl
-        n_gx_e = n_gx * self.e
-        d_lb = d_out.sum((0, 2)) + n_e.sum((0, 2))
-        d_lw = ((d_out * self.x_q).sum((0, 2)) + (n_e * self.x_k).sum((0, 2))
-                + (n_gx_e * coef).sum((0, 2)).mul_(2.0))
-        d_coef = (n_gx_e * self.lw).sum(-1, keepdim=True).mul_(2.0)
-        return (torch.stack(self.d_q).add_(d_out), torch.stack(self.d_k).add_(n_e), n_e.neg(),
-                d_coef, d_lw[:, None], d_lb[:, None], self.dw, self.d_w0)
 
 
 # --------------------------------------------------------------------- RoPE
@@ -677,12 +734,12 @@ class TTTLayer(nn.Module):
             return y.permute(1, 0, 3, 2, 4).reshape(t, rows, n, hd)
 
         q, k, v = to_rows(qk[..., :nh, :]), to_rows(qk[..., nh:, :]), to_rows(v)
-        fast = tuple(state[name].reshape(rows, -1, state[name].shape[-1])
-                     for name in self.state_names)  # biases (R, 1, d_out)
+        fast = augment([state[name].reshape(rows, *state[name].shape[2:])
+                        for name in self.state_names])  # [W; b] (R, d_in + 1, d_out)
         starts = episode_start.t()[:, :, None].expand(t, b, nh).reshape(t, rows, 1, 1)
         resets = episode_start.any(0).tolist()
         slow = (self.ttt_norm_weight, self.ttt_norm_bias)
-        w0 = tuple(self.w0)
+        w0 = augment(list(self.w0))
         grad = torch.is_grad_enabled()
         group = self.checkpoint_group or t
         recompute = grad and 0 < self.checkpoint_group < t
@@ -705,7 +762,7 @@ class TTTLayer(nn.Module):
         if n != n_tok:
             o = x.new_zeros(b, t, n_tok, d).index_copy(2, self.token_index, o)
         new_state = {name: f.reshape(state[name].shape)
-                     for name, f in zip(self.state_names, fast, strict=True)}
+                     for name, f in zip(self.state_names, unaugment(fast), strict=True)}
         new_state["pos"] = pos[:, -1] + 1
         return o, new_state
 
