@@ -87,6 +87,10 @@ def test_train_memory_grows_with_full_bptt_more_than_with_tbptt(
     assert "tbptt_memory_mib" not in train["gdn"]  # not asked for
     for name in LEARNED:
         assert _positive(train[name]["throughput"]["timesteps_per_s"]), name
+    for name in ("gdn", "robottt"):  # against single_step with their registers, interleaved
+        ratio, vs = train[name]["throughput_ratio_to_single_step"], train[name][
+            "throughput_vs_single_step"]
+        assert _positive(ratio) and vs["registers"] == 4 and vs["met"] == (ratio >= 0.6)
     assert _positive(train["robottt"]["inner_gradient"]["ratio"])
     assert train["gdn"]["chunked_vs_recurrent"]["speedup"] > 1  # the point of the chunked form
 

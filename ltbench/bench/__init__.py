@@ -15,8 +15,9 @@ beside them. Sections (DESIGN 9):
   ``small`` (both RoboTTT commit options);
 - ``train`` (:mod:`ltbench.bench.train`): peak memory with truncated and
   full BPTT against context (at most 1.15 for 8192/1024 with TBPTT; full
-  BPTT must grow), training throughput per policy, the analytic TTT inner
-  gradient against autograd, chunked against recurrent GDN;
+  BPTT must grow), training throughput per policy (RoboTTT's and GDN's
+  at least 0.6 of ``single_step``'s with the same registers), the analytic
+  TTT inner gradient against autograd, chunked against recurrent GDN;
 - ``sweep`` (:mod:`ltbench.bench.sweep`): episodes per hour with the local
   pool at 1 and 2 workers; vector-env evaluation against one env at a time.
 
@@ -25,7 +26,8 @@ The JSON document has one key per section run plus ``machine`` and
 ``policy.<name>.latency_ratio_8192_16``,
 ``train.<name>.tbptt_memory_ratio_8192_1024``,
 ``train.<name>.full_bptt_memory_ratio_2048_1024`` (ratio names follow the
-sizes measured). A benchmark measures; it asserts nothing.
+sizes measured), ``train.<name>.throughput_ratio_to_single_step``. A
+benchmark measures; it asserts nothing.
 """
 
 from __future__ import annotations
@@ -214,6 +216,10 @@ def _train_lines(doc: dict[str, Any]) -> list[str]:
             parts.append(f"tbptt target {r['tbptt_target']} {_met(r['tbptt_met'])}")
         if "throughput" in r:
             parts.append(f"{r['throughput']['timesteps_per_s']:.0f} timesteps/s")
+        if "throughput_ratio_to_single_step" in r:
+            vs = r["throughput_vs_single_step"]
+            parts.append(f"throughput/single_step's {r['throughput_ratio_to_single_step']:.2f} "
+                         f"(target {vs['target']} {_met(vs['met'])})")
         if "inner_gradient" in r:
             parts.append(f"inner gradient autograd/analytic {r['inner_gradient']['ratio']:.2f}")
         if "chunked_vs_recurrent" in r:

@@ -7,7 +7,9 @@
   2048 (the graph of the whole sequence: it must grow).
 - Throughput: timesteps per second of one training step (loss, backward,
   AdamW), per learned policy at ``tiny``, on random batches shaped as the
-  loader's (one thread).
+  loader's (one thread); and RoboTTT's and GDN's against ``single_step``
+  with the same registers (4 at tiny), their steps interleaved, as
+  ``throughput_ratio_to_single_step`` (target at least 0.6).
 - Fast paths: every registered policy whose plugin offers
   ``bench_fast_paths(repeats) -> {name: figures}`` beside its factory
   (:func:`ltbench.core.registry.policy_hook`) reports them under its name:
@@ -28,6 +30,10 @@ CONSTANT_MEMORY = ("robottt", "gdn")
 """The policies whose memory the TBPTT target applies to."""
 THROUGHPUT_POLICIES = ("single_step", "history", "oracle_stage", "gdn", "kv_transformer",
                        "robottt")
+RATIO_POLICIES = ("gdn", "robottt")
+"""The policies whose throughput is a ratio to ``single_step`` with their registers."""
+THROUGHPUT_TARGET = 0.6
+"""Throughput ratio target, a sequence policy's over ``single_step``'s."""
 
 
 def memory(policies: Sequence[str], tbptt: Sequence[int], full: Sequence[int], segment: int,
@@ -69,9 +75,11 @@ def memory(policies: Sequence[str], tbptt: Sequence[int], full: Sequence[int], s
     return out
 
 
-def throughput(policy: str, steps: int, batch: int = 4, timesteps: int = 64,
-               seed: int = 0) -> dict[str, Any]:
-    """Timesteps per second of a full training step (median of ``steps``)."""
+def _training_step(policy: str, batch: int, timesteps: int, seed: int,
+                   registers: int | None = None) -> Callable[[], None]:
+    """One training step (loss, backward, AdamW) of a policy at ``tiny`` on a
+    random batch shaped as the loader's; ``registers`` overrides the preset's
+    (``single_step`` has none)."""
     import torch
 
     import ltbench
@@ -82,26 +90,42 @@ def throughput(policy: str, steps: int, batch: int = 4, timesteps: int = 64,
     from ltbench.learning.pipeline import model_overrides
     from ltbench.learning.train import TrainConfig, sequence_loss
 
+    p = preset("tiny")
+    obs_mode = "privileged" if policy == "oracle_stage" else "state"
+    env = ltbench.make("Relay-v0", control_hz=p.control_hz, obs_mode=obs_mode)
+    overrides = model_overrides(p, policy)
+    if registers is not None:
+        overrides["registers"] = registers
+    learned = make_policy(policy, env, seed=seed, model=overrides)
+    env.close()
+    assert isinstance(learned, LearnedPolicy)
+    model = learned.model
+    model.train()
+    data = fake_batch(model.cfg, batch, timesteps, seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    cfg, gen = TrainConfig(), torch.Generator().manual_seed(seed)
+
+    def step() -> None:
+        sequence_loss(model, data, cfg, gen)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    return step
+
+
+def throughput(policy: str, steps: int, batch: int = 4, timesteps: int = 64,
+               seed: int = 0) -> dict[str, Any]:
+    """Timesteps per second of a full training step (median of ``steps``)."""
+    import torch
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        p = preset("tiny")
-        obs_mode = "privileged" if policy == "oracle_stage" else "state"
-        env = ltbench.make("Relay-v0", control_hz=p.control_hz, obs_mode=obs_mode)
-        learned = make_policy(policy, env, seed=seed, model=model_overrides(p, policy))
-        env.close()
-        assert isinstance(learned, LearnedPolicy)
-        model = learned.model
-        model.train()
-        data = fake_batch(model.cfg, batch, timesteps, seed)
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-        cfg, gen = TrainConfig(), torch.Generator().manual_seed(seed)
+        step = _training_step(policy, batch, timesteps, seed)
         times = []
         for i in range(steps + 1):  # the first step warms up
             t0 = time.perf_counter()
-            sequence_loss(model, data, cfg, gen)
-            opt.step()
-            opt.zero_grad(set_to_none=True)
+            step()
             if i:
                 times.append(time.perf_counter() - t0)
     finally:
@@ -109,6 +133,47 @@ def throughput(policy: str, steps: int, batch: int = 4, timesteps: int = 64,
     step_s = statistics.median(times)
     return {"timesteps_per_s": batch * timesteps / step_s, "step_ms": 1e3 * step_s,
             "batch": batch, "timesteps": timesteps, "steps": steps, "threads": 1}
+
+
+def throughput_ratios(rounds: int, policies: Sequence[str] = RATIO_POLICIES, batch: int = 4,
+                      timesteps: int = 64, seed: int = 0) -> dict[str, dict[str, Any]]:
+    """Per policy, its training throughput over ``single_step``'s with the same
+    registers (the preset's), one thread: a step of each model in turn,
+    ``rounds`` rounds after a warm-up one, each step timed in process CPU
+    time (the machine is shared: CPU time is what the code costs, wall time
+    what the neighbours leave); the ratio is the median over rounds of the
+    reference's step time over the policy's."""
+    import torch
+
+    from ltbench.core.presets import preset
+
+    registers = preset("tiny").registers
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        steps = {"single_step": _training_step("single_step", batch, timesteps, seed, registers)}
+        steps.update({p: _training_step(p, batch, timesteps, seed) for p in policies})
+        times: dict[str, list[float]] = {name: [] for name in steps}
+        for r in range(rounds + 1):
+            for name, step in steps.items():
+                t0 = time.process_time()
+                step()
+                if r:
+                    times[name].append(time.process_time() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    ref = times["single_step"]
+    out = {}
+    for p in policies:
+        ratio = statistics.median(a / b for a, b in zip(ref, times[p], strict=True))
+        out[p] = {"throughput_ratio_to_single_step": ratio,
+                  "throughput_vs_single_step": {
+                      "step_ms": 1e3 * statistics.median(times[p]),
+                      "single_step_ms": 1e3 * statistics.median(ref),
+                      "registers": registers, "rounds": rounds, "batch": batch,
+                      "timesteps": timesteps, "threads": 1, "clock": "process CPU time",
+                      "target": f">= {THROUGHPUT_TARGET}", "met": ratio >= THROUGHPUT_TARGET}}
+    return out
 
 
 def bench_train(tbptt: Sequence[int], full: Sequence[int], segment: int, steps: int,
@@ -124,6 +189,9 @@ def bench_train(tbptt: Sequence[int], full: Sequence[int], segment: int, steps: 
     for name in THROUGHPUT_POLICIES:
         log(f"train: {name} throughput")
         out[name]["throughput"] = throughput(name, steps)
+    log(f"train: {', '.join(RATIO_POLICIES)} throughput against single_step, interleaved")
+    for name, figures in throughput_ratios(repeats).items():
+        out[name].update(figures)
     for name in policy_entry_points():
         fast_paths = policy_hook(name, "bench_fast_paths")
         if fast_paths is not None:
