@@ -67,7 +67,10 @@ and its loop) and time-major tensors for the rule cut that step by a
 fifth: 148 ms against 181 ms, single_step with the same 4 registers 80 ms,
 so 0.55 of its throughput against 0.44 (one run, interleaved, CPU time,
 one thread; the machine loaded by a training sweep, which slows every
-figure here by up to half against the ones above).
+figure here by up to half against the ones above). ``ltbench train`` at
+tiny (2,400 steps, context 64) then took 6.5 CPU minutes (13.8 on the
+clock, beside the sweep); its held-out chunk error (0.14 of the mean
+action's) and probe (80 of 80) stayed where they were.
 
 Parameter matching: :func:`ttt_layer_parameter_count` is the size of the
 RoboTTT layer of one block; :func:`gdn_layer`, the policy's factory, picks the

@@ -95,13 +95,19 @@ for all passes at once, a step took 217 ms against 229 ms before,
 against 0.32 (one run, interleaved, CPU time; the machine loaded by a
 training sweep, which slows every figure here by up to half against the
 ones above), and an inference step of the layer 9 % more (0.93 against
-0.87 ms CPU, a third more setup at one timestep); the inner gradient 0.30 ms
-analytic against 0.76 ms autograd (CPU time). What bounds it: of the scan's
+0.87 ms CPU: the fast weights joined to their biases and split again each
+call); the inner gradient 0.30 ms
+analytic against 0.76 ms autograd (CPU time). ``ltbench train`` at tiny from
+the single-step base (2,400 steps, context 64) took 10.6 CPU minutes (17.8
+on the clock, beside the sweep and another training); its held-out chunk
+error (0.11 of the mean action's) and probe (0.925) stayed where they were.
+Peak training memory with segments of 64 rose from 80 to 105 MiB (every
+pass keeps its 2N rows). What bounds it: of the scan's
 56 ms a layer and step (forward 25, backward 31), 15 are the fixed cost of
 its ops (the same scan on rows of one channel), the rest their work on rows
-of 16 channels, a third of it GELU's erf and exp over 18 x 64 values a row
-and pass; 0.6 of ``single_step``'s throughput needs the pass fused into one
-kernel, not fewer PyTorch ops.
+of 16 channels (in the forward a quarter of it GELU's erf and exp over 18 x
+64 values a row and pass); 0.6 of ``single_step``'s throughput needs the
+pass fused into one kernel, not fewer PyTorch ops.
 On a toy recall task (a sign shown at t = 0 only, to be reproduced at
 every step of 8), two blocks at d 32 reached 100 % at t = 7 after 300
 steps with either fast model; the memoryless model, 48 %.
