@@ -65,6 +65,7 @@ from ltbench.envs.scene import (
     euler_delta_quat,
     quat_mul,
 )
+from ltbench.envs.views import DataViews
 from ltbench.envs.visibility import Visibility
 
 MAX_SPEED = 0.15
@@ -91,6 +92,7 @@ PROPRIO_HIGH = np.array([*_POSE_HIGH, MAX_OPENING + 0.005, 1.0])
 OBJECT_LOW = np.array([-POSITION_BOUND] * 3 + [-1.0] * 4 + [0.0])
 OBJECT_HIGH = np.array([*_POSE_HIGH, 1.0])
 _OPENING_LOW, _OPENING_HIGH = float(PROPRIO_LOW[7]), float(PROPRIO_HIGH[7])
+_UNSEEN_ROW = [0.0] * OBJECT_DIM
 
 
 @dataclass
@@ -202,10 +204,16 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._grasp_eq = {side: tuple((part, self.welds.id(grasp_weld(side, part)))
                                       for part in self.graspable) for side in ARM_NAMES}
         """Per arm, (part, equality id) of its grasp welds, in ``graspable`` order."""
-        self.visibility = Visibility(
-            self.model, [CAMERA_NAMES[c] for c in CAMERAS],
-            [self._ids.object[name] for name in self.object_names],
-        )
+        self._holdings_of: tuple[bytes | None, dict[str, str | None]] = (None, {})
+        """The welds' flags and :meth:`_holdings` for them."""
+        self.views = DataViews(self.data)
+        """Number-at-a-time access to ``data`` (``ltbench.envs.views``)."""
+        self._arms = [_Arm(side, self._ids, self.data) for side in ARM_NAMES]
+        self._parts = [(part, self._ids.part[part]) for part in self.graspable]
+        """(name, body id) of each graspable part, in ``graspable`` order."""
+        self._object_bodies = np.array([self._ids.object[n] for n in self.object_names], np.intp)
+        self.visibility = Visibility(self.model, [CAMERA_NAMES[c] for c in CAMERAS],
+                                     self._object_bodies.tolist())
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
 
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -247,13 +255,16 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
     def _hidden(self) -> np.ndarray:
         raise NotImplementedError
 
-    def _object_poses(self) -> np.ndarray:
-        """(n, 7) true poses (position, quaternion) of the objects' bodies.
+    def _object_poses(self, bodies: np.ndarray | None = None) -> np.ndarray:
+        """(n, 7) true poses (position, quaternion) of the objects' bodies
+        (``bodies``: :meth:`_observed_bodies`, when the caller has them).
 
         Tasks with symmetric bodies override this to report orientation
         modulo the symmetry."""
-        bodies = self.visibility.bodies
-        return np.concatenate([self.data.xpos[bodies], self.data.xquat[bodies]], axis=1)
+        if bodies is None:
+            bodies = self._observed_bodies()
+        return np.concatenate([self.data.xpos.take(bodies, 0), self.data.xquat.take(bodies, 0)],
+                              axis=1)
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action for the current state (privileged)."""
@@ -434,49 +445,73 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def holding(self, side: str) -> str | None:
         """The part a gripper holds, or ``None``."""
-        active = self.data.eq_active
-        for part, eq in self._grasp_eq[side]:
-            if active[eq]:
-                return part
-        return None
+        return self._holdings()[side]
+
+    def _holdings(self) -> dict[str, str | None]:
+        """Per arm, the part it holds: a function of the welds' flags alone,
+        worked out again only when a flag changed (the step asks for it
+        many times)."""
+        flags = self.views.eq_active.tobytes()
+        if flags != self._holdings_of[0]:
+            self._holdings_of = (flags, {
+                side: next((part for part, eq in self._grasp_eq[side] if flags[eq]), None)
+                for side in ARM_NAMES})
+        return self._holdings_of[1]
 
     def opening(self, side: str) -> float:
         a, b = self._ids.finger_qpos[side]
         return float(self.data.qpos[a] + self.data.qpos[b])
 
     # -------------------------------------------------------------- internals
-    def _check_action(self, action: np.ndarray) -> np.ndarray:
+    def _check_action(self, action: np.ndarray) -> list[float]:
+        """The action as 16 Python floats, clipped to [-1, 1]; a wrong shape
+        or a NaN or inf raises ``ActionError``."""
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (ACTION_DIM,):
             raise ActionError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
-        if not np.isfinite(a).all():
+        flat = a.tolist()
+        # a NaN or an inf makes the sum non-finite (so may a huge finite value:
+        # the exact check decides)
+        if not math.isfinite(sum(flat)) and not np.isfinite(a).all():
             bad = np.flatnonzero(~np.isfinite(a)).tolist()
             raise ActionError(f"action has non-finite values (NaN or inf) at indices {bad}")
-        return np.minimum(np.maximum(a, -1.0), 1.0)
+        if -1.0 <= min(flat) and max(flat) <= 1.0:
+            return flat
+        return [-1.0 if x < -1.0 else 1.0 if x > 1.0 else x for x in flat]
 
-    def _apply_action(self, a: np.ndarray) -> None:
+    def _apply_action(self, a: list[float]) -> None:
         # Python floats throughout: for 16 numbers, numpy's per-call cost
-        # would be most of the work.
-        ids, data = self._ids, self.data
-        flat = a.tolist()
+        # would be most of the work. Each bound is applied as max, then min.
         dpos = MAX_SPEED / self.control_hz
-        mocap_pos, ctrl = data.mocap_pos, data.ctrl
-        for k, side in enumerate(ARM_NAMES):
-            arm = flat[8 * k: 8 * k + 8]
-            m = ids.mocap[side]
-            x, y, z = mocap_pos[m].tolist()
-            z_low = _WORK_LOW[2] + self._hold_reach[side]
-            mocap_pos[m] = (min(max(x + arm[0] * dpos, _WORK_LOW[0]), _WORK_HIGH[0]),
-                            min(max(y + arm[1] * dpos, _WORK_LOW[1]), _WORK_HIGH[1]),
-                            min(max(z + arm[2] * dpos, z_low), _WORK_HIGH[2]))
-            if arm[3] or arm[4] or arm[5]:
-                rpy = np.array(arm[3:6]) * (MAX_ANG_SPEED / self.control_hz)
-                q = quat_mul(euler_delta_quat(rpy), data.mocap_quat[m])
-                data.mocap_quat[m] = q / math.sqrt(q.dot(q))
-            command = self.commands[side]
-            command.grip, command.trigger = arm[6], arm[7] > 0
-            target = (1.0 - arm[6]) * (MAX_OPENING / 4.0)
-            for act in ids.finger_act[side]:
+        mocap_pos, ctrl = self.views.mocap_pos, self.views.ctrl
+        x_low, y_low, z_floor = _WORK_LOW
+        x_high, y_high, z_high = _WORK_HIGH
+        for k, arm in enumerate(self._arms):
+            dx, dy, dz, droll, dpitch, dyaw, grip, trigger = a[8 * k: 8 * k + 8]
+            m = arm.mocap
+            x = mocap_pos[m, 0] + dx * dpos
+            y = mocap_pos[m, 1] + dy * dpos
+            z = mocap_pos[m, 2] + dz * dpos
+            z_low = z_floor + self._hold_reach[arm.side]
+            x = x_low if x_low > x else x
+            y = y_low if y_low > y else y
+            z = z_low if z_low > z else z
+            mocap_pos[m, 0] = x_high if x_high < x else x
+            mocap_pos[m, 1] = y_high if y_high < y else y
+            mocap_pos[m, 2] = z_high if z_high < z else z
+            if droll or dpitch or dyaw:
+                scale = MAX_ANG_SPEED / self.control_hz
+                q0, q1, q2, q3 = quat_mul(
+                    euler_delta_quat((droll * scale, dpitch * scale, dyaw * scale)),
+                    arm.mocap_quat).tolist()
+                norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)  # as q.dot(q) adds
+                mocap_quat = self.views.mocap_quat
+                mocap_quat[m, 0], mocap_quat[m, 1] = q0 / norm, q1 / norm
+                mocap_quat[m, 2], mocap_quat[m, 3] = q2 / norm, q3 / norm
+            command = self.commands[arm.side]
+            command.grip, command.trigger = grip, trigger > 0
+            target = (1.0 - grip) * (MAX_OPENING / 4.0)
+            for act in arm.finger_act:
                 ctrl[act] = target
 
     def _update_grasps(self) -> None:
@@ -498,16 +533,13 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
                 continue
             if cmd.grip <= 0.5:
                 continue
-            site = self.data.site_xpos[self._ids.grasp_site[side]]
+            xpos, site = self.views.xpos, self._ids.grasp_site[side]
+            sx, sy, sz = (self.views.site_xpos[site, 0], self.views.site_xpos[site, 1],
+                          self.views.site_xpos[site, 2])
             radius = GRASP_RADIUS * self.tolerance_scale
-            # one batched bound rules out the parts far out of reach; the
-            # exact norm decides for the rest, as it would for every part
-            offsets = self.data.xpos[self._ids.parts] - site  # (n, 3)
-            maybe = ((offsets * offsets).sum(axis=1) <= (radius * 1.000001) ** 2).tolist()
-            for part, reachable in zip(self.graspable, maybe, strict=True):
-                if not reachable:
-                    continue
-                near = np.linalg.norm(self.data.xpos[self._ids.part[part]] - site)
+            for part, body in self._parts:
+                dx, dy, dz = xpos[body, 0] - sx, xpos[body, 1] - sy, xpos[body, 2] - sz
+                near = math.sqrt(dx * dx + dy * dy + dz * dz)  # np.linalg.norm's number
                 if (near <= radius
                         and self._grasp_allowed(side, part)
                         and self._fingers_touch(side, part)):
@@ -544,6 +576,8 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return all(self.holding(s) != part for s in ARM_NAMES)
 
     def _fire_perturbations(self) -> None:
+        if not self._perturb.schedules:  # nothing can fire this episode
+            return
         due = self._perturb.due(
             self.step_count, self.stages_reached, lambda: float(self.np_random.random())
         )
@@ -615,33 +649,13 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
         return spaces.Dict(d)
 
     def _observation(self) -> dict[str, Any]:
-        # Palm positions stay inside the mocap workspace, so only the opening
-        # (soft finger limits) needs clipping to the space's bounds. Few numpy
-        # calls: for a few dozen numbers their fixed cost is most of the work.
-        ids, data = self._ids, self.data
-        qpos = data.qpos
-        proprio = np.empty((len(ARM_NAMES), PROPRIO_DIM))
-        proprio[:, 0:3] = data.xpos[ids.palms]
-        proprio[:, 3:7] = data.xquat[ids.palms]
-        for k, (a, b) in enumerate(ids.finger_rows):  # the rows of ids.palms
-            proprio[k, 7] = min(max(qpos[a] + qpos[b], _OPENING_LOW), _OPENING_HIGH)
-        for k, side in enumerate(ARM_NAMES):
-            proprio[k, 8] = self.holding(side) is not None
         obs: dict[str, Any] = {
-            "proprio": proprio,
+            "proprio": self._proprio(),
             "instruction": self.instruction,
             "phase": int(self._phase()),
         }
         if self._observes_objects:
-            seen = self.visibility.visible(data, data.xpos[self.visibility.bodies])
-            poses = self._object_poses()
-            objects = np.zeros((len(poses), OBJECT_DIM))  # unseen rows stay zero
-            objects[:, :7] = poses
-            xyz = objects[:, :3]
-            np.minimum(np.maximum(xyz, -POSITION_BOUND, out=xyz), POSITION_BOUND, out=xyz)
-            objects[:, 7] = 1.0
-            objects[~seen] = 0.0
-            obs["objects"] = objects
+            obs["objects"] = self._objects()
         if self.obs_mode == "privileged":
             obs["hidden"] = np.asarray(self._hidden(), dtype=np.float64).copy()
             obs["stage"] = int(self.result.stage)
@@ -650,20 +664,77 @@ class LtbenchEnv(gym.Env[dict[str, Any], np.ndarray]):
                 obs[f"rgb_{cam}"] = self.render_camera(cam, self.image_size, self.image_size)
         return obs
 
+    # The observation is a few dozen numbers: it is read from MuJoCo in a few
+    # batched reads and put together with Python floats, since numpy's
+    # per-call cost would be most of the work.
+    def _proprio(self) -> np.ndarray:
+        """(arms, 9): palm position and quaternion, finger opening, holding flag.
+
+        Palm positions stay inside the mocap workspace, so only the opening
+        (soft finger limits) needs clipping to the space's bounds."""
+        qpos = self.views.qpos
+        rows: list[float] = []
+        for arm in self._arms:
+            a, b = arm.finger_qpos
+            opening = qpos[a] + qpos[b]
+            opening = _OPENING_LOW if _OPENING_LOW > opening else opening
+            rows += arm.palm_pos.tolist()
+            rows += arm.palm_quat.tolist()
+            rows.append(_OPENING_HIGH if _OPENING_HIGH < opening else opening)
+            rows.append(0.0 if self.holding(arm.side) is None else 1.0)
+        return np.fromiter(rows, np.float64, len(rows)).reshape(len(self._arms), PROPRIO_DIM)
+
+    def _objects(self) -> np.ndarray:
+        """(n, 8): the observed pose of each object (positions clipped to
+        ``POSITION_BOUND``) and a visible flag; an unseen object's row is zeros."""
+        bodies = self._observed_bodies()
+        seen = self.visibility.seen(self.data, bodies)
+        high, low = POSITION_BOUND, -POSITION_BOUND
+        rows: list[float] = []
+        for (x, y, z, *quat), visible in zip(self._object_poses(bodies).tolist(), seen,
+                                              strict=True):
+            if visible:
+                x = low if low > x else x
+                y = low if low > y else y
+                z = low if low > z else z
+                rows += (high if high < x else x, high if high < y else y,
+                         high if high < z else z, *quat, 1.0)
+            else:
+                rows += _UNSEEN_ROW
+        return np.fromiter(rows, np.float64, len(rows)).reshape(-1, OBJECT_DIM)
+
+    def _observed_bodies(self) -> np.ndarray:
+        """The body of each ``objects`` row, (n,) ints (Gear Bot's rows
+        follow roles; body 0 is an empty row)."""
+        return self._object_bodies
+
     def _phase(self) -> int:
         return 0
 
     def _info(self, result: RubricResult) -> dict[str, Any]:
-        return {
-            **result.info(),
-            "stages": list(self.stages_reached),
-            "fired": [r.as_dict() for r in self._perturb.records],
-            "step": self.step_count,
-        }
+        info = result.info()
+        info["stages"] = list(self.stages_reached)
+        info["fired"] = [r.as_dict() for r in self._perturb.records]
+        info["step"] = self.step_count
+        return info
 
 
 def grasp_weld(side: str, part: str) -> str:
     return f"grasp_{side}_{part}"
+
+
+class _Arm:
+    """One arm's ids and the views of its rows of ``MjData`` (row views stay
+    valid as long as the data), read and written every step."""
+
+    def __init__(self, side: str, ids: _Ids, data: mujoco.MjData) -> None:
+        self.side = side
+        self.mocap = ids.mocap[side]
+        self.finger_act = ids.finger_act[side]
+        self.finger_qpos = ids.finger_qpos[side]
+        self.mocap_quat = data.mocap_quat[self.mocap]
+        self.palm_pos = data.xpos[ids.palm[side]]
+        self.palm_quat = data.xquat[ids.palm[side]]
 
 
 class _Ids:
@@ -685,14 +756,7 @@ class _Ids:
             s: tuple(model.actuator(a).id for a in g.finger_actuators) for s, g in grippers.items()
         }
         self.object = {name: model.body(name).id for name in objects}
-        sides = list(grippers)
-        self.mocaps = np.array([self.mocap[s] for s in sides])
-        self.palms = np.array([self.palm[s] for s in sides])
-        self.fingers = np.array([self.finger_qpos[s] for s in sides])
-        self.finger_rows = [self.finger_qpos[s] for s in sides]
-        self.finger_acts = np.array([self.finger_act[s] for s in sides])
         self.part = {name: model.body(name).id for name in graspable}
-        self.parts = np.array([self.part[name] for name in graspable], dtype=int)
         self.finger_bodies = {
             s: {int(model.joint(j).bodyid[0]) for j in g.finger_joints} for s, g in grippers.items()
         }

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import mujoco
 import numpy as np
@@ -46,6 +46,7 @@ from ltbench.envs.scene import (
     quat_mul,
 )
 from ltbench.envs.specs import CIRCUIT
+from ltbench.envs.views import numbers
 
 # ------------------------------------------------------------------ constants
 PARTS = ("red_led", "green_led", "colorful_led", "lamp", "motor", "wire_a", "wire_b",
@@ -139,6 +140,15 @@ _LIGHT_RGBA = {  # (dark, lit)
     "lamp": ((0.5, 0.5, 0.42, 1), (1.0, 0.95, 0.45, 1)),
 }
 _BULB = {"red_led": 0.009, "green_led": 0.009, "colorful_led": 0.009, "lamp": 0.011}
+
+
+class _Attachments(NamedTuple):
+    slot_contents: dict[str, str | None]
+    """Slot -> the part snapped into it."""
+    installed: dict[str, str | None]
+    """Part -> the slot it is snapped into."""
+    hand: str | None
+    """The part the demonstration's hand carries."""
 
 
 @dataclass
@@ -343,6 +353,11 @@ class CircuitEnv(LtbenchEnv):
         self._glow_mocap = int(m.body("glow").mocapid[0])
         self._hand_mocap = int(m.body("hand").mocapid[0])
         self._light_mat = {p: m.material(f"{p}_bulb").id for p in LIGHTS}
+        self._mat_rgba, self._mat_emission = numbers(m.mat_rgba), numbers(m.mat_emission)
+        """The bulbs' colours (the model's, float32), written a number at a time."""
+        self._attachments_of: tuple[bytes | None, _Attachments] = (
+            None, _Attachments({}, {}, None))
+        """The welds' flags and :meth:`_attachments` for them."""
         self.task_state = CircuitState(config=self._default_config or 0)
 
     # ------------------------------------------------------------------ build
@@ -391,19 +406,33 @@ class CircuitEnv(LtbenchEnv):
 
     def slot_contents(self) -> dict[str, str | None]:
         """Slot -> the part snapped into it, or ``None``."""
-        active = self.data.eq_active[self._snap_eq]  # (parts, slots)
-        out: dict[str, str | None] = dict.fromkeys(SLOTS)
-        for i, j in zip(*np.nonzero(active), strict=True):
-            out[SLOTS[j]] = PARTS[i]
-        return out
+        return dict(self._attachments().slot_contents)
 
     def installed_slot(self, part: str) -> str | None:
-        row = self.data.eq_active[self._snap_eq[PARTS.index(part)]]
-        return SLOTS[int(np.argmax(row))] if row.any() else None
+        return self._attachments().installed[part]
+
+    def _attachments(self) -> _Attachments:
+        """What is snapped where and what the hand carries: a function of the
+        welds' flags alone, worked out again only when a flag changed (the
+        rules ask for it several times a step)."""
+        flags = self.views.eq_active.tobytes()
+        if flags != self._attachments_of[0]:
+            snapped = [[flags[eq] for eq in row] for row in self._snap_eq.tolist()]
+            contents: dict[str, str | None] = dict.fromkeys(SLOTS)
+            for part, row in zip(PARTS, snapped, strict=True):  # a later part wins, as before
+                for slot, on in zip(SLOTS, row, strict=True):
+                    if on:
+                        contents[slot] = part
+            installed = {part: next((slot for slot, on in zip(SLOTS, row, strict=True) if on),
+                                    None) for part, row in zip(PARTS, snapped, strict=True)}
+            hand = next((part for part, eq in zip(PARTS, self._hand_eq.tolist(), strict=True)
+                         if flags[eq]), None)
+            self._attachments_of = (flags, _Attachments(contents, installed, hand))
+        return self._attachments_of[1]
 
     def cap_depth(self, control: str) -> float:
         """How far the switch's or the button's cap is pushed down, in metres."""
-        return -float(self.data.qpos[self._cap_qpos[control]])
+        return -self.views.qpos[self._cap_qpos[control]]
 
     def switch_on(self) -> bool:
         return self.task_state.switch_on
@@ -433,8 +462,7 @@ class CircuitEnv(LtbenchEnv):
 
     def hand_attached(self) -> str | None:
         """The part the demonstration's hand carries, or ``None``."""
-        active = self.data.eq_active[self._hand_eq]
-        return PARTS[int(np.argmax(active))] if active.any() else None
+        return self._attachments().hand
 
     def part_site(self, part: str) -> np.ndarray:
         return self.data.site_xpos[self._part_site[PARTS.index(part)]].copy()
@@ -498,7 +526,7 @@ class CircuitEnv(LtbenchEnv):
         self._refresh_indicators()  # the lights live in the model (materials)
         return self._observation()
 
-    def _apply_action(self, a: np.ndarray) -> None:
+    def _apply_action(self, a: list[float]) -> None:
         if not self.task_state.demo.active:
             super()._apply_action(a)
 
@@ -534,19 +562,28 @@ class CircuitEnv(LtbenchEnv):
                 state.cap_down[control] = True
                 if control == "switch":
                     state.switch_on = not state.switch_on
-        self.data.ctrl[self._cap_act["switch"]] = -LATCH_DEPTH if state.switch_on else 0.0
+        self.views.ctrl[self._cap_act["switch"]] = -LATCH_DEPTH if state.switch_on else 0.0
 
     def _update_snaps(self) -> list[tuple[str, str]]:
         """Snap in every free part let go near a free socket; returns the new installs."""
-        active = self.data.eq_active[self._snap_eq]
-        sites = self.data.site_xpos[self._part_site]
-        sockets = self.data.site_xpos[self._socket_site]
-        near = np.linalg.norm(sites[:, None, :] - sockets[None, :, :], axis=-1) < SNAP_SEARCH
-        near &= ~active.any(axis=1)[:, None] & ~active.any(axis=0)[None, :]
+        installed = self._attachments().installed
+        filled = self._attachments().slot_contents
+        site_xpos = self.views.site_xpos
+        sockets = [(j, slot, site_xpos[s, 0], site_xpos[s, 1], site_xpos[s, 2])
+                   for j, (slot, s) in enumerate(zip(SLOTS, self._socket_site.tolist(),
+                                                     strict=True)) if filled[slot] is None]
+        near = []  # (part, slot) pairs within SNAP_SEARCH, in the order of the parts
+        for part, site in zip(PARTS, self._part_site.tolist(), strict=True):
+            if installed[part] is not None:
+                continue
+            px, py, pz = site_xpos[site, 0], site_xpos[site, 1], site_xpos[site, 2]
+            for _, slot, sx, sy, sz in sockets:
+                dx, dy, dz = px - sx, py - sy, pz - sz
+                if math.sqrt(dx * dx + dy * dy + dz * dz) < SNAP_SEARCH:
+                    near.append((part, slot))
         hand = self.hand_attached()
         installs = []
-        for i, j in zip(*np.nonzero(near), strict=True):
-            part, slot = PARTS[i], SLOTS[j]
+        for part, slot in near:
             if part == hand or self.installed_slot(part) or self.slot_contents()[slot]:
                 continue
             if self.snaps[(part, slot)].update(self):
@@ -582,19 +619,24 @@ class CircuitEnv(LtbenchEnv):
     def _refresh_indicators(self) -> None:
         """Light the powered load, turn the powered motor, move the glow."""
         lit = self.lit_load()
+        rgba, emission = self._mat_rgba, self._mat_emission
         for part, mat in self._light_mat.items():
             dark, bright = _LIGHT_RGBA[part]
-            self.model.mat_rgba[mat] = bright if part == lit else dark
-            self.model.mat_emission[mat] = 0.9 if part == lit else 0.0
-        self.data.ctrl[self._rotor_act] = ROTOR_SPEED if lit == "motor" else 0.0
+            rgba[mat, 0], rgba[mat, 1], rgba[mat, 2], rgba[mat, 3] = (
+                bright if part == lit else dark)
+            emission[mat] = 0.9 if part == lit else 0.0
+        views = self.views
+        views.ctrl[self._rotor_act] = ROTOR_SPEED if lit == "motor" else 0.0
         if lit in LIGHTS:
             body = self._part_body[PARTS.index(lit)]
-            up = self.data.xmat[body].reshape(3, 3)[:, 2]
-            pos = self.data.xpos[body] + up * (BASE_HALF[2] + _BULB[lit] + 0.002)
+            xpos, xmat, lift = views.xpos, views.xmat, BASE_HALF[2] + _BULB[lit] + 0.002
+            pos = (xpos[body, 0] + xmat[body, 2] * lift, xpos[body, 1] + xmat[body, 5] * lift,
+                   xpos[body, 2] + xmat[body, 8] * lift)  # along the part's up axis
         else:
-            pos = np.array(PARKED_BELOW)
-        if not np.array_equal(self.data.mocap_pos[self._glow_mocap], pos):
-            self.data.mocap_pos[self._glow_mocap] = pos
+            pos = PARKED_BELOW
+        glow, mocap_pos = self._glow_mocap, views.mocap_pos
+        if (mocap_pos[glow, 0], mocap_pos[glow, 1], mocap_pos[glow, 2]) != pos:
+            mocap_pos[glow, 0], mocap_pos[glow, 1], mocap_pos[glow, 2] = pos
             mujoco.mj_kinematics(self.model, self.data)  # the glow's pose follows at once
 
     def _rubric(self) -> RubricResult:
@@ -646,8 +688,8 @@ class CircuitEnv(LtbenchEnv):
         h[12] = float(t.order == "right_first")
         return h
 
-    def _object_poses(self) -> np.ndarray:
-        poses = super()._object_poses()
+    def _object_poses(self, bodies: np.ndarray | None = None) -> np.ndarray:
+        poses = super()._object_poses(bodies)
         poses[:len(PARTS), 3:] = reduce_symmetry_rows(poses[:len(PARTS), 3:], SYMMETRY)
         # reduce_symmetry's product can round a unit component to 1 + 1e-16
         np.clip(poses[:, 3:], -1.0, 1.0, out=poses[:, 3:])

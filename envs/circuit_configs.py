@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, cached_property
 
 from ltbench.core.errors import ConfigError, UnknownNameError
 
@@ -84,11 +84,12 @@ class CircuitConfig:
     order: str
     """``"left_first"`` or ``"right_first"``."""
 
-    @property
+    # Derived once per configuration (it is frozen): the step reads them.
+    @cached_property
     def pieces(self) -> int:
         return 2 if self.middle is None else 3
 
-    @property
+    @cached_property
     def control(self) -> str | None:
         """The configuration's switch or press button, or ``None``."""
         for kind in (self.middle, self.right):
@@ -98,28 +99,32 @@ class CircuitConfig:
 
     @property
     def slots(self) -> dict[str, str]:
-        """Slot -> kind, for the slots this configuration fills."""
+        """Slot -> kind, for the slots this configuration fills (a new dict)."""
+        return dict(self._slots)
+
+    @cached_property
+    def _slots(self) -> dict[str, str]:
         out = {"L": self.load, "R": self.right}
         if self.middle is not None:
             out["M"] = self.middle
         return dict(sorted(out.items(), key=lambda kv: SLOTS.index(kv[0])))
 
-    @property
+    @cached_property
     def sequence(self) -> tuple[str, ...]:
         """The slots in assembly order."""
-        slots = tuple(self.slots)
+        slots = tuple(self._slots)
         return slots if self.order == "left_first" else slots[::-1]
 
-    @property
+    @cached_property
     def milestones(self) -> tuple[str, ...]:
         """The rubric's milestones: one per piece, then ``turn_on`` with a control."""
         names = ("place_first", "place_second", "place_third")[: self.pieces]
         return names + (("turn_on",) if self.control else ())
 
-    @property
+    @cached_property
     def instruction(self) -> str:
         pieces = ", ".join(f"{DISPLAY[kind]} in {SLOT_WORDS[slot]}"
-                           for slot, kind in self.slots.items())
+                           for slot, kind in self._slots.items())
         return f"assemble {pieces}, {ORDER_WORDS[self.order]}"
 
 

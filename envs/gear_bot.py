@@ -14,8 +14,8 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from ltbench.core.types import ARM_NAMES, CAMERAS, TaskSpec
-from ltbench.envs.base import CAMERA_NAMES, grasp_weld
+from ltbench.core.types import ARM_NAMES, TaskSpec
+from ltbench.envs.base import grasp_weld
 from ltbench.envs.mechanics import SnapFit, Tolerance, add_weld, holder
 from ltbench.envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
 from ltbench.envs.parts import set_free_pose
@@ -32,7 +32,6 @@ from ltbench.envs.scene import (
     quat_mul,
 )
 from ltbench.envs.specs import GEAR_BOT
-from ltbench.envs.visibility import Visibility
 
 # ------------------------------------------------------------------ geometry
 CHASSIS_HALF = (0.09, 0.05, 0.065)
@@ -126,6 +125,8 @@ POSE_RESOLUTION_M = 0.001
 QUAT_RESOLUTION = 0.001
 """Poses are observed at a tracker's resolution (as in Pup Go Car), so a
 resting part's sub-micrometre creep does not tell the time."""
+_RESOLUTION = np.array([POSE_RESOLUTION_M] * 3 + [QUAT_RESOLUTION] * 4)
+"""The resolution of each column of a pose (position, quaternion)."""
 SPOT_CLEAR = 0.05
 """The spot is clear when no loose part is within this (x and y) of it."""
 
@@ -392,19 +393,17 @@ class GearBotEnv(ScriptedArmsEnv):
         # The framework resolves each row of ``objects`` to one fixed body.
         # Gear Bot's rows are roles that different bodies fill, so the
         # framework is handed a stand-in (the chassis) for every row while it
-        # builds, and its visibility model is then replaced by one that
-        # follows the roles.
+        # builds, and the rows' bodies come from :meth:`_observed_bodies`.
         self.object_names = ("chassis",) * len(ROLES)  # type: ignore[misc]
         try:
             super().__init__(render_mode, **kwargs)
         finally:
             del self.object_names
-        self.visibility = Visibility(self.model, [CAMERA_NAMES[c] for c in CAMERAS],
-                                     self._role_bodies)
         m = self.model
         self._body = {name: m.body(name).id for name in (*PARTS, "chassis", "head", "remote",
                                                           "joystick", "chassis_handle")}
         self._chassis_dof = int(m.jnt_dofadr[m.joint("chassis_free").id])
+        self._socket_site = {socket: m.site(f"socket_{socket}").id for socket in SOCKETS}
         self._joystick_qpos = int(m.jnt_qposadr[m.joint("joystick_hinge").id])
         self._drive_actuator = m.actuator("drive").id
         # Each part goes on either face down: one snap-fit per face, on one weld.
@@ -448,7 +447,7 @@ class GearBotEnv(ScriptedArmsEnv):
 
     def chassis_up_z(self) -> float:
         """The z component of side A's normal (1: side A up, -1: side B up)."""
-        return float(self.data.xmat[self._body["chassis"], 8])
+        return self.views.xmat[self._body["chassis"], 8]
 
     def side_up(self) -> str | None:
         """The side that faces up within ``FLAT_TOLERANCE_DEG``, or ``None``."""
@@ -462,10 +461,13 @@ class GearBotEnv(ScriptedArmsEnv):
 
     def chassis_at_rest(self) -> bool:
         """Let go (the handle not held) and slower than the rest speeds."""
-        v = self.data.qvel[self._chassis_dof: self._chassis_dof + 6]
-        return (holder(self, "chassis_handle") is None
-                and float(np.linalg.norm(v[:3])) < REST_SPEED
-                and float(np.linalg.norm(v[3:])) < REST_ANG_SPEED)
+        if holder(self, "chassis_handle") is not None:
+            return False
+        qvel, i = self.views.qvel, self._chassis_dof
+        vx, vy, vz, wx, wy, wz = (qvel[i], qvel[i + 1], qvel[i + 2], qvel[i + 3], qvel[i + 4],
+                                  qvel[i + 5])
+        return (math.sqrt(vx * vx + vy * vy + vz * vz) < REST_SPEED
+                and math.sqrt(wx * wx + wy * wy + wz * wz) < REST_ANG_SPEED)
 
     def part_on(self, socket: str) -> str | None:
         """The part snapped onto a socket (``"a_gear"``, ``"b_wheel_1"``...), or ``None``."""
@@ -511,10 +513,11 @@ class GearBotEnv(ScriptedArmsEnv):
         return 0.0 if start is None else abs(float(self.body_pos("chassis")[0]) - start)
 
     def spot_clear(self) -> bool:
-        spot = self.task_state.layout["spot"]
+        sx, sy = self.task_state.layout["spot"].tolist()
+        xpos = self.views.xpos
         for part in self.loose_parts():
-            p = self.data.xpos[self._body[part]]
-            if abs(p[0] - spot[0]) < SPOT_CLEAR and abs(p[1] - spot[1]) < SPOT_CLEAR:
+            b = self._body[part]
+            if abs(xpos[b, 0] - sx) < SPOT_CLEAR and abs(xpos[b, 1] - sy) < SPOT_CLEAR:
                 return False
         return True
 
@@ -572,15 +575,19 @@ class GearBotEnv(ScriptedArmsEnv):
         tolerance, and the head onto a gear's top."""
         state = self.task_state
         reach = SNAP_TOLERANCE.pos * self.tolerance_scale * 1.5
+        xpos, site_xpos = self.views.xpos, self.views.site_xpos
         for part in self.loose_parts():
             if holder(self, part) is not None:
                 continue
-            centre = self.data.xpos[self._body[part]]
+            b = self._body[part]
             for socket in SOCKETS:
                 if socket_type(socket) != part_type(part) or socket in state.installed:
                     continue
-                gap = float(np.linalg.norm(centre - self.data.site(f"socket_{socket}").xpos))
-                if gap > PART_HALF_HEIGHT + reach:
+                site = self._socket_site[socket]
+                dx = xpos[b, 0] - site_xpos[site, 0]
+                dy = xpos[b, 1] - site_xpos[site, 1]
+                dz = xpos[b, 2] - site_xpos[site, 2]
+                if math.sqrt(dx * dx + dy * dy + dz * dz) > PART_HALF_HEIGHT + reach:
                     continue
                 if any(snap.update(self) for snap in self._snaps[(part, socket)]):
                     state.installed[socket] = part
@@ -652,25 +659,35 @@ class GearBotEnv(ScriptedArmsEnv):
         rows = [b["chassis"], b["head"], b["remote"], b["joystick"]]
         if state is None:
             return rows + [0] * 5
-        spot = state.layout["spot"]
+        sx, sy = state.layout["spot"].tolist()
+        xpos = self.views.xpos
+
+        def from_spot(part: str) -> float:  # squared, as np.sum((xy - spot) ** 2) adds it
+            dx, dy = xpos[b[part], 0] - sx, xpos[b[part], 1] - sy
+            return dx * dx + dy * dy
+
         for kind in ("gear", "wheel"):
             loose = self.loose_parts(kind)
-            loose.sort(key=lambda p: float(np.sum((self.data.xpos[b[p], :2] - spot) ** 2)))
-            rows.append(b[loose[0]] if loose else 0)
+            rows.append(b[min(loose, key=from_spot)] if loose else 0)
         side = self.upper_side()
         for slot in SOCKET_X:
             part = self.part_on(f"{side}_{slot}")
             rows.append(b[part] if part is not None else 0)
         return rows
 
-    def _object_poses(self) -> np.ndarray:
+    def _observed_bodies(self) -> np.ndarray:
+        return np.array(self._role_bodies(), dtype=np.intp)
+
+    def _object_poses(self, bodies: np.ndarray | None = None) -> np.ndarray:
         """The tracker's poses of the rows (the chassis's modulo its flip)."""
-        bodies = self.visibility.bodies
-        poses = np.concatenate([self.data.xpos[bodies], self.data.xquat[bodies]], axis=1)
+        poses = super()._object_poses(bodies)
         poses[0, 3:] = reduce_flip(poses[0, 3:])
-        poses[:, :3] = np.round(poses[:, :3] / POSE_RESOLUTION_M) * POSE_RESOLUTION_M
-        q = np.round(poses[:, 3:] / QUAT_RESOLUTION) * QUAT_RESOLUTION
-        poses[:, 3:] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        # np.rint and the row norm spelled out: what np.round(decimals=0) and
+        # np.linalg.norm(axis=1) compute, without their per-call cost; the
+        # position and the quaternion columns rounded in one pass
+        poses = np.rint(poses / _RESOLUTION) * _RESOLUTION
+        q = poses[:, 3:]
+        poses[:, 3:] = q / np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))
         return poses
 
     def _hidden(self) -> np.ndarray:

@@ -33,9 +33,10 @@ Tolerances are given at ``tolerance_scale`` 1 and multiplied by the env's
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterable, Mapping, Sequence
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol, TypeVar
 
 import mujoco
 import numpy as np
@@ -45,13 +46,18 @@ from dm_control import mjcf
 from ltbench.core.errors import UnknownNameError
 from ltbench.core.types import ARM_NAMES
 from ltbench.envs.scene import quat_angle
+from ltbench.envs.views import DataViews, Numbers, numbers
 
+_T = TypeVar("_T")
+_K = TypeVar("_K")
 _REL_POS = slice(3, 6)
 _REL_QUAT = slice(6, 10)
 _Z = np.array([0.0, 0.0, 1.0])
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 _PRUNE_FROM = 8
 """From this many symmetric turns on, :func:`_best_turn` prunes them first."""
+_DEGREES = 180.0 / math.pi
+"""Degrees per radian, the factor ``np.degrees`` multiplies by."""
 ATTACH_SOLREF = (0.01, 1.0)
 """Time constant and damping ratio of the attachment welds."""
 
@@ -77,6 +83,7 @@ class Welds:
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self.model, self.data = model, data
         self.ids = {model.equality(i).name: i for i in range(model.neq)}
+        self._active = numbers(data.eq_active)
 
     def id(self, name: str) -> int:
         """The equality id of a weld; an unknown name lists the valid ones."""
@@ -91,7 +98,7 @@ class Welds:
         return int(self.model.eq_obj1id[i]), int(self.model.eq_obj2id[i])
 
     def is_active(self, name: str) -> bool:
-        return bool(self.data.eq_active[self.id(name)])
+        return bool(self._active[self.id(name)])
 
     def activate(self, name: str) -> None:
         """Switch a weld on, holding the bodies at their current relative pose.
@@ -123,7 +130,7 @@ class Welds:
         return self.model.eq_data[i, _REL_POS].copy(), self.model.eq_data[i, _REL_QUAT].copy()
 
     def deactivate(self, name: str) -> None:
-        self.data.eq_active[self.id(name)] = 0
+        self._active[self.id(name)] = False
 
     def state(self) -> np.ndarray:
         """The relative poses of all welds (``eq_data``), a copy."""
@@ -141,10 +148,16 @@ class Tolerance:
     angle_deg: float
 
     def scaled(self, scale: float) -> Tolerance:
-        return Tolerance(self.pos * scale, self.angle_deg * scale)
+        return _scaled(self, scale)
 
     def holds(self, pos_err: float, angle_err_rad: float) -> bool:
-        return pos_err <= self.pos and np.degrees(angle_err_rad) <= self.angle_deg
+        return pos_err <= self.pos and angle_err_rad * _DEGREES <= self.angle_deg
+
+
+@functools.cache
+def _scaled(tolerance: Tolerance, scale: float) -> Tolerance:
+    """:meth:`Tolerance.scaled`, made once per tolerance and scale (both few)."""
+    return Tolerance(tolerance.pos * scale, tolerance.angle_deg * scale)
 
 
 SNAP_TOLERANCE = Tolerance(pos=0.005, angle_deg=10.0)
@@ -222,6 +235,26 @@ def position_error(data: mujoco.MjData, site_a: int, site_b: int) -> float:
     return float(np.linalg.norm(data.site_xpos[site_a] - data.site_xpos[site_b]))
 
 
+def site_distance(views: DataViews, site_a: int, site_b: int) -> float:
+    """:func:`position_error` read through ``views`` (the same number)."""
+    xpos = views.site_xpos
+    dx = xpos[site_a, 0] - xpos[site_b, 0]
+    dy = xpos[site_a, 1] - xpos[site_b, 1]
+    dz = xpos[site_a, 2] - xpos[site_b, 2]
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def _resolved(mechanism: object, where: _K, resolve: Callable[[_K], _T]) -> _T:
+    """``resolve(where)`` (a mechanism's ids in a model, or views of a data),
+    computed on the first call for that model or data and kept on the
+    mechanism: task logic names its elements, the step reads them by id."""
+    kept = mechanism.__dict__.get("_ids")
+    if kept is None or kept[0] is not where:
+        kept = (where, resolve(where))
+        object.__setattr__(mechanism, "_ids", kept)  # frozen dataclasses too
+    return kept[1]
+
+
 def pose_error(data: mujoco.MjData, site_a: int, site_b: int, symmetry: int = 1) -> tuple[
     float, float
 ]:
@@ -256,15 +289,20 @@ def reduce_symmetry_rows(quats: npt.ArrayLike, symmetry: int) -> np.ndarray:
     # angle is below pi and the exact search over it alone would return it.
     lone = (near.sum(axis=1) == 1).tolist()
     first = cos.argmax(axis=1).tolist()
-    out = np.empty_like(q)
-    for i, row in enumerate(q):
+    out: list[float] = []
+    for i, row in enumerate(q.tolist()):
         if lone[i]:
             k = first[i]
         else:  # a near tie, or not finite (then every k)
             ks = np.flatnonzero(near[i]).tolist() or range(n)
-            _, k = _search_turns(_IDENTITY, row, turns, ks)
-        out[i] = _turned(row, k, n)
-    return out
+            _, k = _search_turns(_IDENTITY, q[i], turns, ks)
+        if k == 0 and all(row) and math.isfinite(sum(row)):
+            # The product with the identity turn gives back each nonzero,
+            # finite component exactly, however mju_mulQuat rounds.
+            out += row if row[0] >= 0 else [-c for c in row]
+        else:
+            out += _turned(q[i], k, n).tolist()
+    return np.fromiter(out, np.float64, len(out)).reshape(q.shape)
 
 
 def _turned(q: np.ndarray, k: int, symmetry: int) -> np.ndarray:
@@ -288,6 +326,8 @@ class AttachmentEnv(Protocol):
     @property
     def welds(self) -> Welds: ...
     @property
+    def views(self) -> DataViews: ...
+    @property
     def tolerance_scale(self) -> float: ...
     @property
     def commands(self) -> Mapping[str, _Command]: ...
@@ -301,6 +341,15 @@ def holder(env: AttachmentEnv, part: str) -> str | None:
         if env.holding(side) == part:
             return side
     return None
+
+
+class _SnapIds(NamedTuple):
+    part_site: int
+    socket_site: int
+    part_body: int
+    part_name: str
+    socket_body: int
+    weld: int
 
 
 @dataclass(frozen=True)
@@ -325,27 +374,35 @@ class SnapFit:
     a square peg)."""
     seat: bool = True
 
+    def ids(self, model: mujoco.MjModel) -> _SnapIds:
+        """The ids of the part's and the socket's sites and bodies, and the weld's."""
+        def resolve(m: mujoco.MjModel) -> _SnapIds:
+            part, socket = m.site(self.part_site), m.site(self.socket_site)
+            part_body = int(part.bodyid[0])
+            eq = m.equality(self.weld).id
+            return _SnapIds(part.id, socket.id, part_body, str(m.body(part_body).name),
+                            int(socket.bodyid[0]), eq)
+        return _resolved(self, model, resolve)
+
     def part(self, model: mujoco.MjModel) -> str:
         """The part's body name."""
-        return str(model.body(int(model.site(self.part_site).bodyid[0])).name)
+        return self.ids(model).part_name
 
     def error(self, env: AttachmentEnv) -> tuple[float, float]:
         """Position (m) and angle (rad, modulo the symmetry) error of the part's site."""
-        m = env.model
-        return pose_error(env.data, m.site(self.part_site).id, m.site(self.socket_site).id,
-                          self.symmetry)
+        ids = self.ids(env.model)
+        return pose_error(env.data, ids.part_site, ids.socket_site, self.symmetry)
 
     def within_tolerance(self, env: AttachmentEnv) -> bool:
         tol = self.tolerance.scaled(env.tolerance_scale)
-        m = env.model
+        ids = self.ids(env.model)
         # the angle (a search over the symmetric turns) only once the position holds
-        if position_error(env.data, m.site(self.part_site).id,
-                          m.site(self.socket_site).id) > tol.pos:
+        if site_distance(env.views, ids.part_site, ids.socket_site) > tol.pos:
             return False
         return tol.holds(*self.error(env))
 
     def is_snapped(self, env: AttachmentEnv) -> bool:
-        return env.welds.is_active(self.weld)
+        return bool(env.views.eq_active[self.ids(env.model).weld])
 
     def update(self, env: AttachmentEnv) -> bool:
         """Snap the part in if it is free and within tolerance; release it if a
@@ -416,9 +473,21 @@ class Screw:
     speed: float = 4 * np.pi
     """Hinge speed in rad/s while driven."""
 
+    def _views(self, data: mujoco.MjData) -> _ScrewViews:
+        """The hinge's qpos and the actuator's ctrl (views of ``data``)."""
+        def resolve(d: mujoco.MjData) -> _ScrewViews:
+            adr = int(d.model.jnt_qposadr[d.model.joint(self.joint).id])
+            act = d.model.actuator(self.actuator).id
+            return _ScrewViews(numbers(d.qpos[adr: adr + 1]), numbers(d.ctrl[act: act + 1]))
+        return _resolved(self, data, resolve)
+
     def tightness(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
-        angle = float(data.joint(self.joint).qpos[0])
-        return min(max(angle / (2 * np.pi * self.turns_to_tighten), 0.0), 1.0)
+        return self._tightness(self._views(data))
+
+    def _tightness(self, views: _ScrewViews) -> float:
+        t = views.qpos[0] / (2 * np.pi * self.turns_to_tighten)
+        t = 0.0 if 0.0 > t else t  # max, then min
+        return 1.0 if 1.0 < t else t
 
     def is_tight(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return self.tightness(model, data) >= 1.0
@@ -434,8 +503,14 @@ class Screw:
     def drive(self, model: mujoco.MjModel, data: mujoco.MjData, engaged: bool) -> None:
         """Command the hinge's speed for the next control step: ``speed`` while
         engaged and not yet tight, else zero (the actuator holds it still)."""
-        tight = self.is_tight(model, data)
-        data.actuator(self.actuator).ctrl[0] = self.speed if engaged and not tight else 0.0
+        views = self._views(data)
+        tight = self._tightness(views) >= 1.0
+        views.ctrl[0] = self.speed if engaged and not tight else 0.0
+
+
+class _ScrewViews(NamedTuple):
+    qpos: Numbers
+    ctrl: Numbers
 
 
 def drill_engaged(data: mujoco.MjData, tip_site: int, head_site: int, held: bool,
@@ -468,29 +543,48 @@ class Drill:
         """The side holding the drill, or ``None``."""
         return holder(env, self.body)
 
+    def _site(self, model: mujoco.MjModel, name: str) -> int:
+        """The id of the tip site or of a screw's head site."""
+        return _resolved(self, model, _SiteIds)[name]
+
     def tip_distance(self, env: AttachmentEnv, screw: Screw) -> float:
         """Distance from the drill's tip to a screw's head site, in metres."""
-        d, m = env.data, env.model
-        tip, head = m.site(self.tip_site).id, m.site(screw.head_site).id
-        return float(np.linalg.norm(d.site_xpos[tip] - d.site_xpos[head]))
+        m = env.model
+        return site_distance(env.views, self._site(m, self.tip_site),
+                             self._site(m, screw.head_site))
 
-    def engaged(self, env: AttachmentEnv, screw: Screw) -> bool:
-        """Held, its holder's trigger pressed, tip on the screw's head."""
-        side = self.holder(env)
+    def engaged(self, env: AttachmentEnv, screw: Screw, side: str | None = None) -> bool:
+        """Held, its holder's trigger pressed, tip on the screw's head
+        (``side``: the holder, when the caller knows it)."""
+        side = side or self.holder(env)
+        if side is None or not env.commands[side].trigger:
+            return False
         tol = self.tolerance.scaled(env.tolerance_scale)
         m = env.model
         return drill_engaged(
-            env.data, m.site(self.tip_site).id, m.site(screw.head_site).id,
-            held=side is not None, trigger=side is not None and env.commands[side].trigger,
-            tolerance=tol.pos, max_angle_deg=tol.angle_deg,
+            env.data, self._site(m, self.tip_site), self._site(m, screw.head_site),
+            held=True, trigger=True, tolerance=tol.pos, max_angle_deg=tol.angle_deg,
         )
+
+
+class _SiteIds(dict[str, int]):
+    """Site ids by name, each looked up on first use."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def __missing__(self, name: str) -> int:
+        self[name] = i = self.model.site(name).id
+        return i
 
 
 def drive_screws(env: AttachmentEnv, drill: Drill, screws: Sequence[Screw]) -> Screw | None:
     """Drive the screw the drill is engaged with (the nearest, if several)
     and hold the others still; returns the driven screw, or ``None``. Call it
     once per control step, after the grasps are updated."""
-    engaged = [s for s in screws if drill.engaged(env, s)]
+    side = drill.holder(env)
+    engaged = [s for s in screws if side is not None and drill.engaged(env, s, side)]
     target = min(engaged, key=lambda s: drill.tip_distance(env, s)) if engaged else None
     for s in screws:
         s.drive(env.model, env.data, s is target)

@@ -143,8 +143,8 @@ class ScriptedArmsEnv(LtbenchEnv):
                 add_weld(root, grasp_weld(side, part), f"{side}/palm", part)
         return grippers
 
-    def _apply_action(self, a: np.ndarray) -> None:
-        self.task_state.last_action = a.copy()
+    def _apply_action(self, a: list[float]) -> None:
+        self.task_state.last_action = np.array(a)
         super()._apply_action(a)
 
     def _arms_action(self, left: ArmPlan, right: ArmPlan) -> np.ndarray:

@@ -6,6 +6,8 @@ the task logic and rubric, the scripted expert, the perturbation hooks.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -25,6 +27,7 @@ from ltbench.envs.mechanics import (
     drive_screws,
     holder,
     pose_error,
+    site_distance,
 )
 from ltbench.envs.motion import ANGLE_READY, ArmPlan, Routing, ScriptedArmsEnv, Speeds
 from ltbench.envs.parts import add_screw, set_free_pose
@@ -116,6 +119,8 @@ QUAT_RESOLUTION = 0.001
 """Object poses are observed at a tracker's resolution: a resting part's
 sub-micrometre creep (a screw's reaction torque, contact drift) would
 otherwise tell elapsed time, and so the stage, to a linear probe."""
+_RESOLUTION = np.array([POSE_RESOLUTION_M] * 3 + [QUAT_RESOLUTION] * 4)
+"""The resolution of each column of a pose (position, quaternion)."""
 
 # ------------------------------------------------------------------ expert
 FAST = 0.12
@@ -353,6 +358,11 @@ class PupGoCarEnv(ScriptedArmsEnv):
         model = compile_model(root)
         self._ids_bit = model.geom("drill_bit").id
         self._ids_screw = {name: model.geom(name).id for name in ("roof_screw", "wheel_screw")}
+        self._car_body = model.body("car_body").id
+        self._site = {name: model.site(name).id for name in (
+            "roof_site", "roof_seat", "drill_tip", "roof_screw_head", "wheel_screw_head")}
+        self._drill_grasps = [(side, model.equality(grasp_weld(side, "drill")).id)
+                              for side in ARM_NAMES]
         return model, grippers
 
     # ------------------------------------------------------------- accessors
@@ -376,32 +386,35 @@ class PupGoCarEnv(ScriptedArmsEnv):
 
     def car_up_z(self) -> float:
         """The z component of the car body's up axis (1 upright, -1 upside down)."""
-        return float(self.data.body("car_body").xmat[8])
+        return self.views.xmat[self._car_body, 8]
 
     def car_flipped_and_stable(self) -> bool:
+        if not (self.car_up_z() <= -FLIPPED_COS and holder(self, "car_handle") is None):
+            return False
         vel = np.empty(6)
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY,
-                                 self.model.body("car_body").id, vel, 0)
-        return (self.car_up_z() <= -FLIPPED_COS and holder(self, "car_handle") is None
-                and float(np.linalg.norm(vel[3:])) < REST_SPEED
+                                 self._car_body, vel, 0)
+        return (float(np.linalg.norm(vel[3:])) < REST_SPEED
                 and float(np.linalg.norm(vel[:3])) < REST_ANG_SPEED)
 
     def roof_placed(self) -> bool:
         """The roof touches the car body with its seat site near the roof seat."""
         tol = PLACE_TOLERANCE.scaled(self.tolerance_scale)
-        m = self.model
-        if not tol.holds(*pose_error(self.data, m.site("roof_site").id,
-                                     m.site("roof_seat").id)):
+        site, seat = self._site["roof_site"], self._site["roof_seat"]
+        # the angle only once the position holds
+        if site_distance(self.views, site, seat) > tol.pos or not tol.holds(
+                *pose_error(self.data, site, seat)):
             return False
         return self._touching("roof", "car_body")
 
     def drill_on(self, head_site: str) -> bool:
         """The held drill's tip is on a screw head (trigger not needed)."""
+        if self.drill.holder(self) is None:
+            return False
         tol = DRILL_TOLERANCE.scaled(self.tolerance_scale)
-        m = self.model
-        return drill_engaged(self.data, m.site("drill_tip").id, m.site(head_site).id,
-                             held=self.drill.holder(self) is not None, trigger=True,
-                             tolerance=tol.pos, max_angle_deg=tol.angle_deg)
+        return drill_engaged(self.data, self._site["drill_tip"], self._site[head_site],
+                             held=True, trigger=True, tolerance=tol.pos,
+                             max_angle_deg=tol.angle_deg)
 
     def bit_touches(self, screw: str) -> bool:
         """Whether the drill's bit is in contact with a screw's head geom
@@ -412,7 +425,8 @@ class PupGoCarEnv(ScriptedArmsEnv):
                    for c in self.data.contact[: self.data.ncon])
 
     def drill_holders(self) -> set[str]:
-        return {side for side in ARM_NAMES if self.welds.is_active(grasp_weld(side, "drill"))}
+        active = self.views.eq_active
+        return {side for side, eq in self._drill_grasps if active[eq]}
 
     def _touching(self, body_a: str, body_b: str) -> bool:
         a, b = self.model.body(body_a).id, self.model.body(body_b).id
@@ -463,25 +477,27 @@ class PupGoCarEnv(ScriptedArmsEnv):
 
     def _milestone_holds(self, k: int) -> bool:
         """Whether milestone ``k``'s condition holds now (see the Rubric)."""
-        name = MILESTONES[k][0]
-        holders = self.drill_holders()
-        checks = {
+        return bool(self._milestone_checks[MILESTONES[k][0]]())
+
+    @functools.cached_property
+    def _milestone_checks(self) -> dict[str, Callable[[], bool]]:
+        """Each milestone's condition (see the Rubric), by name."""
+        return {
             "pick_roof": lambda: holder(self, "roof") is not None,
             "place_roof": self.roof_placed,
             "insert_roof_screw": self.roof_installed,
-            "pick_drill": lambda: bool(holders),
+            "pick_drill": lambda: bool(self.drill_holders()),
             "drill_on_roof_screw": lambda: self.drill_on("roof_screw_head"),
             "tighten_roof_screw": lambda: self.roof_screw.is_tight(self.model, self.data),
-            "hand_drill_right": lambda: holders == {"right"},
+            "hand_drill_right": lambda: self.drill_holders() == {"right"},
             "flip_car": self.car_flipped_and_stable,
             "pick_tire": lambda: holder(self, "tire") is not None,
             "insert_tire": self.tire_installed,
-            "pick_drill_again": lambda: bool(holders),
+            "pick_drill_again": lambda: bool(self.drill_holders()),
             "drill_on_wheel_screw": lambda: self.drill_on("wheel_screw_head"),
             "tighten_wheel_screw": lambda: self.wheel_screw.is_tight(self.model, self.data),
-            "hand_drill_left": lambda: holders == {"left"},
+            "hand_drill_left": lambda: self.drill_holders() == {"left"},
         }
-        return bool(checks[name]())
 
     def _rubric(self) -> RubricResult:
         key = (self.task_state.reached, self.task_state.broken)
@@ -493,14 +509,14 @@ class PupGoCarEnv(ScriptedArmsEnv):
             cached = self._rubric_cache[key] = rubric.result(self.stage_names, key[1])
         return cached
 
-    def _object_poses(self) -> np.ndarray:
+    def _object_poses(self, bodies: np.ndarray | None = None) -> np.ndarray:
         """The tracker's poses: positions rounded to ``POSE_RESOLUTION_M``,
         quaternion components to ``QUAT_RESOLUTION`` (then normalised)."""
-        poses = super()._object_poses()
         # np.rint and the row norm spelled out: what np.round(decimals=0) and
-        # np.linalg.norm(axis=1) compute, without their per-call cost
-        poses[:, :3] = np.rint(poses[:, :3] / POSE_RESOLUTION_M) * POSE_RESOLUTION_M
-        q = np.rint(poses[:, 3:] / QUAT_RESOLUTION) * QUAT_RESOLUTION
+        # np.linalg.norm(axis=1) compute, without their per-call cost; the
+        # position and the quaternion columns rounded in one pass
+        poses = np.rint(super()._object_poses(bodies) / _RESOLUTION) * _RESOLUTION
+        q = poses[:, 3:]
         poses[:, 3:] = q / np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))
         return poses
 

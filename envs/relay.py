@@ -169,7 +169,7 @@ class RelayEnv(LtbenchEnv):
     # ------------------------------------------------------------- accessors
     def press_depth(self, name: str) -> float:
         """How far a pad (or the button) is pushed down, in metres."""
-        return -float(self.data.qpos[self._press_qpos[name]])
+        return -self.views.qpos[self._press_qpos[name]]
 
     def target_xy(self, name: str) -> np.ndarray:
         return self.task_state.layout[name].copy()

@@ -12,6 +12,8 @@ at ``TABLE_Z``.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import mujoco
@@ -169,12 +171,24 @@ def quat_angle(a: np.ndarray, b: np.ndarray) -> float:
     return 2.0 * float(np.arccos(min(1.0, d)))
 
 
-def euler_delta_quat(rpy: np.ndarray) -> np.ndarray:
-    """A small world-frame rotation from roll, pitch and yaw increments."""
-    out = np.empty(4)
-    mujoco.mju_axisAngle2Quat(out, np.array([1.0, 0, 0]), float(rpy[0]))
-    for axis, angle in (((0, 1.0, 0), rpy[1]), ((0, 0, 1.0), rpy[2])):
-        q = np.empty(4)
-        mujoco.mju_axisAngle2Quat(q, np.array(axis, dtype=float), float(angle))
-        out = quat_mul(q, out)
+def euler_delta_quat(rpy: Sequence[float]) -> np.ndarray:
+    """A small world-frame rotation from roll, pitch and yaw increments: the
+    yaw turn times the pitch turn times the roll turn.
+
+    The turns are computed in Python floats (the same numbers as
+    ``mju_axisAngle2Quat``); the products are ``mju_mulQuat``'s, whose
+    arithmetic Python floats do not reproduce."""
+    roll, pitch, yaw = rpy
+    out, product = np.array(axis_turn(0, roll)), np.empty(4)
+    mujoco.mju_mulQuat(product, np.array(axis_turn(1, pitch)), out)
+    mujoco.mju_mulQuat(out, np.array(axis_turn(2, yaw)), product)
     return out
+
+
+def axis_turn(axis: int, angle: float) -> tuple[float, float, float, float]:
+    """The quaternion of a turn by ``angle`` (radians) about world axis
+    ``axis`` (0, 1, 2 for x, y, z): ``mju_axisAngle2Quat``'s numbers."""
+    if angle == 0:
+        return (1.0, 0.0, 0.0, 0.0)
+    s = math.sin(angle * 0.5)
+    return (math.cos(angle * 0.5), (axis == 0) * s, (axis == 1) * s, (axis == 2) * s)

@@ -140,7 +140,7 @@ class MechanicsEnv(LtbenchEnv):
     def _hidden(self) -> np.ndarray:
         return np.array([self.screw_tightness()])
 
-    def _object_poses(self) -> np.ndarray:
+    def _object_poses(self, bodies: np.ndarray | None = None) -> np.ndarray:
         poses = np.zeros((len(self.object_names), 7))
         for i, name in enumerate(self.object_names):
             poses[i, :3] = self.data.body(name).xpos

@@ -49,7 +49,9 @@ def test_env_figures_for_every_task_and_obs_mode(run: tuple[dict[str, Any], str,
         for mode, r in per_mode.items():
             assert _positive(r["overhead_ratio"]) and _positive(r["bare_step_ms"]), (task, mode)
             assert (r["target"] == 1.3) == (mode in ("state", "privileged"))
-            assert r["met"] == (None if r["target"] is None else r["overhead_ratio"] <= 1.3)
+            ant = doc["env_reference"]["Ant-v5"]["overhead_ratio"]
+            assert r["met"] == (None if r["target"] is None
+                                else r["overhead_ratio"] <= min(1.3, ant)), (task, mode)
         # four camera renders a step cost far more than the state observation
         assert per_mode["rgb"]["overhead_ratio"] > per_mode["state"]["overhead_ratio"]
         frames = doc["render"][task]["64x64"]["ms_per_frame"]

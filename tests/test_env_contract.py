@@ -200,6 +200,18 @@ def test_non_finite_action_names_the_indices(task_id: str) -> None:
         env.close()
 
 
+def test_huge_finite_actions_are_clipped_not_refused(task_id: str) -> None:
+    """Values whose sum overflows are finite: clipped like any other."""
+    env = _make(task_id)
+    try:
+        env.reset(seed=0)
+        action = np.zeros(ACTION_DIM)
+        action[0], action[1], action[8] = 1e308, 1e308, -1e308
+        env.step(action)
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("shape", [(ACTION_DIM - 1,), (1, ACTION_DIM), (2 * ACTION_DIM,)])
 def test_wrong_action_shape(task_id: str, shape: tuple[int, ...]) -> None:
     env = _make(task_id)

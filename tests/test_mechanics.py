@@ -26,10 +26,13 @@ from ltbench.envs.mechanics import (
     Welds,
     drill_engaged,
     pose_error,
+    position_error,
     reduce_symmetry,
+    reduce_symmetry_rows,
+    site_distance,
 )
 from ltbench.envs.parts import set_free_pose, set_site_pose
-from ltbench.envs.scene import PALM_HALF, quat_angle
+from ltbench.envs.scene import PALM_HALF, axis_quat, quat_angle
 
 SIDE = "right"
 ARM = 8
@@ -453,6 +456,44 @@ def test_pose_error_and_symmetry_reduction() -> None:
     assert Tolerance(0.005, 10.0).holds(0.004, np.radians(9.0))
     assert not Tolerance(0.005, 10.0).holds(0.004, np.radians(11.0))
     assert callable(pose_error)
+
+
+def test_symmetry_rows_give_reduce_symmetrys_numbers() -> None:
+    """Bit for bit, row by row: random orientations, yaw-only ones (exact
+    zeros in x and y), exact ties between two turns (45 degrees for a square),
+    a negative w, and the identity."""
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(100, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    yaws = [axis_quat((0, 0, 1), a) for a in (0.3, -0.3, np.pi / 4, -np.pi / 4, np.pi / 2,
+                                                 np.pi, 3.0, 0.0)]
+    rows = np.vstack([q, yaws, [[-1.0, 0, 0, 0], [0, 0, 0, 1.0], [-0.5, 0.5, -0.5, 0.5]]])
+    for symmetry in (1, 2, 4, 36):
+        expected = np.array([reduce_symmetry(row, symmetry) for row in rows])
+        assert reduce_symmetry_rows(rows, symmetry).tobytes() == expected.tobytes(), symmetry
+
+
+def test_site_distance_is_the_position_error(env: MechanicsEnv) -> None:
+    run(env, action(dz=-0.3), 20)
+    sites = range(env.model.nsite)
+    for a in sites:
+        for b in sites:
+            assert site_distance(env.views, a, b) == position_error(env.data, a, b)
+
+
+def test_holding_follows_a_weld_switched_directly(env: MechanicsEnv) -> None:
+    """``holding`` reads the welds' flags each time, however they were set."""
+    peg = env.peg.body
+    assert env.holding(SIDE) is None
+    env.welds.activate(grasp_weld(SIDE, peg))
+    assert env.holding(SIDE) == peg and env.holding("left") is None
+    snapshot = env.get_state()
+    env.data.eq_active[env.welds.id(grasp_weld(SIDE, peg))] = 0
+    assert env.holding(SIDE) is None
+    env.set_state(snapshot)
+    assert env.holding(SIDE) == peg
+    env.reset(seed=0)
+    assert env.holding(SIDE) is None
 
 
 def test_random_actions_stay_stable() -> None:

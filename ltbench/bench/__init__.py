@@ -183,7 +183,9 @@ def _env_lines(doc: dict[str, Any]) -> list[str]:
     rows = [(t, m, r) for t, per in doc["env"].items() for m, r in per.items()]
     rows += [(f"{t} (gym)", "-", r) for t, r in doc["env_reference"].items()]
     for task, mode, r in rows:
-        target = f"<= {r['target']} {_met(r['met'])}" if r.get("target") else "-"
+        target = "-"
+        if r.get("target"):
+            target = f"<= {r['target']} and Ant-v5's {r['ant_v5_ratio']:.2f}: {_met(r['met'])}"
         lines.append(f"{task:<14} {mode:<11} {r['env_step_ms']:>7.3f} "
                      f"{r['bare_step_ms']:>8.3f} {r['overhead_ratio']:>6.2f}  {target}")
     for task, r in doc["render"].items():

@@ -9,7 +9,9 @@ once; each repeat replays them through ``env.step`` and then bare, back to
 back, and the figure is the median of the repeats' ratios. Gymnasium's
 ``Ant-v5`` is measured the same way in the same run (seeded random actions,
 ``data.ctrl`` then ``frame_skip`` substeps), as a reference for what a
-gymnasium MuJoCo env costs over its physics.
+gymnasium MuJoCo env costs over its physics. A state-mode figure meets its
+target (``met``) at or below both ``STATE_TARGET`` and Ant-v5's ratio of
+the same run (``ant_v5_ratio``).
 """
 
 from __future__ import annotations
@@ -160,6 +162,10 @@ def bench_env(tasks: Sequence[str], obs_modes: Sequence[str], steps: int, repeat
             per_task[name][mode] = env_overhead(task, mode, steps=n, repeats=repeats)
         render[name] = render_cost(task, frames=render_frames)
     log("env: gymnasium Ant-v5")
-    return {"env": per_task,
-            "env_reference": {"Ant-v5": gymnasium_overhead("Ant-v5", steps, repeats)},
-            "render": render}
+    ant = gymnasium_overhead("Ant-v5", steps, repeats)
+    for per_mode in per_task.values():  # the target: at most 1.3 and at most Ant-v5's
+        for r in per_mode.values():
+            if r["target"] is not None:
+                r["ant_v5_ratio"] = ant["overhead_ratio"]
+                r["met"] = r["overhead_ratio"] <= min(r["target"], ant["overhead_ratio"])
+    return {"env": per_task, "env_reference": {"Ant-v5": ant}, "render": render}
