@@ -24,7 +24,8 @@ SHRUNK = ["--steps", "4", "--image-steps", "1", "--repeats", "1", "--render-fram
           "--positions", "16,2048", "--latency-repeats", "2", "--rollout-steps", "1",
           "--tbptt-contexts", "64,128", "--full-bptt-contexts", "32,64", "--segment", "16",
           "--memory-policies", "robottt",
-          "--train-steps", "1", "--episodes", "2", "--eval-episodes", "1"]
+          "--train-steps", "1", "--episodes", "2", "--eval-episodes", "2",
+          "--num-envs", "2", "--vector-repeats", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +105,9 @@ def test_sweep_figures(run: tuple[dict[str, Any], str, Path]) -> None:
         assert pool["episodes"] == 2 and _positive(pool["episodes_per_hour"])
     assert _positive(sweep["local_pool"]["speedup_2_1"])
     vec = sweep["vector_eval"]
-    assert vec["episodes"] == 1 and vec["steps"] > 0 and _positive(vec["speedup"])
+    assert vec["episodes"] == 2 and vec["num_envs"] == 2 and vec["env_threads"] == 2
+    assert vec["steps"] > 0 and _positive(vec["speedup"]) and _positive(vec["speedup_threaded"])
+    assert "vector_speedup_8" not in sweep  # only 8 episodes on 8 environments give it
 
 
 def test_machine_and_files(run: tuple[dict[str, Any], str, Path]) -> None:

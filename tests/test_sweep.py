@@ -518,3 +518,16 @@ def test_ray_rows_reach_the_folder_as_episodes_end_even_if_the_worker_dies(
         local_ray.get(plays_two_then_dies.remote(rows))
     _drain(rows, tmp_path)
     assert [r["eval_seed"] for r in read_rows(tmp_path / "results.csv")] == ["1", "2"]
+
+
+def test_env_threads_share_the_cores_among_the_jobs_at_once(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from ltbench.experiments.sweep import run
+
+    monkeypatch.setattr(run.os, "sched_getaffinity", lambda _: {0, 1})
+    assert run.env_threads("local", workers=1, jobs=5) == 2  # one job at a time: both cores
+    assert run.env_threads("local", workers=2, jobs=5) == 1  # two side by side: one each
+    assert run.env_threads("local", workers=2, jobs=1) == 2  # one job, the other worker idle
+    assert run.env_threads("ray", workers=1, jobs=1) == 1
+    monkeypatch.setattr(run.os, "sched_getaffinity", lambda _: {0})
+    assert run.env_threads("local", workers=1, jobs=1) == 1

@@ -9,7 +9,7 @@ import pytest
 from ltbench.core.errors import ConfigError
 from ltbench.core.types import EpisodeResult
 from ltbench.evaluation.rollout import run_episodes
-from ltbench.evaluation.vector import run_episodes_vector
+from ltbench.evaluation.vector import ThreadedVectorEnv, make_vector_env, run_episodes_vector
 
 SEED = 1_000_000
 HZ = {"control_hz": 5}
@@ -55,6 +55,31 @@ def test_learned_policy_in_a_batch_plays_the_same_episodes(
                                    num_envs=8, env_kwargs=HZ))  # capped at 3 envs
     assert [record(r, with_hash=False) for r in vec] == [
         record(r, with_hash=False) for r in single_step_sequential]
+
+
+def test_threaded_vector_env_plays_the_same_episodes_bit_for_bit() -> None:
+    """Environments stepped in two threads: the same episodes, hashes and
+    order as in the plain vector env (a learned policy, batched, and the
+    expert with a perturbation and a second episode on one environment)."""
+    for policy, kwargs in (("single_step", {}),
+                           ("expert", {"perturb": "push_gripper", "configs": [0, 0, 0]})):
+        plain, threaded = (
+            list(run_episodes_vector("Relay-v0", policy, seed=SEED, episodes=3, num_envs=2,
+                                     env_threads=threads, env_kwargs=HZ, **kwargs))
+            for threads in (1, 2))
+        assert [record(r) for r in threaded] == [record(r) for r in plain], policy
+    envs = make_vector_env("Relay-v0", 3, env_threads=2)
+    try:
+        assert isinstance(envs, ThreadedVectorEnv) and envs.threads == 2
+    finally:
+        envs.close()
+
+
+def test_threaded_env_refuses_images() -> None:
+    with pytest.raises(ConfigError, match="env_threads > 1 needs an observation without images"):
+        make_vector_env("Relay-v0", 2, obs_mode="rgb", env_threads=2)
+    with pytest.raises(ConfigError, match="env_threads must be >= 1, got 0"):
+        make_vector_env("Relay-v0", 2, env_threads=0)
 
 
 def test_bad_arguments_raise() -> None:

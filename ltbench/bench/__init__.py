@@ -75,7 +75,12 @@ class Sizes:
     """sweep: episodes of each local-pool run."""
     vector_episodes: int = 8
     """sweep: episodes of each evaluation (one env at a time, then a vector env)."""
-    num_envs: int = 4
+    num_envs: int = 8
+    """sweep: environments of the vector env."""
+    env_threads: int = 2
+    """sweep: threads that step the vector env's environments (the threaded run)."""
+    vector_repeats: int = 3
+    """sweep: interleaved repeats of the three evaluations."""
 
     def __post_init__(self) -> None:
         counts = {k: v for k, v in asdict(self).items() if isinstance(v, int)}
@@ -160,7 +165,7 @@ def _run_section(doc: dict[str, Any], section: str, sizes: Sizes, tasks: Sequenc
         from ltbench.bench.sweep import bench_sweep
 
         doc["sweep"] = bench_sweep(sizes.sweep_episodes, sizes.vector_episodes, sizes.num_envs,
-                                   log)
+                                   sizes.env_threads, sizes.vector_repeats, log)
 
 
 def _met(flag: bool | None) -> str:
@@ -236,4 +241,9 @@ def _sweep_lines(doc: dict[str, Any]) -> list[str]:
             f"with 1 worker, {pool['workers_2']['episodes_per_hour']:.0f} with 2 "
             f"(x{pool['speedup_2_1']:.2f})",
             f"vector eval ({vec['num_envs']} envs): {vec['vector_s']:.1f} s against "
-            f"{vec['one_at_a_time_s']:.1f} s one at a time (x{vec['speedup']:.2f})"]
+            f"{vec['one_at_a_time_s']:.1f} s one at a time (x{vec['speedup']:.2f}); "
+            f"stepped in {vec['env_threads']} threads {vec['vector_threaded_s']:.1f} s "
+            f"(x{vec['speedup_threaded']:.2f}"
+            + (f", target {doc['sweep']['vector_speedup_8_target']} "
+               f"{_met(doc['sweep']['vector_speedup_8_met'])})"
+               if "vector_speedup_8" in doc["sweep"] else ")")]

@@ -7,16 +7,22 @@
 - :func:`ltbench.evaluation.vector.run_episodes_vector` against
   :func:`ltbench.evaluation.rollout.run_episodes` (one environment at a time): the same
   episodes of an untrained ``single_step`` policy at ``tiny``, wall time
-  of each and their ratio.
+  of each and their ratio, with the vector env's environments stepped in
+  the calling thread and then in ``env_threads`` threads
+  (:class:`ltbench.evaluation.vector.ThreadedVectorEnv`), the three
+  interleaved over repeats (the median of each repeat's ratio).
 """
 
 from __future__ import annotations
 
+import statistics
 import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
 
+VECTOR_TARGET = 2.5
+"""8 episodes on 8 environments at least this many times as fast as one at a time."""
 POOL_LABELS = 4
 """Labels (so jobs) of the pool's sweep, at most: enough to keep 2 workers busy."""
 
@@ -42,9 +48,13 @@ def pool_throughput(workers: int, episodes: int, task: str = "Relay-v0") -> dict
             "workers": workers, "jobs": labels}
 
 
-def vector_eval(episodes: int, num_envs: int, policy: str = "single_step",
-                task: str = "Relay-v0", seed: int = 0) -> dict[str, Any]:
-    """Wall time of the same episodes one at a time and in a vector env."""
+def vector_eval(episodes: int, num_envs: int, env_threads: int, repeats: int = 3,
+                policy: str = "single_step", task: str = "Relay-v0",
+                seed: int = 0) -> dict[str, Any]:
+    """Wall time of the same episodes one at a time, in a vector env, and in
+    a vector env whose environments step in ``env_threads`` threads,
+    interleaved ``repeats`` times: the medians, and the medians of each
+    repeat's speedups."""
     from ltbench.core.presets import preset
     from ltbench.evaluation.rollout import run_episodes
     from ltbench.evaluation.vector import run_episodes_vector
@@ -55,23 +65,43 @@ def vector_eval(episodes: int, num_envs: int, policy: str = "single_step",
         "seed": seed, "episodes": episodes, "env_kwargs": {"control_hz": p.control_hz},
         "policy_kwargs": {"model": model_overrides(p, policy)},
     }
-    t0 = time.perf_counter()
-    one = list(run_episodes(task, policy, **kwargs))
-    one_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    vec = list(run_episodes_vector(task, policy, num_envs=num_envs, **kwargs))
-    vec_s = time.perf_counter() - t0
-    steps = sum(r.steps for r in one)
-    if steps != sum(r.steps for r in vec):
-        raise RuntimeError("bench sweep: the vector env played other episodes than one at a time")
-    return {"one_at_a_time_s": one_s, "vector_s": vec_s, "speedup": one_s / vec_s,
-            "episodes": episodes, "num_envs": num_envs, "steps": steps, "policy": policy,
-            "preset": "tiny", "task": task}
+    runs: dict[str, Callable[[], list[Any]]] = {
+        "one_at_a_time": lambda: list(run_episodes(task, policy, **kwargs)),
+        "vector": lambda: list(run_episodes_vector(task, policy, num_envs=num_envs, **kwargs)),
+        "vector_threaded": lambda: list(run_episodes_vector(
+            task, policy, num_envs=num_envs, env_threads=env_threads, **kwargs)),
+    }
+    walls: dict[str, list[float]] = {name: [] for name in runs}
+    steps: list[int] = []
+    for _ in range(repeats):
+        for name, play in runs.items():
+            t0 = time.perf_counter()
+            results = play()
+            walls[name].append(time.perf_counter() - t0)
+            if not steps:
+                steps = [r.steps for r in results]
+            elif [r.steps for r in results] != steps:
+                raise RuntimeError(f"bench sweep: {name} played other episodes than "
+                                   "one at a time")
+    one = walls["one_at_a_time"]
+    return {"one_at_a_time_s": statistics.median(one),
+            "vector_s": statistics.median(walls["vector"]),
+            "vector_threaded_s": statistics.median(walls["vector_threaded"]),
+            "speedup": statistics.median(
+                [a / b for a, b in zip(one, walls["vector"], strict=True)]),
+            "speedup_threaded": statistics.median(
+                [a / b for a, b in zip(one, walls["vector_threaded"], strict=True)]),
+            "episodes": episodes, "num_envs": num_envs, "env_threads": env_threads,
+            "repeats": repeats, "steps": sum(steps), "policy": policy, "preset": "tiny",
+            "task": task}
 
 
-def bench_sweep(episodes: int, vector_episodes: int, num_envs: int,
-                log: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
-    """The ``sweep`` section."""
+def bench_sweep(episodes: int, vector_episodes: int, num_envs: int, env_threads: int,
+                repeats: int = 3, log: Callable[[str], None] = lambda _: None,
+                ) -> dict[str, Any]:
+    """The ``sweep`` section. With 8 episodes on 8 environments (the default
+    sizes) it also gives ``vector_speedup_8``, the threaded vector env's
+    speedup over one env at a time, against ``VECTOR_TARGET``."""
     out: dict[str, Any] = {"local_pool": {}}
     for workers in (1, 2):
         log(f"sweep: local pool, {workers} worker(s)")
@@ -80,5 +110,9 @@ def bench_sweep(episodes: int, vector_episodes: int, num_envs: int,
     pool["speedup_2_1"] = (pool["workers_2"]["episodes_per_hour"]
                            / pool["workers_1"]["episodes_per_hour"])
     log("sweep: vector-env evaluation")
-    out["vector_eval"] = vector_eval(vector_episodes, num_envs)
+    vec = out["vector_eval"] = vector_eval(vector_episodes, num_envs, env_threads, repeats)
+    if vector_episodes == num_envs == 8:
+        out["vector_speedup_8"] = vec["speedup_threaded"]
+        out["vector_speedup_8_target"] = VECTOR_TARGET
+        out["vector_speedup_8_met"] = vec["speedup_threaded"] >= VECTOR_TARGET
     return out

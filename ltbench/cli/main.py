@@ -379,7 +379,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         tbptt_contexts=args.tbptt_contexts, full_bptt_contexts=args.full_bptt_contexts,
         segment=args.segment, memory_policies=args.memory_policies,
         train_steps=args.train_steps, sweep_episodes=args.episodes,
-        vector_episodes=args.eval_episodes)
+        vector_episodes=args.eval_episodes, num_envs=args.num_envs,
+        env_threads=args.env_threads, vector_repeats=args.vector_repeats)
     doc = bench.run(sections, sizes, tasks, args.obs_modes.split(","), log=_bench_log)
     if args.out:
         out = Path(args.out)
@@ -590,7 +591,10 @@ def build_parser() -> ArgumentParser:
             ("--memory-policies", _str_list, "train: policies whose peak memory is measured"),
             ("--train-steps", positive_int, "train: timed steps per policy"),
             ("--episodes", positive_int, "sweep: episodes per local-pool run"),
-            ("--eval-episodes", positive_int, "sweep: episodes per evaluation mode")):
+            ("--eval-episodes", positive_int, "sweep: episodes per evaluation mode"),
+            ("--num-envs", positive_int, "sweep: environments of the vector env"),
+            ("--env-threads", positive_int, "sweep: threads stepping them (threaded run)"),
+            ("--vector-repeats", positive_int, "sweep: interleaved repeats of the evaluations")):
         dest = flag[2:].replace("-", "_")
         value = d[dest]
         shown = ",".join(map(str, value)) if isinstance(value, tuple) else value

@@ -22,9 +22,14 @@ vector env here is built with ``autoreset_mode=DISABLED`` and resets a
 finished environment itself, seeded, through ``reset(options={"reset_mask":
 ...})``; the final observation of an episode is then the one ``step``
 returned. Once no episodes are left, an environment whose episode ended
-repeats its last episode as filler, which is stepped but never reported,
-until the last real episode ends (a disabled-autoreset vector env steps
-every environment).
+is reset to its last episode as filler, never reported, and marked idle
+(:class:`ThreadedVectorEnv` ``idle``): it is not stepped again, and its
+observation stays as the reset left it, until the last real episode ends.
+
+Threads. :func:`make_vector_env`'s ``env_threads`` steps the environments
+in a pool of threads (:class:`ThreadedVectorEnv`): MuJoCo's physics runs
+outside Python's GIL, so on two cores the environments' steps overlap.
+An episode does not depend on the thread count.
 
 Timing differs from the sequential runner by construction: ``wall_s`` is
 the episode's wall-clock time with its neighbours stepping beside it, and
@@ -71,10 +76,14 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
+import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from gymnasium.vector.utils import iterate
 
 from ltbench.core.errors import ConfigError
 from ltbench.core.policy import Policy, make_policy
@@ -129,13 +138,98 @@ class _Slot:
 
 
 def make_vector_env(task: str, num_envs: int, *, mode: str = "language",
-                    obs_mode: str = "state", **env_kwargs: Any) -> Any:
-    """``num_envs`` copies of a task in a ``SyncVectorEnv`` without autoreset."""
-    from gymnasium.vector import AutoresetMode, SyncVectorEnv
-
+                    obs_mode: str = "state", env_threads: int = 1, **env_kwargs: Any) -> Any:
+    """``num_envs`` copies of a task in a :class:`ThreadedVectorEnv`, stepped
+    in ``env_threads`` threads (more than one only for observations without
+    images: a renderer's GL context belongs to the thread that made it)."""
+    if env_threads < 1:
+        raise ConfigError(f"env_threads must be >= 1, got {env_threads}")
+    if env_threads > 1 and "rgb" in obs_mode:
+        raise ConfigError("env_threads > 1 needs an observation without images, "
+                          f"got obs_mode {obs_mode!r}")
     factory = functools.partial(make_env, task, mode=mode, obs_mode=obs_mode, **env_kwargs)
-    return SyncVectorEnv([factory for _ in range(num_envs)],
+    return ThreadedVectorEnv([factory for _ in range(num_envs)], env_threads)
+
+
+class _Prestepped(gym.Wrapper[Any, Any, Any, Any]):
+    """An environment whose next ``step`` returns the result of a step taken
+    ahead (:meth:`prestep`, in a worker thread), or, while it is idle, its
+    last observation again without a step."""
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        super().__init__(env)
+        self.ready: tuple[Any, ...] | None = None
+        self.last_obs: Any = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.last_obs = obs
+        return obs, info
+
+    def prestep(self, action: Any, idle: bool) -> None:
+        if idle:
+            self.ready = (self.last_obs, 0.0, False, False, {})
+        else:
+            self.ready = self.env.step(action)
+            self.last_obs = self.ready[0]
+
+    def step(self, action: Any) -> tuple[Any, ...]:
+        ready, self.ready = self.ready, None
+        if ready is None:
+            self.prestep(action, idle=False)
+            ready, self.ready = self.ready, None
+        assert ready is not None
+        return ready
+
+
+class ThreadedVectorEnv(SyncVectorEnv):
+    """A ``SyncVectorEnv`` (autoreset disabled) whose environments take their
+    steps in a pool of ``threads`` threads (one: in the calling thread), and
+    skip them while they are marked ``idle``.
+
+    MuJoCo's ``mj_step`` releases Python's GIL, so the physics of several
+    environments runs on several cores while the policy still acts for the
+    whole batch in the calling thread. Each environment is stepped by one
+    thread with its own action, so an episode is the same, bit for bit, as in
+    a ``SyncVectorEnv``; gymnasium's ``step`` then batches the results.
+
+    ``idle[i]`` (set by the caller) marks an environment whose steps nobody
+    reads, the episode loop's filler: it returns its last observation again,
+    with no reward and no end, and costs no physics."""
+
+    def __init__(self, env_fns: Sequence[Callable[[], Any]], threads: int) -> None:
+        super().__init__([functools.partial(_prestepped, f) for f in env_fns],
                          autoreset_mode=AutoresetMode.DISABLED)
+        self.threads = threads
+        self.idle = np.zeros(self.num_envs, bool)
+        self._prestepped = cast(list[_Prestepped], self.envs)
+        self._pool = (ThreadPoolExecutor(threads, thread_name_prefix="ltbench-env")
+                      if threads > 1 and self.num_envs > 1 else None)
+
+    def step(self, actions: Any) -> Any:
+        steps = list(zip(self._prestepped, iterate(self.action_space, actions),
+                         self.idle.tolist(), strict=True))
+        if self._pool is None:
+            _step_all(steps)
+        else:  # one task a thread, each a run of environments: few hand-overs of the GIL
+            share = -(-len(steps) // self.threads)
+            list(self._pool.map(_step_all, [steps[k: k + share]
+                                            for k in range(0, len(steps), share)]))
+        return super().step(actions)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+        super().close_extras(**kwargs)
+
+
+def _step_all(steps: Sequence[tuple[_Prestepped, Any, bool]]) -> None:
+    for env, action, idle in steps:
+        env.prestep(action, idle)
+
+
+def _prestepped(make: Callable[[], Any]) -> _Prestepped:
+    return _Prestepped(make())
 
 
 def run_episodes_vector(
@@ -145,6 +239,7 @@ def run_episodes_vector(
     seed: int,
     episodes: int = 1,
     num_envs: int = 4,
+    env_threads: int = 1,
     mode: str = "language",
     obs_mode: str = "state",
     perturb: str | None = None,
@@ -158,13 +253,14 @@ def run_episodes_vector(
     ``min(num_envs, episodes)`` environments side by side (arguments as
     :func:`ltbench.evaluation.rollout.run_episodes`; no video). ``policy`` may also be a
     builder, ``build(vector_env, num_envs)``, of a policy that is not
-    registered (``policy_kwargs`` are then not used)."""
+    registered (``policy_kwargs`` are then not used). ``env_threads`` > 1
+    steps the environments in that many threads (:class:`ThreadedVectorEnv`)."""
     per_episode = episode_options(episodes, perturb=perturb, options=options,
                                   configs=configs, split=split)
     planned = [_Planned(seed + i, opts) for i, opts in enumerate(per_episode)]
-    yield from _play(task, policy, planned, seed=seed,
-                     num_envs=num_envs, mode=mode, obs_mode=obs_mode, env_kwargs=env_kwargs,
-                     policy_kwargs=policy_kwargs)
+    yield from _play(task, policy, planned, seed=seed, num_envs=num_envs,
+                     env_threads=env_threads, mode=mode, obs_mode=obs_mode,
+                     env_kwargs=env_kwargs, policy_kwargs=policy_kwargs)
 
 
 def run_prefix_episodes(
@@ -173,6 +269,7 @@ def run_prefix_episodes(
     plan: Sequence[Takeover],
     *,
     num_envs: int = 4,
+    env_threads: int = 1,
     horizon: str = "stage",
     mode: str = "language",
     obs_mode: str = "state",
@@ -189,7 +286,8 @@ def run_prefix_episodes(
     with the stage the policy took over in) or ``episode``. Each result's
     ``extra`` holds ``prefix`` (``"expert"``), ``takeover_stage``,
     ``takeover_step``, ``takeover_completed`` and ``takeover_outcome``. ``env_kwargs`` should give
-    the ``control_hz`` the plan was made at.
+    the ``control_hz`` the plan was made at; ``env_threads`` as in
+    :func:`run_episodes_vector`.
     """
     if horizon not in HORIZONS:
         raise ConfigError(f"horizon must be one of {', '.join(HORIZONS)}, got {horizon!r}")
@@ -199,19 +297,19 @@ def run_prefix_episodes(
     base = reset_options(perturb, options)
     planned = [_Planned(t.seed, base if t.config is None else {**base, "config": t.config}, t)
                for t in plan]
-    yield from _play(task, policy, planned, seed=plan[0].seed, num_envs=num_envs, mode=mode,
-                     obs_mode=obs_mode, env_kwargs=env_kwargs, policy_kwargs=policy_kwargs,
-                     horizon=horizon)
+    yield from _play(task, policy, planned, seed=plan[0].seed, num_envs=num_envs,
+                     env_threads=env_threads, mode=mode, obs_mode=obs_mode,
+                     env_kwargs=env_kwargs, policy_kwargs=policy_kwargs, horizon=horizon)
 
 
 def _play(task: str, policy: PolicyArg, plan: list[_Planned], *, seed: int, num_envs: int,
-          mode: str, obs_mode: str, env_kwargs: dict[str, Any] | None,
+          env_threads: int, mode: str, obs_mode: str, env_kwargs: dict[str, Any] | None,
           policy_kwargs: dict[str, Any] | None, horizon: str = "stage",
           ) -> Iterator[EpisodeResult]:
     if num_envs < 1:
         raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
     envs = make_vector_env(task, min(num_envs, len(plan)), mode=mode, obs_mode=obs_mode,
-                           **(env_kwargs or {}))
+                           env_threads=env_threads, **(env_kwargs or {}))
     try:
         if isinstance(policy, str):
             pol = make_policy(policy, envs, seed=seed, **(policy_kwargs or {}))
@@ -261,6 +359,7 @@ class _Loop:
                 nxt = next(upcoming, None)
                 slots[i] = (_Slot(nxt, self.plan[nxt]) if nxt is not None
                             else _Slot(None, slots[i].plan))
+                envs.idle[i] = nxt is None  # filler: reset, never stepped again
             if done.any() and any(s.index is not None for s in slots):
                 obs = self._reset(slots, done)
             while emitted in finished:

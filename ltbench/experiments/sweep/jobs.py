@@ -38,6 +38,8 @@ class Job:
     takeovers: tuple[tuple[Any, ...] | None, ...] = ()
     """Per prefix cell, the takeovers (:class:`ltbench.evaluation.takeover.Takeover`) still
     to play, one per ``todo`` entry; ``None`` for a cell of full episodes."""
+    env_threads: int = 1
+    """Threads that step the takeovers' environments (:func:`env_threads`)."""
 
     @property
     def training(self) -> Training | None:
@@ -171,7 +173,8 @@ def run_job(job: Job, out: str | None, backend: str = "local", rows: Any = None)
         t0, played = time.time(), []
         error: BaseException | None = None
         try:
-            for row in evaluate(cell, checkpoint, todo, job.cell_takeovers(k)):
+            for row in evaluate(cell, checkpoint, todo, job.cell_takeovers(k),
+                                env_threads=job.env_threads):
                 sink.row(row)
                 played.append(row["eval_seed"])
         except Exception as err:  # recorded; the sweep goes on
@@ -220,9 +223,11 @@ def _runs(seeds: Sequence[int]) -> Iterator[tuple[int, int]]:
 
 
 def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int],
-             takeovers: Sequence[Any] | None = None) -> Iterator[dict[str, Any]]:
+             takeovers: Sequence[Any] | None = None, env_threads: int = 1,
+             ) -> Iterator[dict[str, Any]]:
     """One results row per episode of ``cell`` on ``seeds``, as each finishes
-    (with ``takeovers``, one per expert-prefix takeover instead).
+    (with ``takeovers``, one per expert-prefix takeover instead, their
+    environments stepped in ``env_threads`` threads, one with images).
 
     Episode ``s`` depends on its seed alone (the environment and the policy
     are reseeded at every reset), so playing a subset after a kill gives the
@@ -236,7 +241,9 @@ def evaluate(cell: Cell, checkpoint: Path | None, seeds: Sequence[int],
         kwargs["checkpoint"] = str(checkpoint)
     if takeovers is not None:
         for r in run_prefix_episodes(cell.task, cell.policy, list(takeovers),
-                                     num_envs=PREFIX_ENVS, mode=cell.mode,
+                                     num_envs=PREFIX_ENVS,
+                                     env_threads=1 if "rgb" in cell.obs_mode else env_threads,
+                                     mode=cell.mode,
                                      obs_mode=cell.obs_mode,
                                      perturb=cell.perturbation or None,
                                      env_kwargs={"control_hz": cell.control_hz},

@@ -10,7 +10,7 @@ import json
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -159,6 +159,22 @@ def check_folder_spec(folder: Path, spec: SweepSpec, add_cells: bool = False) ->
             "folder" + ("" if add_cells else ", or add cells with --add-cells"))
 
 
+def env_threads(backend: str, workers: int, jobs: int) -> int:
+    """Threads that step each job's takeover environments: the cores this
+    process may use, shared among the jobs that run at once (local backend),
+    one on Ray (each task holds one CPU).
+
+    The rule is measured (README, "ltbench bench"): the environments'
+    physics runs outside Python's GIL, so a job alone on two cores plays its
+    batched takeovers faster with its environments stepped in two threads,
+    while two jobs side by side already fill both cores with one thread
+    each. Training keeps one torch thread either way."""
+    if backend != "local":
+        return 1
+    at_once = max(1, min(workers, jobs))
+    return max(1, len(os.sched_getaffinity(0)) // at_once)
+
+
 def run_sweep(spec: SweepSpec, out: str | os.PathLike[str], *, backend: str = "local",
               workers: int = 2, address: str | None = None, cache: str | None = None,
               progress: bool = True, log: Callable[[str], None] | None = None,
@@ -185,8 +201,11 @@ def run_sweep(spec: SweepSpec, out: str | os.PathLike[str], *, backend: str = "l
     root = Path(cache).resolve() if cache else cache_root().resolve()
     plans = takeover_plans(cells, root, workers, log)
     jobs = plan_jobs(cells, done, root, spec.probe, spec.probe_episodes, folder, plans)
+    threads = env_threads(backend, workers, len(jobs))
+    jobs = [replace(job, env_threads=threads) for job in jobs]
     append_jsonl(folder / "sweeps.jsonl", [{
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "backend": backend, "workers": workers,
+        "env_threads": threads,
         "code_version": code_version(), "spec": spec.as_dict(),
         "cells": [c.cell_id for c in cells]}])
     todo_cells = sum(len(j.cells) for j in jobs)
