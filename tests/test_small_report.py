@@ -85,6 +85,14 @@ def test_paper_table_says_what_was_not_run(root: Path) -> None:
     assert "L900 0.700" in table and "L16 0.300" in table
 
 
+def test_stage_table_counts_each_stages_outcomes(root: Path) -> None:
+    lines = small.stage_table(root).splitlines()
+    assert lines[0] == "| PupGoCar-v0: policy | context | `hand_drill_left` |"
+    # completed / wrong branch / other failures, pooled over training seeds
+    assert "| single_step | 1 | 6 / 8 / 6 |" in lines
+    assert "| robottt | 900 | 7 / 1 / 2 |" in lines and "| expert | - | 10 / 0 / 0 |" in lines
+
+
 def test_an_empty_run_renders_a_placeholder(tmp_path: Path) -> None:
     assert "no cell has finished" in small.takeover_table(tmp_path)
     assert small.draw_plots(tmp_path, tmp_path / "docs") == []

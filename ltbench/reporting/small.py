@@ -164,6 +164,34 @@ def takeover_table(root: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def stage_table(root: Path) -> str:
+    """Per task, one row per policy and context, one column per takeover
+    stage: completed / wrong branch / other failures (motor failure, broken
+    rule) of that stage's takeovers. A stage that no learned policy
+    completes is a floor of the measurement, whatever the memory."""
+    by_task: dict[str, list[Cell]] = defaultdict(list)
+    for c in takeover_cells(root):
+        by_task[c.task].append(c)
+    blocks = []
+    for task, cells in by_task.items():
+        stages = sorted({r["takeover_stage"] for c in cells for r in c.rows},
+                        key=lambda s: min(int(r["takeover_step"] or 0) for c in cells
+                                          for r in c.rows if r["takeover_stage"] == s))
+        lines = [f"| {task}: policy | context | " + " | ".join(f"`{s}`" for s in stages) + " |",
+                 "|---|---|" + "---|" * len(stages)]
+        for c in cells:
+            counts = {s: Counter(r["takeover_outcome"] for r in c.rows
+                                 if r["takeover_stage"] == s) for s in stages}
+            lines.append(f"| {c.policy} | {_context(c)} | " + " | ".join(
+                f"{n['completed']} / {n['wrong_branch']} / "
+                f"{sum(n.values()) - n['completed'] - n['wrong_branch']}"
+                for n in counts.values()) + " |")
+        blocks.append("\n".join(lines))
+    if not blocks:
+        return "(no cell has finished yet)\n"
+    return "\n\n".join(blocks) + "\n"
+
+
 def _longest(cells: Sequence[Cell], policy: str) -> Cell | None:
     mine = [c for c in cells if c.policy == policy]
     return max(mine, key=lambda c: c.context_length) if mine else None
