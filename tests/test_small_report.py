@@ -36,7 +36,8 @@ def _cell(folder: Path, policy: str, context: int, seed: str, wins: int, wrong: 
     if probe_correct is not None:
         name = f"probes/{policy}-L{context}-s{seed}.json"
         (folder / "probes").mkdir(exist_ok=True)
-        decisions = [{"distance": 3 + i, "correct": i < probe_correct} for i in range(20)]
+        decisions = [{"distance": 3 + i, "correct": i < probe_correct, "stage": "tighten",
+                      "alt_stage": "hand_over" if i % 2 else "drill_on"} for i in range(20)]
         (folder / name).write_text(json.dumps({"mode": "language", "accuracy": 0.0,
                                                "by_decision": decisions}))
         record["probe"] = name
@@ -91,6 +92,16 @@ def test_stage_table_counts_each_stages_outcomes(root: Path) -> None:
     # completed / wrong branch / other failures, pooled over training seeds
     assert "| single_step | 1 | 6 / 8 / 6 |" in lines
     assert "| robottt | 900 | 7 / 1 / 2 |" in lines and "| expert | - | 10 / 0 / 0 |" in lines
+
+
+def test_probe_pair_table_splits_the_pooled_accuracy_by_decision(root: Path) -> None:
+    lines = small.probe_pair_table(root).splitlines()
+    assert lines[0] == ("| PupGoCar-v0: policy | context | `tighten` not `drill_on` | "
+                        "`tighten` not `hand_over` |")
+    # single_step: seeds 0 and 1 pooled, the first 10 of each seed's 20 correct
+    assert "| single_step | 1 | 10/20 | 10/20 |" in lines
+    assert "| robottt | 16 | 6/10 | 5/10 |" in lines  # 11 correct: 0, 2, ..., 10 and 1, ..., 9
+    assert not any(line.startswith("| expert") for line in lines)  # never probed
 
 
 def test_an_empty_run_renders_a_placeholder(tmp_path: Path) -> None:

@@ -107,11 +107,12 @@ def takeover_cells(root: Path) -> list[Cell]:
     return sorted(cells, key=lambda c: (c.task, c.mode, _rank(c.policy), c.context_length))
 
 
-def probe_decisions(root: Path) -> dict[tuple[str, str, str, int], list[tuple[int | None, bool]]]:
-    """``(task, mode, policy, context) -> [(distance, correct), ...]``: every probed
-    decision of the run, pooled over training seeds (each checkpoint's probe
-    once, found through the folders' ``cells.jsonl``)."""
-    out: dict[tuple[str, str, str, int], list[tuple[int | None, bool]]] = defaultdict(list)
+def probe_records(root: Path) -> dict[tuple[str, str, str, int], list[dict[str, Any]]]:
+    """``(task, mode, policy, context) -> [decision, ...]``: every probed
+    decision of the run (the probe files' ``by_decision`` entries), pooled
+    over training seeds (each checkpoint's probe once, found through the
+    folders' ``cells.jsonl``)."""
+    out: dict[tuple[str, str, str, int], list[dict[str, Any]]] = defaultdict(list)
     for cells in sorted((root / FOLDER).glob("*/cells.jsonl")):
         seen: set[str] = set()
         for line in cells.read_text().splitlines():
@@ -126,8 +127,15 @@ def probe_decisions(root: Path) -> dict[tuple[str, str, str, int], list[tuple[in
                 continue
             key = (str(r["task"]).removeprefix("ltbench/"), str(doc["mode"]), str(r["policy"]),
                    int(r["context_length"]))
-            out[key] += [(d.get("distance"), bool(d["correct"])) for d in doc["by_decision"]]
+            out[key] += doc["by_decision"]
     return out
+
+
+def probe_decisions(root: Path) -> dict[tuple[str, str, str, int], list[tuple[int | None, bool]]]:
+    """``(task, mode, policy, context) -> [(distance, correct), ...]`` of
+    :func:`probe_records`."""
+    return {key: [(d.get("distance"), bool(d["correct"])) for d in decisions]
+            for key, decisions in probe_records(root).items()}
 
 
 def _accuracy(decisions: Sequence[tuple[int | None, bool]]) -> Interval:
@@ -189,6 +197,35 @@ def stage_table(root: Path) -> str:
         blocks.append("\n".join(lines))
     if not blocks:
         return "(no cell has finished yet)\n"
+    return "\n\n".join(blocks) + "\n"
+
+
+def probe_pair_table(root: Path) -> str:
+    """Per task, one row per probed policy and context, one column per
+    decision (the stage the expert is in, and the look-alike stage it could
+    be mistaken for): correct / probed decisions. The pooled accuracy of
+    :func:`takeover_table` weighs the decisions by how often they occur."""
+    records = probe_records(root)
+    by_task: dict[str, list[tuple[str, str, list[dict[str, Any]]]]] = defaultdict(list)
+    for (task, _mode, policy, context), decisions in sorted(
+            records.items(), key=lambda kv: (kv[0][0], _rank(kv[0][2]), kv[0][3])):
+        shown = "-" if policy in ("expert", "random") else str(context)
+        by_task[task].append((policy, shown, decisions))
+    blocks = []
+    for task, rows in by_task.items():
+        pairs = sorted({(d["stage"], d["alt_stage"]) for _, _, ds in rows for d in ds})
+        lines = [f"| {task}: policy | context | "
+                 + " | ".join(f"`{a}` not `{b}`" for a, b in pairs) + " |",
+                 "|---|---|" + "---|" * len(pairs)]
+        for policy, context, decisions in rows:
+            cells = []
+            for pair in pairs:
+                mine = [d for d in decisions if (d["stage"], d["alt_stage"]) == pair]
+                cells.append(f"{sum(bool(d['correct']) for d in mine)}/{len(mine)}")
+            lines.append(f"| {policy} | {context} | " + " | ".join(cells) + " |")
+        blocks.append("\n".join(lines))
+    if not blocks:
+        return "(no probe has finished yet)\n"
     return "\n\n".join(blocks) + "\n"
 
 

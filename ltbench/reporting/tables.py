@@ -15,7 +15,8 @@ test suite runs the check, so the README cannot drift from its data).
 - ``pilot``: the small pilot's takeovers and probes (``results/small_pilot*/``,
   ``ltbench sweep sweeps/small_pilot*.toml``), with the memory gap.
 - ``costs``: CPU minutes per cell of the ``small`` runs, from their ``cells.jsonl``.
-- ``small``, ``small_gaps``, ``small_paper`` and ``small_stages``: the context-scaling run on the
+- ``small``, ``small_gaps``, ``small_paper``, ``small_stages`` and
+  ``small_probe_pairs``: the context-scaling run on the
   assembly tasks (``results/small/``, :mod:`ltbench.reporting.small`).
 - ``tiny_scaling`` and ``demo``: the tiny context-scaling run on Relay
   (``ltbench reproduce scaling --preset tiny --out results/tiny_scaling``)
@@ -284,6 +285,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "demo": lambda root: scaling_table(root / "demo"),
     "small": small.takeover_table, "small_gaps": small.gap_table,
     "small_paper": small.paper_table, "small_stages": small.stage_table,
+    "small_probe_pairs": small.probe_pair_table,
 }
 
 
