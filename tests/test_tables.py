@@ -71,3 +71,20 @@ def test_a_scaling_table_follows_its_rows_and_probes(tmp_path: Path) -> None:
     shutil.rmtree(tmp_path / "demo" / "probes")
     assert "| gdn | 64 |" in render(text, tmp_path)[0]
     assert render(text, tmp_path)[0].count("| - |") > text.count("| - |")
+
+
+def test_costs_give_each_cells_cpu_and_wall_time_and_the_runs_total(tmp_path: Path) -> None:
+    from ltbench.reporting.tables import costs_table
+
+    folder = tmp_path / "small" / "pupgocar"
+    folder.mkdir(parents=True)
+    cell = {"status": "ok", "train_cpu_s": 600.0, "probe_cpu_s": 60.0, "eval_cpu_s": 240.0,
+            "train_s": 720.0, "probe_s": 60.0, "eval_s": 300.0, "eval_seeds": [1, 1, 2]}
+    lines = [{**cell, "cell": "a|L1", "train_cpu_s": 9999.0},  # superseded by its rerun
+             {**cell, "cell": "a|L1"}, {**cell, "cell": "b|L1"}, {"cell": "c", "status": "failed"}]
+    (folder / "cells.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    table = costs_table(tmp_path).splitlines()
+    assert table[2] == ("| small/pupgocar | a L1 | 0.0 | 10.0 | 1.0 | 4.0 (2 seeds, 3 episodes) "
+                        "| 15.0 | 18.0 |")
+    assert table[-1] == ("| small/pupgocar | **total, 2 cells** (wall: the sum) | | | | | "
+                         "30.0 (0.50 core-hours) | 36.0 |")

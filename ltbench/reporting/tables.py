@@ -187,9 +187,10 @@ def pilot_table(root: Path, runs: str = "small_pilot*") -> str:
 def costs_table(root: Path) -> str:
     """CPU minutes per cell of the ``small`` runs (``root/small*/cells.jsonl`` and
     ``root/small/*/cells.jsonl``; a cell run again is shown by its latest run,
-    the one whose rows are kept)."""
+    the one whose rows are kept), the cell's wall time, and each run's total."""
     lines = ["| run | cell | demonstrations | training | probe | evaluation (seeds) "
-             "| cell total (training + probe + evaluation) |", "|---|---|---|---|---|---|---|"]
+             "| cell total (training + probe + evaluation) | wall time |",
+             "|---|---|---|---|---|---|---|---|"]
     for path in sorted([*root.glob("small*/cells.jsonl"), *root.glob("small/*/cells.jsonl")]):
         latest: dict[str, dict[str, Any]] = {}  # a rerun of a cell supersedes its earlier line
         for line in path.read_text().splitlines():
@@ -200,15 +201,25 @@ def costs_table(root: Path) -> str:
             if r.get("status") == "ok" and "eval_cpu_s" in r:
                 latest.pop(r["cell"], None)
                 latest[r["cell"]] = r
+        run = path.parent.relative_to(root)
+        total_cpu = total_wall = 0.0
         for r in latest.values():
             m = {k: float(r.get(f"{k}_cpu_s") or 0.0) / 60 for k in ("data", "train", "probe",
                                                                      "eval")}
+            wall = sum(float(r.get(f"{k}_s") or 0.0) for k in ("train", "probe", "eval")) / 60
+            cpu = m["train"] + m["probe"] + m["eval"]
+            total_cpu, total_wall = total_cpu + cpu, total_wall + wall
             seeds = len(set(r.get("eval_seeds") or []))
             plays = len(r.get("eval_seeds") or [])
             cell = r["cell"].replace("|", " ")  # a cell id's separators would split the row
-            lines.append(f"| {path.parent.relative_to(root)} | {cell} | {m['data']:.1f} | "
+            lines.append(f"| {run} | {cell} | {m['data']:.1f} | "
                          f"{m['train']:.1f} | {m['probe']:.1f} | {m['eval']:.1f} ({seeds} seeds,"
-                         f" {plays} episodes) | {m['train'] + m['probe'] + m['eval']:.1f} |")
+                         f" {plays} episodes) | {cpu:.1f} | {wall:.1f} |")
+        if latest:
+            cells = f"{len(latest)} cell{'s' if len(latest) > 1 else ''}"
+            lines.append(f"| {run} | **total, {cells}** (wall: the sum) | | | | | "
+                         f"{total_cpu:.1f} ({total_cpu / 60:.2f} core-hours) | "
+                         f"{total_wall:.1f} |")
     return "\n".join(lines) + "\n"
 
 
