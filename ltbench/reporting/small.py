@@ -217,12 +217,12 @@ def probe_pair_table(root: Path) -> str:
         lines = [f"| {task}: policy | context | "
                  + " | ".join(f"`{a}` not `{b}`" for a, b in pairs) + " |",
                  "|---|---|" + "---|" * len(pairs)]
-        for policy, context, decisions in rows:
+        for policy, shown_context, decisions in rows:
             cells = []
             for pair in pairs:
                 mine = [d for d in decisions if (d["stage"], d["alt_stage"]) == pair]
                 cells.append(f"{sum(bool(d['correct']) for d in mine)}/{len(mine)}")
-            lines.append(f"| {policy} | {context} | " + " | ".join(cells) + " |")
+            lines.append(f"| {policy} | {shown_context} | " + " | ".join(cells) + " |")
         blocks.append("\n".join(lines))
     if not blocks:
         return "(no probe has finished yet)\n"
