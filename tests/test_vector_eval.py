@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pytest
 
 from ltbench.core.errors import ConfigError
@@ -71,6 +72,23 @@ def test_threaded_vector_env_plays_the_same_episodes_bit_for_bit() -> None:
     envs = make_vector_env("Relay-v0", 3, env_threads=2)
     try:
         assert isinstance(envs, ThreadedVectorEnv) and envs.threads == 2
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_an_idle_environment_is_not_stepped(threads: int) -> None:
+    envs = make_vector_env("Relay-v0", 3, env_threads=threads, **HZ)
+    try:
+        first, _ = envs.reset(seed=[1, 2, 3])
+        envs.idle[1] = True
+        obs, reward, terminated, truncated, _ = envs.step(np.ones((3, 16), np.float32))
+        steps = [e.unwrapped.step_count for e in envs.envs]
+        assert steps == [1, 0, 1]  # the idle one took no step, the others did
+        for key in obs:  # it shows the observation its reset left
+            np.testing.assert_array_equal(obs[key][1], first[key][1])
+        assert reward[1] == 0.0 and not terminated[1] and not truncated[1]
+        assert not np.array_equal(obs["proprio"][0], first["proprio"][0])
     finally:
         envs.close()
 

@@ -174,10 +174,9 @@ class _Prestepped(gym.Wrapper[Any, Any, Any, Any]):
             self.last_obs = self.ready[0]
 
     def step(self, action: Any) -> tuple[Any, ...]:
-        ready, self.ready = self.ready, None
-        if ready is None:
+        if self.ready is None:  # not stepped ahead: step now
             self.prestep(action, idle=False)
-            ready, self.ready = self.ready, None
+        ready, self.ready = self.ready, None
         assert ready is not None
         return ready
 
