@@ -1,7 +1,9 @@
 """GearBot-v1: the ten-event, five-minute assembly of the paper (DESIGN 3.3).
 
-Read top to bottom: constants, the MJCF build, the named physics accessors,
-the task logic and rubric, the scripted expert, the perturbation hook.
+Sections, in order: the tables of geometry, layout, rubric events and
+expert timings; `GearBotState` and `GearBotEnv` (build, physics accessors,
+the ten events, the two-arm expert); the MJCF builders of chassis, feeder,
+parts, head and remote; last, the wheel-removal perturbation.
 """
 
 from __future__ import annotations
@@ -24,10 +26,7 @@ from ltbench.envs.rubric import RubricResult
 from ltbench.envs.scene import (
     PALM_HALF,
     TABLE_Z,
-    GripperModel,
     axis_quat,
-    build_arena,
-    compile_model,
     quat_angle,
     quat_mul,
 )
@@ -367,10 +366,15 @@ class GearBotEnv(ScriptedArmsEnv):
     ``language``, and one configuration.
 
     ## Version History
-    - v0: first version.
+    - v1: the paper's rubric (+0.1 per event in any order; ``flip_2`` only
+      after ``flip_1``); the remote must be held up while the joystick
+      drives the bot. The stage stays the in-order progress.
+    - v0: the longest in-order prefix of events scored (no longer registered).
     """
 
     task: ClassVar[TaskSpec] = GEAR_BOT
+    arena: ClassVar[str] = "gear_bot"
+    park: ClassVar[dict[str, tuple[float, float]]] = PARK
     speeds: ClassVar[Speeds] = SPEEDS
     routing: ClassVar[Routing] = Routing(CRUISE_Z, XY_READY, XY_CORRECT, CORNER_SPEED)
     nominal_quat: ClassVar[np.ndarray] = NOMINAL_QUAT
@@ -420,15 +424,15 @@ class GearBotEnv(ScriptedArmsEnv):
             for gear in GEARS}
 
     # ------------------------------------------------------------------ build
-    def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
-        root = build_arena("gear_bot", self.timestep)
+    def _add_parts(self, root: mjcf.RootElement) -> None:
         _add_chassis(root)
         _add_feeder(root)
         for k, part in enumerate(PARTS):
             _add_part(root, part, k)
         _add_head(root)
         _add_remote(root)
-        grippers = self._add_hands(root, PARK)
+
+    def _add_welds(self, root: mjcf.RootElement) -> None:
         for part in PARTS:
             add_weld(root, f"{part}_stored", "feeder", part)
             for socket in SOCKETS:
@@ -436,7 +440,6 @@ class GearBotEnv(ScriptedArmsEnv):
                     add_weld(root, f"{part}_on_{socket}", "chassis", part)
         for gear in GEARS:
             add_weld(root, f"head_on_{gear}", gear, "head")
-        return compile_model(root), grippers
 
     # ------------------------------------------------------------- accessors
     def site_pos(self, site: str) -> np.ndarray:

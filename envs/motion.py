@@ -22,7 +22,14 @@ from dm_control import mjcf
 from ltbench.core.types import ARM_NAMES
 from ltbench.envs.base import MAX_ANG_SPEED, MAX_SPEED, LtbenchEnv, grasp_weld
 from ltbench.envs.mechanics import add_weld
-from ltbench.envs.scene import GripperModel, add_grippers, quat_angle, quat_mul
+from ltbench.envs.scene import (
+    GripperModel,
+    add_grippers,
+    build_arena,
+    compile_model,
+    quat_angle,
+    quat_mul,
+)
 
 ANGLE_READY = math.radians(2.0)
 """A hand this close to its target orientation counts as turned."""
@@ -117,8 +124,14 @@ class ScriptedArmsEnv(LtbenchEnv):
     applied, whoever chose it: :meth:`_apply_action` keeps it), so the
     expert speeds up and slows down smoothly and takes over from anywhere.
     Its ``expert_action`` turns the two arms' plans into one action
-    (:meth:`_arms_action`); its model adds the hands with :meth:`_add_hands`."""
+    (:meth:`_arms_action`). Its model is the arena, the task's parts
+    (:meth:`_add_parts`), the two hands (:meth:`_add_hands`) and the task's
+    welds (:meth:`_add_welds`), in that order."""
 
+    arena: ClassVar[str]
+    """The name of the task's MJCF model."""
+    park: ClassVar[Mapping[str, tuple[float, float]]]
+    """Where each hand waits (x, y per arm), at cruise height."""
     speeds: ClassVar[Speeds]
     routing: ClassVar[Routing]
     nominal_quat: ClassVar[np.ndarray]
@@ -131,12 +144,26 @@ class ScriptedArmsEnv(LtbenchEnv):
         """Whether the hand may descend to its goal (turned to ``target``)."""
         return quat_angle(self.mocap_quat(side), target) < ANGLE_READY
 
-    def _add_hands(self, root: mjcf.RootElement, park: Mapping[str, tuple[float, float]],
-                   ) -> dict[str, GripperModel]:
-        """Add the two grippers, parked over ``park`` (x, y per arm) at cruise
-        height, and an inactive grasp weld from each palm to each
-        :attr:`graspable` part (a grasp activates it)."""
-        home = {side: (*park[side], self.routing.cruise) for side in ARM_NAMES}
+    def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
+        root = build_arena(self.arena, self.timestep)
+        self._add_parts(root)
+        grippers = self._add_hands(root)
+        self._add_welds(root)
+        return compile_model(root), grippers
+
+    def _add_parts(self, root: mjcf.RootElement) -> None:
+        """Add the task's bodies to the arena (before the hands)."""
+        raise NotImplementedError
+
+    def _add_welds(self, root: mjcf.RootElement) -> None:
+        """Add the task's welds between parts, and the mechanisms that switch them."""
+        raise NotImplementedError
+
+    def _add_hands(self, root: mjcf.RootElement) -> dict[str, GripperModel]:
+        """Add the two grippers, parked over :attr:`park` at cruise height,
+        and an inactive grasp weld from each palm to each :attr:`graspable`
+        part (a grasp activates it)."""
+        home = {side: (*self.park[side], self.routing.cruise) for side in ARM_NAMES}
         grippers = add_grippers(root, home)
         for side in ARM_NAMES:
             for part in self.graspable:

@@ -1,7 +1,9 @@
 """PupGoCar-v0: the 14-milestone car assembly of the paper (DESIGN 3.3).
 
-Read top to bottom: constants, the MJCF build, the named physics accessors,
-the task logic and rubric, the scripted expert, the perturbation hooks.
+The file follows the car: geometry and layout constants, the 14 milestones
+and the expert's timings, then `PupGoCarEnv` with its drill and screws, the
+MJCF builders of car body and drill, and the two hooks that undo a step
+(`remove_roof`, `remove_tire`).
 """
 
 from __future__ import annotations
@@ -38,8 +40,6 @@ from ltbench.envs.scene import (
     TABLE_Z,
     GripperModel,
     axis_quat,
-    build_arena,
-    compile_model,
     quat_angle,
     quat_mul,
 )
@@ -307,6 +307,8 @@ class PupGoCarEnv(ScriptedArmsEnv):
     """
 
     task: ClassVar[TaskSpec] = PUP_GO_CAR
+    arena: ClassVar[str] = "pup_go_car"
+    park: ClassVar[dict[str, tuple[float, float]]] = PARK
     speeds: ClassVar[Speeds] = SPEEDS
     routing: ClassVar[Routing] = Routing(CRUISE_Z, XY_READY, XY_CORRECT, CORNER_SPEED)
     nominal_quat: ClassVar[np.ndarray] = NOMINAL_QUAT
@@ -326,8 +328,7 @@ class PupGoCarEnv(ScriptedArmsEnv):
     _rubric_cache: ClassVar[dict[tuple[int, str | None], RubricResult]] = {}
 
     # ------------------------------------------------------------------ build
-    def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
-        root = build_arena("pup_go_car", self.timestep)
+    def _add_parts(self, root: mjcf.RootElement) -> None:
         _add_car(root)
         roof = _free_box(root, "roof", ROOF_HALF, (*ROOF_XY, TABLE_Z + ROOF_HALF[2]),
                          (0.95, 0.8, 0.1, 1), 0.1)
@@ -347,7 +348,8 @@ class PupGoCarEnv(ScriptedArmsEnv):
         self.wheel_screw_model = add_screw(root, "wheel_screw", (0, 0, TIRE_HALF_HEIGHT),
                                            boss=False, turns_to_tighten=SCREW_TURNS, parent=tire)
         _add_drill(root)
-        grippers = self._add_hands(root, PARK)
+
+    def _add_welds(self, root: mjcf.RootElement) -> None:
         add_weld(root, "roof_in_car", "car_body", "roof")
         add_weld(root, "tire_on_car", "car_body", "tire")
         self.roof_snap = SnapFit("roof_site", "roof_seat", "roof_in_car")
@@ -355,7 +357,9 @@ class PupGoCarEnv(ScriptedArmsEnv):
         self.roof_screw = self.roof_screw_model.mechanism()
         self.wheel_screw = self.wheel_screw_model.mechanism()
         self.drill = Drill("drill", "drill_tip")
-        model = compile_model(root)
+
+    def _build_model(self) -> tuple[mujoco.MjModel, dict[str, GripperModel]]:
+        model, grippers = super()._build_model()
         self._ids_bit = model.geom("drill_bit").id
         self._ids_screw = {name: model.geom(name).id for name in ("roof_screw", "wheel_screw")}
         self._car_body = model.body("car_body").id
