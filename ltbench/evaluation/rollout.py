@@ -22,7 +22,7 @@ import shutil
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 
@@ -114,32 +114,55 @@ def make_env(task: str, *, mode: str = "language", obs_mode: str = "state",
                         render_mode="rgb_array" if render else None, **env_kwargs)
 
 
+class Playing(TypedDict, total=False):
+    """The keywords every episode runner takes, besides its own.
+
+    ``mode`` (default ``"language"``) and ``obs_mode`` (default ``"state"``)
+    choose the task's variant and what the policy observes; ``perturb`` names
+    one perturbation hook to schedule (none by default); ``env_kwargs`` and
+    ``policy_kwargs`` go to the env's and the policy's constructors;
+    ``options`` are the reset options every episode shares."""
+
+    mode: str
+    obs_mode: str
+    perturb: str | None
+    env_kwargs: dict[str, Any] | None
+    policy_kwargs: dict[str, Any] | None
+    options: dict[str, Any] | None
+
+
+def mode_of(how: Playing) -> str:
+    """The task mode of a runner's keywords (``"language"`` unless given)."""
+    return how.get("mode", "language")
+
+
+def obs_mode_of(how: Playing) -> str:
+    """The observation mode of a runner's keywords (``"state"`` unless given)."""
+    return how.get("obs_mode", "state")
+
+
 def run_episodes(
     task: str,
     policy: str,
     *,
     seed: int,
     episodes: int = 1,
-    mode: str = "language",
-    obs_mode: str = "state",
-    perturb: str | None = None,
     video: str | Path | None = None,
-    env_kwargs: dict[str, Any] | None = None,
-    policy_kwargs: dict[str, Any] | None = None,
-    options: dict[str, Any] | None = None,
     configs: Sequence[int] | None = None,
     split: str | None = None,
+    **how: Unpack[Playing],
 ) -> Iterator[EpisodeResult]:
     """Yield one :class:`EpisodeResult` per episode, as each finishes.
 
     ``configs`` (one id per episode) or ``split`` (each reset draws from it)
     choose the configurations of a task with several; ``configs`` must have
-    ``episodes`` entries.
+    ``episodes`` entries. ``video`` (a folder or an ``.mp4`` file) records
+    the episodes; the other keywords are :class:`Playing`'s.
     """
-    per_episode = episode_options(episodes, perturb=perturb, options=options,
-                                  configs=configs, split=split)
-    env = make_env(task, mode=mode, obs_mode=obs_mode, render=video is not None,
-                   **(env_kwargs or {}))
+    per_episode = episode_options(episodes, reset_options(how), configs=configs, split=split)
+    mode = mode_of(how)
+    env = make_env(task, mode=mode, obs_mode=obs_mode_of(how), render=video is not None,
+                   **(how.get("env_kwargs") or {}))
     folder, target = _video_paths(video)
     if folder is not None:
         from gymnasium.wrappers import RecordVideo
@@ -147,7 +170,7 @@ def run_episodes(
         env = RecordVideo(env, str(folder), episode_trigger=lambda _: True,
                           name_prefix=policy, disable_logger=True)
     try:
-        pol = make_policy(policy, env, seed=seed, **(policy_kwargs or {}))
+        pol = make_policy(policy, env, seed=seed, **(how.get("policy_kwargs") or {}))
         for i, episode in enumerate(per_episode):
             run = Rollout()
             run.play(env, pol, seed + i, episode)
@@ -158,24 +181,23 @@ def run_episodes(
             _move_videos(folder, target)
 
 
-def reset_options(perturb: str | None, options: dict[str, Any] | None) -> dict[str, Any]:
+def reset_options(how: Playing) -> dict[str, Any]:
     """The reset options every episode of a run shares: ``options``, with
     the perturbation ``perturb`` when given."""
-    base = dict(options or {})
+    base = dict(how.get("options") or {})
+    perturb = how.get("perturb")
     if perturb is not None:
         base["perturbations"] = [perturb]
     return base
 
 
-def episode_options(episodes: int, *, perturb: str | None, options: dict[str, Any] | None,
-                    configs: Sequence[int] | None, split: str | None,
-                    ) -> list[dict[str, Any]]:
-    """Each episode's reset options: :func:`reset_options`, and the
-    episode's configuration (``configs``, one id per episode) or else the
+def episode_options(episodes: int, base: dict[str, Any], *, configs: Sequence[int] | None,
+                    split: str | None) -> list[dict[str, Any]]:
+    """Each episode's reset options: ``base`` (:func:`reset_options`), and
+    the episode's configuration (``configs``, one id per episode) or else the
     ``split`` its reset draws one from."""
     if configs is not None and len(configs) != episodes:
         raise ConfigError(f"configs has {len(configs)} entries for {episodes} episodes")
-    base = reset_options(perturb, options)
     if configs is not None:
         return [{**base, "config": int(c)} for c in configs]
     if split is not None:

@@ -78,7 +78,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any, Unpack, cast
 
 import gymnasium as gym
 import numpy as np
@@ -89,10 +89,13 @@ from ltbench.core.errors import ConfigError
 from ltbench.core.policy import Policy, make_policy
 from ltbench.core.types import EpisodeResult
 from ltbench.evaluation.rollout import (
+    Playing,
     Rollout,
     episode_options,
     episode_result,
     make_env,
+    mode_of,
+    obs_mode_of,
     reset_options,
 )
 
@@ -239,14 +242,9 @@ def run_episodes_vector(
     episodes: int = 1,
     num_envs: int = 4,
     env_threads: int = 1,
-    mode: str = "language",
-    obs_mode: str = "state",
-    perturb: str | None = None,
-    env_kwargs: dict[str, Any] | None = None,
-    policy_kwargs: dict[str, Any] | None = None,
-    options: dict[str, Any] | None = None,
     configs: Sequence[int] | None = None,
     split: str | None = None,
+    **how: Unpack[Playing],
 ) -> Iterator[EpisodeResult]:
     """Yield one :class:`EpisodeResult` per episode, in episode order, running
     ``min(num_envs, episodes)`` environments side by side (arguments as
@@ -254,12 +252,10 @@ def run_episodes_vector(
     builder, ``build(vector_env, num_envs)``, of a policy that is not
     registered (``policy_kwargs`` are then not used). ``env_threads`` > 1
     steps the environments in that many threads (:class:`ThreadedVectorEnv`)."""
-    per_episode = episode_options(episodes, perturb=perturb, options=options,
-                                  configs=configs, split=split)
+    per_episode = episode_options(episodes, reset_options(how), configs=configs, split=split)
     planned = [_Planned(seed + i, opts) for i, opts in enumerate(per_episode)]
-    yield from _play(task, policy, planned, seed=seed, num_envs=num_envs,
-                     env_threads=env_threads, mode=mode, obs_mode=obs_mode,
-                     env_kwargs=env_kwargs, policy_kwargs=policy_kwargs)
+    yield from _play(task, policy, planned, how, seed=seed, num_envs=num_envs,
+                     env_threads=env_threads)
 
 
 def run_prefix_episodes(
@@ -270,12 +266,7 @@ def run_prefix_episodes(
     num_envs: int = 4,
     env_threads: int = 1,
     horizon: str = "stage",
-    mode: str = "language",
-    obs_mode: str = "state",
-    perturb: str | None = None,
-    env_kwargs: dict[str, Any] | None = None,
-    policy_kwargs: dict[str, Any] | None = None,
-    options: dict[str, Any] | None = None,
+    **how: Unpack[Playing],
 ) -> Iterator[EpisodeResult]:
     """Yield one expert-prefix episode per takeover of ``plan``
     (:func:`ltbench.evaluation.takeover.takeover_plan`), in plan order (module docstring).
@@ -293,25 +284,24 @@ def run_prefix_episodes(
     if not plan:
         raise ConfigError("the expert-prefix plan is empty: no aliased decision points "
                           "in the expert's episodes of these seeds")
-    base = reset_options(perturb, options)
+    base = reset_options(how)
     planned = [_Planned(t.seed, base if t.config is None else {**base, "config": t.config}, t)
                for t in plan]
-    yield from _play(task, policy, planned, seed=plan[0].seed, num_envs=num_envs,
-                     env_threads=env_threads, mode=mode, obs_mode=obs_mode,
-                     env_kwargs=env_kwargs, policy_kwargs=policy_kwargs, horizon=horizon)
+    yield from _play(task, policy, planned, how, seed=plan[0].seed, num_envs=num_envs,
+                     env_threads=env_threads, horizon=horizon)
 
 
-def _play(task: str, policy: PolicyArg, plan: list[_Planned], *, seed: int, num_envs: int,
-          env_threads: int, mode: str, obs_mode: str, env_kwargs: dict[str, Any] | None,
-          policy_kwargs: dict[str, Any] | None, horizon: str = "stage",
+def _play(task: str, policy: PolicyArg, plan: list[_Planned], how: Playing, *, seed: int,
+          num_envs: int, env_threads: int, horizon: str = "stage",
           ) -> Iterator[EpisodeResult]:
     if num_envs < 1:
         raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
-    envs = make_vector_env(task, min(num_envs, len(plan)), mode=mode, obs_mode=obs_mode,
-                           env_threads=env_threads, **(env_kwargs or {}))
+    mode = mode_of(how)
+    envs = make_vector_env(task, min(num_envs, len(plan)), mode=mode, obs_mode=obs_mode_of(how),
+                           env_threads=env_threads, **(how.get("env_kwargs") or {}))
     try:
         if isinstance(policy, str):
-            pol = make_policy(policy, envs, seed=seed, **(policy_kwargs or {}))
+            pol = make_policy(policy, envs, seed=seed, **(how.get("policy_kwargs") or {}))
             name = policy
         else:
             pol = policy(envs, envs.num_envs)
