@@ -104,6 +104,11 @@ def test_probe_pair_table_splits_the_pooled_accuracy_by_decision(root: Path) -> 
     assert not any(line.startswith("| expert") for line in lines)  # never probed
 
 
+def test_a_decision_between_two_targets_of_one_stage_says_so() -> None:
+    assert small._pair_label("place_first", "place_first") == "`place_first`, another target"
+    assert small._pair_label("tighten", "hand_over") == "`tighten` not `hand_over`"
+
+
 def test_an_empty_run_renders_a_placeholder(tmp_path: Path) -> None:
     assert "no cell has finished" in small.takeover_table(tmp_path)
     assert small.draw_plots(tmp_path, tmp_path / "docs") == []

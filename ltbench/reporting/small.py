@@ -200,6 +200,14 @@ def stage_table(root: Path) -> str:
     return "\n\n".join(blocks) + "\n"
 
 
+def _pair_label(stage: str, alt_stage: str) -> str:
+    """A probe decision's column: the stage and the look-alike stage, or the
+    same stage under another target (Circuit's one-shot pairs)."""
+    if stage == alt_stage:
+        return f"`{stage}`, another target"
+    return f"`{stage}` not `{alt_stage}`"
+
+
 def probe_pair_table(root: Path) -> str:
     """Per task, one row per probed policy and context, one column per
     decision (the stage the expert is in, and the look-alike stage it could
@@ -215,7 +223,7 @@ def probe_pair_table(root: Path) -> str:
     for task, rows in by_task.items():
         pairs = sorted({(d["stage"], d["alt_stage"]) for _, _, ds in rows for d in ds})
         lines = [f"| {task}: policy | context | "
-                 + " | ".join(f"`{a}` not `{b}`" for a, b in pairs) + " |",
+                 + " | ".join(_pair_label(a, b) for a, b in pairs) + " |",
                  "|---|---|" + "---|" * len(pairs)]
         for policy, shown_context, decisions in rows:
             cells = []
