@@ -104,9 +104,18 @@ def test_probe_pair_table_splits_the_pooled_accuracy_by_decision(root: Path) -> 
     assert not any(line.startswith("| expert") for line in lines)  # never probed
 
 
-def test_a_decision_between_two_targets_of_one_stage_says_so() -> None:
-    assert small._pair_label("place_first", "place_first") == "`place_first`, another target"
-    assert small._pair_label("tighten", "hand_over") == "`tighten` not `hand_over`"
+def test_a_decision_between_two_targets_of_one_stage_says_so(tmp_path: Path) -> None:
+    folder = tmp_path / "small" / "circuit"
+    folder.mkdir(parents=True)
+    _cell(folder, "single_step", 1, "0", 0, 0, probe_correct=5)
+    probe = folder / "probes" / "single_step-L1-s0.json"
+    record = json.loads(probe.read_text())
+    for decision in record["by_decision"]:  # one stage, two targets (Circuit's one-shot pairs)
+        decision["alt_stage"] = decision["stage"]
+    probe.write_text(json.dumps(record))
+    lines = small.probe_pair_table(tmp_path).splitlines()
+    assert lines[0] == "| PupGoCar-v0: policy | context | `tighten`, another target |"
+    assert "| single_step | 1 | 5/20 |" in lines
 
 
 def test_an_empty_run_renders_a_placeholder(tmp_path: Path) -> None:
