@@ -371,6 +371,10 @@ def test_dry_run_predicts_from_measured_costs_and_plays_nothing(tmp_path: Path) 
         {**base, "cell": cells["single_step"].cell_id, "policy": "single_step", "trained": True,
          "data_cpu_s": 120.0, "train_cpu_s": 600.0, "eval_cpu_s": 30.0,
          "eval_seeds": [1, 2, 3]},
+        # a training that found its data in the cache: its 0.05 s is no collection's cost
+        {**base, "cell": cells["single_step"].cell_id, "policy": "single_step", "trained": True,
+         "data_cpu_s": 0.05, "train_cpu_s": 600.0, "eval_cpu_s": 30.0,
+         "eval_seeds": [1, 2, 3]},
         {**base, "cell": cells["expert"].cell_id, "policy": "expert", "trained": False,
          "eval_cpu_s": 12.0, "eval_seeds": [1, 2]},
     ]
@@ -389,6 +393,43 @@ def test_dry_run_predicts_from_measured_costs_and_plays_nothing(tmp_path: Path) 
     # without a measurement the cell is unknown, not zero
     bare = dry_run(spec, tmp_path / "out", cache=str(tmp_path / "cache"))
     assert bare["unmeasured"] == 2 and "?" in render_dry_run(bare)
+
+
+def test_dry_run_counts_a_collection_only_where_its_dataset_is_not_cached(
+        tmp_path: Path) -> None:
+    from ltbench.data.datasets import dataset_path
+    from ltbench.experiments.sweep.cache import data_cached, expert_collection
+    from ltbench.experiments.sweep.costs import dry_run
+
+    spec = SweepSpec(policies=("single_step", "oracle_stage"), episodes=2, train_seeds=(0, 1))
+    cells = list(spec.cells())
+    measured = tmp_path / "cells.jsonl"
+    # the single-step trainings found their data, the oracle's collected it:
+    # the collection is the task's, so it is counted for single-step too
+    measured.write_text("".join(json.dumps(
+        {"status": "ok", "preset": "tiny", "task": "ltbench/Relay-v0", "mode": "language",
+         "context_length": 1, "probe_cpu_s": 0.0, "cell": c.cell_id, "policy": c.label,
+         "trained": True, "data_cpu_s": 300.0 if c.label == "oracle_stage" else 0.05,
+         "train_cpu_s": 600.0, "eval_cpu_s": 0.0, "eval_seeds": [1]}) + "\n" for c in cells))
+    datasets = tmp_path / "cache" / "datasets"
+
+    def minutes() -> list[float]:
+        doc = dry_run(spec, tmp_path / "out", cache=str(tmp_path / "cache"), costs=[measured])
+        return [r["predicted_cpu_minutes"] for r in doc["cells"]]
+
+    # each seed's demonstrations are collected once, by its first training
+    seeds = [c.training.train_seed for c in cells if c.training is not None]
+    first = [seeds.index(s) == i for i, s in enumerate(seeds)]
+    assert minutes() == [(600 + 300 * f) / 60 for f in first]
+    seed0 = next(c.training for c in cells if c.training and c.training.train_seed == 0)
+    assert not data_cached(seed0, datasets)
+    config = expert_collection(seed0, datasets)
+    meta = dataset_path(config.out, config.dataset_id) / "data" / "metadata.json"
+    meta.parent.mkdir(parents=True)
+    meta.write_text("{}")
+    assert data_cached(seed0, datasets)
+    assert minutes() == [(600 + 300 * (f and s != 0)) / 60
+                         for f, s in zip(first, seeds, strict=True)]
 
 
 def test_the_code_version_follows_the_training_source_and_the_libraries(

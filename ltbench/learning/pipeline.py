@@ -22,12 +22,15 @@ import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ltbench.core.errors import ConfigError
 from ltbench.core.presets import Preset, preset
 from ltbench.learning.learned import LearnedPolicy, PolicySpec
 from ltbench.learning.train import TrainConfig, train
+
+if TYPE_CHECKING:
+    from ltbench.data.collect import CollectConfig
 
 DATA_VERSION = "v2"
 """Bumped when what a collection records changes (v2: noise-free labels)."""
@@ -102,19 +105,27 @@ def cache_root() -> Path:
     return Path(os.environ.get("LTBENCH_CACHE", Path.home() / ".cache" / "ltbench"))
 
 
-def demonstrations(task: str, p: Preset, seed: int, obs_mode: str, workers: int = 1,
-                   root: Path | None = None, progress: bool = False) -> Path:
-    """The preset's expert demonstrations for ``task``, collected once and cached."""
-    from ltbench.data.collect import CollectConfig, collect
+def demonstrations_config(task: str, p: Preset, seed: int, obs_mode: str, workers: int = 1,
+                          root: Path | None = None) -> CollectConfig:
+    """What :func:`demonstrations` collects, and where it caches it."""
+    from ltbench.data.collect import CollectConfig
 
     plan = PLANS[p.name]
     mode = DATA_OBS_MODE if obs_mode in ("state", "privileged") else obs_mode
     name = f"{p.name}-seed{seed}-noise{plan.noise}-{data_version()}"
     out = (root or cache_root() / "datasets") / name
-    report = collect(CollectConfig(task=task, episodes=plan.episodes, out=str(out), seed=seed,
-                                   noise=plan.noise, workers=workers, obs_mode=mode,
-                                   control_hz=p.control_hz), progress=progress)
-    return Path(report.path)
+    return CollectConfig(task=task, episodes=plan.episodes, out=str(out), seed=seed,
+                         noise=plan.noise, workers=workers, obs_mode=mode,
+                         control_hz=p.control_hz)
+
+
+def demonstrations(task: str, p: Preset, seed: int, obs_mode: str, workers: int = 1,
+                   root: Path | None = None, progress: bool = False) -> Path:
+    """The preset's expert demonstrations for ``task``, collected once and cached."""
+    from ltbench.data.collect import collect
+
+    config = demonstrations_config(task, p, seed, obs_mode, workers, root)
+    return Path(collect(config, progress=progress).path)
 
 
 def model_overrides(p: Preset, name: str) -> dict[str, Any]:

@@ -17,10 +17,13 @@ import shutil
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ltbench.experiments.sweep.spec import Cell, DataSpec, Training
 from ltbench.experiments.sweep.versions import plan_code_version
+
+if TYPE_CHECKING:
+    from ltbench.data.collect import CollectConfig
 
 MARKER = "sweep_training.json"
 
@@ -71,49 +74,90 @@ def ensure_trained(training: Training, root: Path) -> tuple[Path, bool]:
 def ensure_data(training: Training, root: Path) -> Path:
     """The training data of ``training``, collected once and cached (each
     dataset under its own lock)."""
-    from ltbench.core.presets import preset
-    from ltbench.learning.pipeline import DATA_OBS_MODE, PLANS, data_version, demonstrations
+    from ltbench.data.collect import collect
 
-    spec, p = training.data, preset(training.preset)
+    spec = training.data
     if spec.kind == "path":
         assert spec.path is not None
         return Path(spec.path)
     driver = None
     if training.driver is not None:  # the DAgger pool's driving checkpoint
         driver = ensure_trained(training.driver, root.parent / "checkpoints")[0]
-    plan = PLANS[p.name]
-    obs = DATA_OBS_MODE if training.obs_mode in ("state", "privileged") else training.obs_mode
-    seed = training.train_seed
-    short = training.task.removeprefix("ltbench/")
-    n = spec.episodes or plan.episodes
-    if spec.kind == "one_shot":
-        return _collect(root / f"{p.name}-seed{seed}-oneshot-n{n}-{data_version()}",
-                        training.task, n, seed, 0.0, obs, p.control_hz, mode="one_shot")
-    if spec.kind in ("expert", "dagger") and spec.episodes is None:  # the preset's own
-        with _locked(root / f".{short}-{p.name}-seed{seed}-demonstrations.lock"):
-            expert = demonstrations(training.task, p, seed, training.obs_mode, root=root)
+    config = expert_collection(training, root)
+    if _preset_demonstrations(spec):
+        short, seed = training.task.removeprefix("ltbench/"), training.train_seed
+        with _locked(root / f".{short}-{training.preset}-seed{seed}-demonstrations.lock"):
+            expert = Path(collect(config).path)
     else:
-        expert = _collect(root / f"{p.name}-seed{seed}-noise{plan.noise}-n{n}-{data_version()}",
-                          training.task, n, seed, plan.noise, obs, p.control_hz)
-    if spec.kind == "expert":
+        expert = _collect(config)
+    if spec.kind in ("expert", "one_shot"):
         return expert
+    n = config.episodes
     if spec.kind == "dagger":
         assert driver is not None
-        return _dagger_pool(root, training, driver, expert, n, spec.rollouts or n, obs)
-    return _perturbation_pool(root, training, spec, expert, n, obs)
+        return _dagger_pool(root, training, driver, expert, n, spec.rollouts or n,
+                            config.obs_mode)
+    return _perturbation_pool(root, training, spec, expert, n, config.obs_mode)
 
 
-def _collect(out: Path, task: str, episodes: int, seed: int, noise: float, obs_mode: str,
-             control_hz: int, **kwargs: Any) -> Path:
-    """One collection into ``out``, under a lock of its own: two cells that
-    need the same dataset collect it once, and cells that need different
-    datasets of the same task never wait for each other."""
-    from ltbench.data.collect import CollectConfig, collect
+def _preset_demonstrations(spec: DataSpec) -> bool:
+    """Whether the data is (or starts from) the preset's own demonstrations."""
+    return spec.kind in ("expert", "dagger") and spec.episodes is None
 
-    with _locked(out.parent / f".{task.removeprefix('ltbench/')}-{out.name}.lock"):
-        report = collect(CollectConfig(task=task, episodes=episodes, out=str(out), seed=seed,
-                                       noise=noise, obs_mode=obs_mode, control_hz=control_hz,
-                                       **kwargs))
+
+def expert_collection(training: Training, root: Path) -> CollectConfig:
+    """The expert collection ``training``'s data is, or its pool starts from:
+    the one-shot episodes, the preset's demonstrations
+    (:func:`ltbench.learning.pipeline.demonstrations_config`), or
+    ``spec.episodes`` expert episodes; cached under ``root``."""
+    from ltbench.core.presets import preset
+    from ltbench.data.collect import CollectConfig
+    from ltbench.learning.pipeline import (
+        DATA_OBS_MODE,
+        PLANS,
+        data_version,
+        demonstrations_config,
+    )
+
+    spec, p, seed = training.data, preset(training.preset), training.train_seed
+    if _preset_demonstrations(spec):
+        return demonstrations_config(training.task, p, seed, training.obs_mode, root=root)
+    plan = PLANS[p.name]
+    obs = DATA_OBS_MODE if training.obs_mode in ("state", "privileged") else training.obs_mode
+    n = spec.episodes or plan.episodes
+    if spec.kind == "one_shot":
+        return CollectConfig(task=training.task, episodes=n, seed=seed, noise=0.0, obs_mode=obs,
+                             control_hz=p.control_hz, mode="one_shot",
+                             out=str(root / f"{p.name}-seed{seed}-oneshot-n{n}-{data_version()}"))
+    return CollectConfig(task=training.task, episodes=n, seed=seed, noise=plan.noise,
+                         obs_mode=obs, control_hz=p.control_hz,
+                         out=str(root / f"{p.name}-seed{seed}-noise{plan.noise}-n{n}-"
+                                        f"{data_version()}"))
+
+
+def data_cached(training: Training, root: Path) -> bool:
+    """Whether ``training``'s data needs no collection: a dataset path, or an
+    expert collection that is complete under ``root`` (a DAgger or
+    perturbation pool counts as not cached: its rollouts are not looked up)."""
+    from ltbench.data.datasets import dataset_path
+
+    if training.data.kind == "path":
+        return True
+    if training.data.kind not in ("expert", "one_shot"):
+        return False
+    config = expert_collection(training, root)
+    return (dataset_path(config.out, config.dataset_id) / "data" / "metadata.json").exists()
+
+
+def _collect(config: CollectConfig) -> Path:
+    """One collection, under a lock of its own: two cells that need the same
+    dataset collect it once, and cells that need different datasets of the
+    same task never wait for each other."""
+    from ltbench.data.collect import collect
+
+    out = Path(config.out)
+    with _locked(out.parent / f".{config.task.removeprefix('ltbench/')}-{out.name}.lock"):
+        report = collect(config)
     return Path(report.path)
 
 
@@ -133,6 +177,7 @@ def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: P
     """The expert episodes pooled with perturbed ones (each hook on its own
     seeds, ``spec.perturbed`` episodes in all, a quarter of ``n`` by default)."""
     from ltbench.core.presets import preset
+    from ltbench.data.collect import CollectConfig
     from ltbench.learning.pipeline import PLANS, data_version
 
     p = preset(training.preset)
@@ -145,8 +190,10 @@ def _perturbation_pool(root: Path, training: Training, spec: DataSpec, expert: P
         for i, hook in enumerate(spec.hooks):
             count = max(2, total // len(spec.hooks))
             start = seed + 100_000 * (i + 1)  # collection seeds apart from the expert's
-            out.append(_collect(root / f"{name}-{hook}", training.task, count, start, noise,
-                                obs_mode, p.control_hz, perturb=hook))
+            out.append(_collect(CollectConfig(
+                task=training.task, episodes=count, out=str(root / f"{name}-{hook}"),
+                seed=start, noise=noise, obs_mode=obs_mode, control_hz=p.control_hz,
+                perturb=hook)))
         return out
 
     return _merged(root / name, training.task, parts, "perturbation-pool")
@@ -157,6 +204,7 @@ def _dagger_pool(root: Path, training: Training, checkpoint: Path, expert: Path,
     """The expert demonstrations pooled with ``rollouts`` DAgger episodes of
     ``training.driver``'s ``checkpoint`` (seeds 500,000 above the demonstrations')."""
     from ltbench.core.presets import preset
+    from ltbench.data.collect import CollectConfig
     from ltbench.learning.pipeline import data_version
 
     driver = training.driver
@@ -165,10 +213,11 @@ def _dagger_pool(root: Path, training: Training, checkpoint: Path, expert: Path,
     name = f"dagger-{driver.dirname}-n{rollouts}-{data_version()}"
 
     def parts() -> list[Path]:
-        return [expert, _collect(root / name, training.task, rollouts,
-                                 training.train_seed + 500_000, 0.0, obs_mode, p.control_hz,
-                                 kind="dagger", policy=driver.policy,
-                                 checkpoint=str(checkpoint))]
+        return [expert, _collect(CollectConfig(
+            task=training.task, episodes=rollouts, out=str(root / name),
+            seed=training.train_seed + 500_000, noise=0.0, obs_mode=obs_mode,
+            control_hz=p.control_hz, kind="dagger", policy=driver.policy,
+            checkpoint=str(checkpoint)))]
 
     return _merged(root / f"{name}-pool-expert{demos}", training.task, parts, "dagger-pool")
 

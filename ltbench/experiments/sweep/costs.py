@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ltbench.core.results import read_rows
-from ltbench.experiments.sweep.cache import MARKER, cached_plan
+from ltbench.experiments.sweep.cache import MARKER, cached_plan, data_cached
 from ltbench.experiments.sweep.run import check_folder_spec
 from ltbench.experiments.sweep.spec import SweepSpec, resume_key
 
@@ -25,11 +25,20 @@ def cost_key(record: Mapping[str, Any]) -> tuple[str, ...]:
             str(record.get("context_length", "")), str("|prefix:" in cell))
 
 
+COLLECTED_S = 1.0
+"""A record whose ``data_cpu_s`` is at least this collected its data; one
+below it found the data in the cache (0.07 s measured, a collection minutes)."""
+
+
 def measured_costs(paths: Iterable[Path]) -> dict[tuple[str, ...], dict[str, float]]:
     """Mean measured CPU seconds per cost key from ``cells.jsonl`` files:
-    ``data`` and ``train`` (of the records that trained), ``probe`` (that
-    probed) and ``eval`` per evaluation seed played."""
+    ``train`` (of the records that trained), ``data`` (that collected their
+    data, :data:`COLLECTED_S`; where none of a key's did, any collection of
+    the same preset, task and mode: the demonstrations are the task's, not
+    the policy's), ``probe`` (that probed) and ``eval`` per evaluation seed
+    played."""
     sums: dict[tuple[str, ...], dict[str, list[float]]] = {}
+    collections: dict[tuple[str, ...], list[float]] = {}
     for path in paths:
         if not path.exists():
             continue
@@ -43,12 +52,17 @@ def measured_costs(paths: Iterable[Path]) -> dict[tuple[str, ...], dict[str, flo
             d = sums.setdefault(cost_key(r), {k: [] for k in ("data", "train", "probe", "eval")})
             if r.get("trained"):
                 d["train"].append(float(r.get("train_cpu_s", 0.0)))
-                d["data"].append(float(r.get("data_cpu_s", 0.0)))
+                if float(r.get("data_cpu_s", 0.0)) >= COLLECTED_S:
+                    d["data"].append(float(r["data_cpu_s"]))
+                    collections.setdefault(cost_key(r)[:3], []).append(d["data"][-1])
             if r.get("probe_cpu_s"):
                 d["probe"].append(float(r["probe_cpu_s"]))
             seeds = len(set(r.get("eval_seeds") or []))
             if seeds:
                 d["eval"].append(float(r["eval_cpu_s"]) / seeds)
+    for key, d in sums.items():
+        if not d["data"]:
+            d["data"] = collections.get(key[:3], [])
     return {k: {f: sum(v) / len(v) for f, v in d.items() if v} for k, d in sums.items()}
 
 
@@ -62,14 +76,17 @@ def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = No
     row), and its cost
     from the measured costs of the same preset, task, mode, policy and
     context length (``cells.jsonl`` of ``out`` and of each of ``costs``, a
-    file or a folder searched for them): training (and its demonstrations)
-    unless cached, the probe unless done, and evaluation per seed.
+    file or a folder searched for them): training unless cached, with its
+    data's collection unless that is cached too
+    (:func:`~ltbench.experiments.sweep.cache.data_cached`; once per
+    dataset), the probe unless done, and evaluation per seed.
     Nothing is trained, recorded or written."""
     from ltbench.learning.pipeline import cache_root
 
     folder = Path(out)
     check_folder_spec(folder, spec, add_cells=True)
     root = Path(cache).resolve() if cache else cache_root().resolve()
+    datasets = root / "datasets"
     files = [folder / "cells.jsonl"]
     for c in map(Path, costs):
         files += sorted(c.rglob("cells.jsonl")) if c.is_dir() else [c]
@@ -114,9 +131,9 @@ def dry_run(spec: SweepSpec, out: str | os.PathLike[str], cache: str | None = No
                 seconds += cost.get("train", 0.0)
                 data_key = (training.task, training.train_seed, json.dumps(
                     training.data.identity(), sort_keys=True, default=str))
-                if data_key not in seen_data:  # shared by the task's trainings
-                    seconds += cost.get("data", 0.0)
-                    seen_data.add(data_key)
+                if data_key not in seen_data and not data_cached(training, datasets):
+                    seconds += cost.get("data", 0.0)  # collected once for the task's trainings
+                seen_data.add(data_key)
             if probe:
                 seconds += cost.get("probe", 0.0)
             minutes = seconds / 60
