@@ -434,6 +434,12 @@ def _spec(task: str) -> TaskSpec:
 
 
 # ---------------------------------------------------------------- collect
+def collected(config: CollectConfig) -> bool:
+    """Whether ``config``'s dataset is already complete under ``config.out``
+    (:func:`collect` would collect nothing)."""
+    return (dataset_path(config.out, config.dataset_id) / "data" / "metadata.json").exists()
+
+
 def collect(config: CollectConfig, *, progress: bool = False,
             log: Log | None = None) -> CollectReport:
     """Collect ``config.episodes`` episodes into a Minari dataset under ``config.out``.
@@ -447,7 +453,7 @@ def collect(config: CollectConfig, *, progress: bool = False,
     out = Path(config.out)
     settings = config.settings()
     final = dataset_path(out, config.dataset_id)
-    if (final / "data" / "metadata.json").exists():
+    if collected(config):
         return _already_there(config, final, settings, say)
     staging = out / STAGING / config.dataset_id.replace("/", "__")
     status, done = _prepare_staging(staging, settings, config.episodes, say)

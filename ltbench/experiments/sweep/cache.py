@@ -139,14 +139,13 @@ def data_cached(training: Training, root: Path) -> bool:
     """Whether ``training``'s data needs no collection: a dataset path, or an
     expert collection that is complete under ``root`` (a DAgger or
     perturbation pool counts as not cached: its rollouts are not looked up)."""
-    from ltbench.data.datasets import dataset_path
+    from ltbench.data.collect import collected
 
     if training.data.kind == "path":
         return True
     if training.data.kind not in ("expert", "one_shot"):
         return False
-    config = expert_collection(training, root)
-    return (dataset_path(config.out, config.dataset_id) / "data" / "metadata.json").exists()
+    return collected(expert_collection(training, root))
 
 
 def _collect(config: CollectConfig) -> Path:
