@@ -6,7 +6,11 @@ together:
 - ``reset(mask, seeds)`` clears the memory of the environments in ``mask``
   (and reseeds their random streams when ``seeds`` is given);
 - ``act(obs_batch)`` returns one action per environment for this step;
-- ``context_length`` is how many timesteps of history the policy may use;
+- ``context_length`` is the context the policy was built for: the frames a
+  fixed-context baseline sees (``FIXED_CONTEXT``), and for a sequence policy
+  the training sequence length. A sequence policy's state at inference runs
+  from the episode's start (the KV transformer's cache holds the whole
+  episode), so it may still carry evidence from further back than that;
 - ``metadata`` names the policy, its parameter count and its training data.
 
 A policy that keeps state keeps all of it in arrays whose size does not
